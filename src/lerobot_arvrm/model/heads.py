@@ -1,0 +1,48 @@
+"""Node-structured prediction heads (ARVRM-NOTES A5).
+
+A head turns the transformer output of a query token, z (.., d), into N node features
+f[i] = phi(z + e_i) (shared 2-layer MLP phi, learned node embeddings e) and reads its prediction
+from them with one final linear layer. The node features are "the features of the last layer" that
+the analogical map m (S x K) mixes between the keypoint head (K hand nodes) and the state head
+(S robot-component nodes), which is why both heads share this form.
+
+``HEADS`` maps a head name to its class; the policy builds the heads its stage needs from it.
+"""
+
+import torch
+from torch import nn
+
+
+class NodeHead(nn.Module):
+    """z (.., d) -> node features (.., N, d) -> prediction (.., out_dim)."""
+
+    def __init__(self, dim: int, num_nodes: int, out_dim: int, per_node_output: bool):
+        super().__init__()
+        self.node_embed = nn.Parameter(torch.randn(num_nodes, dim) * 0.02)
+        self.phi = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim))
+        # per-node output: each node predicts its own values (keypoints: node i -> joint i);
+        # otherwise one linear map reads all nodes together (state: S nodes -> the action vector).
+        self.per_node_output = per_node_output
+        self.out = nn.Linear(dim, out_dim) if per_node_output else nn.Linear(num_nodes * dim, out_dim)
+
+    def node_features(self, z: torch.Tensor) -> torch.Tensor:
+        """z (.., d) -> (.., N, d)."""
+        return self.phi(z.unsqueeze(-2) + self.node_embed)
+
+    def readout(self, nodes: torch.Tensor) -> torch.Tensor:
+        """(.., N, d) -> (.., out_dim) or, per node, (.., N, out_dim)."""
+        return self.out(nodes if self.per_node_output else nodes.flatten(-2))
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        nodes = self.node_features(z)
+        return self.readout(nodes), nodes
+
+
+class StateHead(NodeHead):
+    """S robot-component nodes; reads the next action (the state delta) from all of them."""
+
+    def __init__(self, dim: int, num_nodes: int, action_dim: int):
+        super().__init__(dim, num_nodes, action_dim, per_node_output=False)
+
+
+HEADS: dict[str, type[NodeHead]] = {"state": StateHead}

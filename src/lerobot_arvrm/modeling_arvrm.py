@@ -1,0 +1,248 @@
+"""``ARVRMPolicy``: LeRobot's PreTrainedPolicy around the AR-VRM core.
+
+The policy owns the frozen encoders and the batch <-> tensor plumbing; ``model.arvrm.ARVRM`` owns
+every trainable weight. Normalisation happens outside, in the processors of ``processor_arvrm``.
+
+Batch layout (after LeRobot's preprocessor), B samples, window of T = history_length steps:
+    observation.state          (B, T, S)        normalised
+    observation.state_is_pad   (B, T)           True for steps before the episode start
+    <camera key>               (B, T, 3, H, W)  float in [0, 1], one entry per camera
+    action                     (B, T, A)        normalised targets, one per step
+    action_is_pad              (B, T)
+    task                       list[str] of length B
+At inference (``select_action``) the same keys come without the T axis, one control step a call.
+"""
+
+from collections import deque
+
+import safetensors.torch
+import torch
+import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor
+
+from .configuration_arvrm import ARVRMConfig
+from .model.arvrm import ARVRM
+from .model.encoders import FrozenImageEncoder, FrozenTextEncoder
+
+# Submodules that are loaded from their own spec and never saved in model.safetensors.
+FROZEN_PREFIXES = ("text_encoder.", "image_encoder.")
+
+
+class ARVRMPolicy(PreTrainedPolicy):
+    config_class = ARVRMConfig
+    name = "arvrm"
+
+    def __init__(self, config: ARVRMConfig, **kwargs):
+        # kwargs: LeRobot's make_policy passes dataset_stats / dataset_meta; normalisation lives
+        # in the processors, so neither is needed here.
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.text_encoder = FrozenTextEncoder(config.text_encoder)
+        self.image_encoder = FrozenImageEncoder(config.image_encoder, config.image_encoder_size)
+        self.camera_keys = config.camera_keys
+        self.model = ARVRM(
+            config,
+            state_dim=config.robot_state_feature.shape[0],
+            action_dim=config.action_feature.shape[0],
+            num_cameras=len(self.camera_keys),
+            text_dim=self.text_encoder.out_dim,
+            image_dim=self.image_encoder.out_dim,
+        )
+        if config.freeze_backbone:
+            trainable = ("embed_arm_state", "embed_gripper_state", "embed_state", "heads")
+            for name, param in self.model.named_parameters():
+                param.requires_grad_(name.startswith(trainable))
+        self.reset()
+
+    # ------------------------------------------------------------------ LeRobot interface
+    def get_optim_params(self) -> list[Tensor]:
+        return [p for p in self.model.parameters() if p.requires_grad]
+
+    def reset(self):
+        """Forget the rollout history (call at every episode start)."""
+        # One entry per past control step: that step's observation tokens, so a step encodes
+        # only its new frames instead of re-encoding the whole window (GR-1's reference does).
+        self._history: deque[Tensor] = deque(maxlen=self.config.history_length)
+
+    def forward(self, batch: dict, reduction: str = "mean") -> tuple[Tensor, dict]:
+        """Masked MSE between predicted and target actions at every valid step of the window.
+
+        Returns the loss (scalar, or (B,) with ``reduction="none"``) and logging metrics.
+        """
+        state = self._require(batch, OBS_STATE)
+        if state.ndim != 3:
+            raise ValueError(
+                f"`{OBS_STATE}` must be (batch, time, dim) in training, got {tuple(state.shape)}; "
+                "the window comes from the policy's observation_delta_indices."
+            )
+        target = self._require(batch, ACTION)
+        step_valid = ~batch.get(f"{OBS_STATE}_is_pad", torch.zeros_like(state[..., 0], dtype=torch.bool))
+        pred = self._predict_window(batch, step_valid, augment=self.training)
+        weight = step_valid & ~batch.get(f"{ACTION}_is_pad", torch.zeros_like(step_valid))
+        if self.config.loss_last_only:
+            weight = weight & (torch.arange(weight.shape[1], device=weight.device) == weight.shape[1] - 1)
+        weight = weight.to(pred.dtype)
+        per_step = F.mse_loss(pred, target, reduction="none").mean(-1)  # (B, T)
+        per_sample = (per_step * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+        loss = per_sample if reduction == "none" else (per_step * weight).sum() / weight.sum().clamp(min=1.0)
+        return loss, {"l_state": loss.mean().item()}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict) -> Tensor:
+        """Action for the current step from the rolling history; (B, 1, action_dim).
+
+        ``batch`` holds one control step (no time axis). Its frames are encoded once and kept in
+        the history; the transformer then runs over the last ``history_length`` steps.
+        """
+        state = self._require(batch, OBS_STATE)
+        if state.ndim != 2:
+            raise ValueError(f"`{OBS_STATE}` must be (batch, dim) at inference, got {tuple(state.shape)}.")
+        frames = self._camera_frames(batch, has_time=False)  # (B, 1, C, 3, H, W)
+        tokens = self.model.embed_observations(state[:, None], *self._encode_frames(frames))
+        if self._history and self._history[-1].shape[0] != tokens.shape[0]:
+            raise ValueError(
+                f"batch size changed from {self._history[-1].shape[0]} to {tokens.shape[0]} within an "
+                "episode; call policy.reset() between episodes."
+            )
+        self._history.append(tokens[:, 0])
+        window = torch.stack(list(self._history), dim=1)
+        step_valid = torch.ones(window.shape[:2], dtype=torch.bool, device=window.device)
+        act_out = self.model(self._language(batch), window, step_valid)
+        return self.model.predict_actions(act_out[:, -1:])
+
+    @torch.no_grad()
+    def select_action(self, batch: dict) -> Tensor:
+        """One action per control step; (B, action_dim)."""
+        return self.predict_action_chunk(batch)[:, 0]
+
+    @torch.no_grad()
+    def predict_window(self, batch: dict) -> Tensor:
+        """Actions for every step of a full window, re-encoding all its frames; (B, T, action_dim).
+
+        The reference (uncached) computation: ``select_action`` over the same steps gives the same
+        last-step actions.
+        """
+        state = self._require(batch, OBS_STATE)
+        step_valid = ~batch.get(f"{OBS_STATE}_is_pad", torch.zeros_like(state[..., 0], dtype=torch.bool))
+        return self._predict_window(batch, step_valid, augment=False)
+
+    # ------------------------------------------------------------------ internals
+    def _predict_window(self, batch: dict, step_valid: Tensor, augment: bool) -> Tensor:
+        frames = self._camera_frames(batch, has_time=True)  # (B, T, C, 3, H, W)
+        if augment and self.config.random_shift_ratio > 0:
+            frames = random_shift(frames, self.config.random_shift_ratio)
+        tokens = self.model.embed_observations(batch[OBS_STATE], *self._encode_frames(frames))
+        act_out = self.model(self._language(batch), tokens, step_valid)
+        return self.model.predict_actions(act_out)
+
+    def _encode_frames(self, frames: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, T, C, 3, H, W) -> cls (B, T, C, D), patches (B, T, C, P, D) from the frozen encoder."""
+        b, t, c = frames.shape[:3]
+        cls, patches = self.image_encoder(frames.flatten(0, 2))
+        return cls.view(b, t, c, -1), patches.view(b, t, c, *patches.shape[1:])
+
+    def _language(self, batch: dict) -> Tensor:
+        tasks = batch.get("task")
+        if tasks is None:
+            raise KeyError(
+                "The batch has no `task` string. ARVRM is language-conditioned: every dataset frame "
+                "needs a task (LeRobotDataset.add_frame(..., task='pick up the cube')) and an env must "
+                "expose `task_description`."
+            )
+        if isinstance(tasks, str):
+            tasks = [tasks]
+        empty = [i for i, t in enumerate(tasks) if not isinstance(t, str) or not t.strip()]
+        if empty:
+            raise ValueError(
+                f"Empty or non-string `task` for batch entries {empty}: ARVRM needs an instruction per "
+                "sample (an env without `task_description` gives empty strings)."
+            )
+        return self.text_encoder(list(tasks)).to(self.model.embed_lang.weight.dtype)
+
+    def _camera_frames(self, batch: dict, has_time: bool) -> Tensor:
+        """Stack the configured cameras: (B, T, C, 3, H, W) float in [0, 1] (T = 1 without time)."""
+        frames = []
+        for key in self.camera_keys:
+            if key not in batch:
+                present = sorted(k for k in batch if k.startswith("observation.image"))
+                raise KeyError(
+                    f"Camera `{key}` is missing from the batch (it has {present}); the policy was trained "
+                    f"on cameras {self.camera_keys}. Map a differently named camera with "
+                    "--rename_map='{\"<your key>\": \"" + key + "\"}'."
+                )
+            img = batch[key]
+            if img.dtype == torch.uint8:
+                img = img.float() / 255.0
+            if not has_time:
+                img = img.unsqueeze(1)
+            expected = tuple(self.config.image_features[key].shape)
+            if img.ndim != 5 or img.shape[2] != 3:
+                raise ValueError(
+                    f"Camera `{key}` must be (batch, {'time, ' if has_time else ''}3, H, W), got "
+                    f"{tuple(batch[key].shape)}."
+                )
+            if tuple(img.shape[-3:]) != expected:
+                if not self.config.resize_mismatched_images:
+                    raise ValueError(
+                        f"Camera `{key}` frames are {tuple(img.shape[-2:])} but the policy was trained on "
+                        f"{expected[1:]}. Render the env at the training resolution (e.g. "
+                        "--env.type=arvrm_metaworld --env.observation_height=H --env.observation_width=W) or "
+                        "pass --policy.resize_mismatched_images=true to resize frames on the fly."
+                    )
+                b, t = img.shape[:2]
+                img = F.interpolate(
+                    img.flatten(0, 1), size=expected[1:], mode="bilinear", antialias=True, align_corners=False
+                ).view(b, t, *expected)
+            frames.append(img)
+        return torch.stack(frames, dim=2)
+
+    @staticmethod
+    def _require(batch: dict, key: str) -> Tensor:
+        if key not in batch:
+            raise KeyError(f"The batch has no `{key}` (keys: {sorted(k for k in batch if isinstance(k, str))}).")
+        return batch[key]
+
+    # ------------------------------------------------------------------ checkpoint format
+    def trainable_state_dict(self) -> dict[str, Tensor]:
+        """The state dict without the frozen encoders (what model.safetensors holds)."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(FROZEN_PREFIXES)}
+
+    def _save_pretrained(self, save_directory, state_dict: dict[str, Tensor] | None = None) -> None:
+        self.config._save_pretrained(save_directory)
+        state = self.trainable_state_dict() if state_dict is None else state_dict
+        state = {k: v.detach().contiguous() for k, v in state.items() if not k.startswith(FROZEN_PREFIXES)}
+        safetensors.torch.save_file(state, str(save_directory / "model.safetensors"), metadata={"format": "pt"})
+
+    @classmethod
+    def _load_as_safetensor(cls, model: "ARVRMPolicy", model_file: str, map_location: str, strict: bool):
+        state = safetensors.torch.load_file(model_file)
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        missing = [k for k in missing if not k.startswith(FROZEN_PREFIXES)]
+        if missing or unexpected:
+            raise RuntimeError(
+                f"{model_file} does not match this ARVRM configuration: missing {missing[:8]}"
+                f"{'...' if len(missing) > 8 else ''}, unexpected {unexpected[:8]}"
+                f"{'...' if len(unexpected) > 8 else ''}. Was it saved with a different config.json?"
+            )
+        return model
+
+
+def random_shift(frames: Tensor, ratio: float) -> Tensor:
+    """GR-1's random-shift augmentation: replicate-pad, crop back at a random integer offset.
+
+    frames (B, T, C, 3, H, W); one offset per sample and camera, shared by all T frames.
+    """
+    b, t, c, ch, h, w = frames.shape
+    pad = max(1, round(ratio * max(h, w)))
+    x = frames.permute(0, 2, 1, 3, 4, 5).reshape(b * c, t * ch, h, w)
+    x = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    dy = torch.randint(0, 2 * pad + 1, (b * c,), device=x.device)
+    dx = torch.randint(0, 2 * pad + 1, (b * c,), device=x.device)
+    rows = (dy[:, None] + torch.arange(h, device=x.device))[:, None, :, None].expand(-1, t * ch, h, w + 2 * pad)
+    x = x.gather(2, rows)
+    cols = (dx[:, None] + torch.arange(w, device=x.device))[:, None, None, :].expand(-1, t * ch, h, w)
+    x = x.gather(3, cols)
+    return x.view(b, c, t, ch, h, w).permute(0, 2, 1, 3, 4, 5)

@@ -1,0 +1,206 @@
+"""Behaviour of the ARVRM policy on tiny generated inputs."""
+
+import pytest
+import torch
+
+from lerobot_arvrm.model.backbone import attention_mask
+from conftest import IMAGE_SIZE, random_batch, small_config
+
+TWO_CAMERAS = ("observation.images.front", "observation.images.wrist")
+
+
+def single_steps(batch: dict) -> list[dict]:
+    """Split a windowed batch into the per-step batches a rollout would send."""
+    steps = []
+    for t in range(batch["observation.state"].shape[1]):
+        step = {k: v[:, t] for k, v in batch.items() if k.startswith("observation.") and not k.endswith("_is_pad")}
+        step["task"] = batch["task"]
+        steps.append(step)
+    return steps
+
+
+@pytest.mark.parametrize("cameras", [("observation.image",), TWO_CAMERAS])
+def test_output_shapes(make_policy, cameras):
+    policy = make_policy(cameras=cameras)
+    batch = random_batch(policy.config, batch_size=3)
+    loss, info = policy.forward(batch)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert policy.forward(batch, reduction="none")[0].shape == (3,)
+    assert policy.predict_window(batch).shape == (3, policy.config.history_length, 4)
+    policy.eval()
+    assert policy.select_action(single_steps(batch)[0]).shape == (3, 4)
+    # GR-1 layout: lang, state, C x (M latents + CLS), ACT.
+    assert policy.model.tokens_per_step == 1 + 1 + len(cameras) * (policy.config.resampler_num_latents + 1) + 1
+
+
+def test_changing_a_future_frame_leaves_earlier_predictions_unchanged(make_policy):
+    policy = make_policy(cameras=TWO_CAMERAS).eval()
+    batch = random_batch(policy.config, batch_size=2)
+    t = 1
+    before = policy.predict_window(batch)
+    changed = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in batch.items()}
+    changed["observation.images.front"][:, t + 1] = torch.rand_like(changed["observation.images.front"][:, t + 1])
+    changed["observation.state"][:, t + 1] += 5.0
+    after = policy.predict_window(changed)
+    torch.testing.assert_close(after[:, : t + 1], before[:, : t + 1])
+    assert not torch.allclose(after[:, t + 1], before[:, t + 1])
+
+
+def test_no_token_attends_to_a_query_token():
+    tokens_per_step, steps = 5, 3
+    is_query = torch.tensor([False, False, False, False, True])
+    valid = torch.tensor([[True, True, True], [False, True, True]])
+    allowed = attention_mask(is_query, valid, tokens_per_step)
+    query_positions = is_query.repeat(steps)
+    valid_rows = valid.repeat_interleave(tokens_per_step, dim=1)
+    for b in range(2):
+        rows = allowed[b][valid_rows[b]]
+        assert not rows[:, query_positions].any(), "a valid token reads a query token"
+        assert not rows[:, ~valid_rows[b]].any(), "a valid token reads a padded step"
+    # Causal: nothing reads a later token.
+    assert not torch.triu(allowed[0], diagonal=1).any()
+    # Every row has a key (finite softmax), padded rows included.
+    assert allowed.any(-1).all()
+
+
+def test_padded_prefix_matches_a_short_history(make_policy):
+    """LeRobot pads the window's start at an episode start; that must equal a shorter rollout history."""
+    policy = make_policy().eval()
+    batch = random_batch(policy.config, batch_size=1)
+    n_pad = 2
+    batch["observation.state_is_pad"][:, :n_pad] = True
+    padded = policy.predict_window(batch)[:, -1]
+    short = {k: (v[:, n_pad:] if torch.is_tensor(v) else v) for k, v in batch.items()}
+    short["observation.state_is_pad"] = torch.zeros(1, policy.config.history_length - n_pad, dtype=torch.bool)
+    torch.testing.assert_close(padded, policy.predict_window(short)[:, -1])
+
+
+def test_a_few_optimizer_steps_lower_the_loss_on_a_fixed_batch(make_policy):
+    policy = make_policy()
+    batch = random_batch(policy.config, batch_size=4)
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
+    losses = []
+    for _ in range(60):
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_frozen_encoders_get_no_gradient_and_are_not_optimised(make_policy):
+    policy = make_policy()
+    trainable = {id(p) for p in policy.get_optim_params()}
+    for module in (policy.text_encoder, policy.image_encoder):
+        assert all(not p.requires_grad and id(p) not in trainable for p in module.parameters())
+    policy.train()
+    assert not policy.image_encoder.training and not policy.text_encoder.model.training
+
+
+def test_freeze_backbone_trains_only_state_encoder_and_heads(make_policy):
+    policy = make_policy(freeze_backbone=True)
+    names = {n for n, p in policy.model.named_parameters() if p.requires_grad}
+    assert names and all(n.startswith(("embed_arm_state", "embed_gripper_state", "embed_state", "heads")) for n in names)
+
+
+def test_cached_select_action_equals_full_recompute(make_policy):
+    policy = make_policy(cameras=TWO_CAMERAS).eval()
+    steps_total = policy.config.history_length + 3  # the history window slides past its length
+    batch = random_batch(policy.config, batch_size=2, time=steps_total)
+    policy.reset()
+    for t, step in enumerate(single_steps(batch)):
+        cached = policy.select_action(step)
+        start = max(0, t + 1 - policy.config.history_length)
+        window = {k: (v[:, start : t + 1] if torch.is_tensor(v) else v) for k, v in batch.items()}
+        full = policy.predict_window(window)[:, -1]
+        torch.testing.assert_close(cached, full, rtol=1e-5, atol=1e-6)
+
+
+def test_reset_clears_the_history(make_policy):
+    policy = make_policy().eval()
+    steps = single_steps(random_batch(policy.config, batch_size=2, time=3))
+    first = policy.select_action(steps[0])
+    policy.select_action(steps[1])
+    policy.reset()
+    torch.testing.assert_close(policy.select_action(steps[0]), first)
+
+
+def test_save_load_round_trip_gives_identical_actions(make_policy, tmp_path):
+    from lerobot_arvrm import ARVRMPolicy
+
+    policy = make_policy().eval()
+    policy.save_pretrained(tmp_path)
+    saved = {p.name for p in tmp_path.iterdir()}
+    assert {"config.json", "model.safetensors"} <= saved
+    loaded = ARVRMPolicy.from_pretrained(tmp_path)
+    steps = single_steps(random_batch(policy.config, batch_size=2, time=5))
+    policy.reset()
+    for step in steps:
+        torch.testing.assert_close(loaded.select_action(step), policy.select_action(step), rtol=0, atol=0)
+
+
+def test_checkpoint_holds_no_frozen_encoder_weights(make_policy, tmp_path):
+    import safetensors.torch
+
+    policy = make_policy()
+    policy.save_pretrained(tmp_path)
+    keys = safetensors.torch.load_file(tmp_path / "model.safetensors").keys()
+    assert keys == policy.trainable_state_dict().keys()
+    assert not any(k.startswith(("text_encoder.", "image_encoder.")) for k in keys)
+
+
+def test_loading_a_checkpoint_of_another_architecture_fails(make_policy, tmp_path):
+    from lerobot_arvrm import ARVRMPolicy
+
+    make_policy(n_layers=1).save_pretrained(tmp_path)
+    with pytest.raises(RuntimeError, match="does not match"):
+        ARVRMPolicy._load_as_safetensor(make_policy(), str(tmp_path / "model.safetensors"), "cpu", False)
+
+
+# ------------------------------------------------------------------ bad inputs
+def test_missing_task_string_is_a_clear_error(make_policy):
+    policy = make_policy()
+    batch = random_batch(policy.config)
+    del batch["task"]
+    with pytest.raises(KeyError, match="no `task` string"):
+        policy.forward(batch)
+    batch["task"] = ["", "open the drawer"]
+    with pytest.raises(ValueError, match="Empty or non-string `task`"):
+        policy.forward(batch)
+
+
+def test_wrong_image_size_is_a_clear_error_unless_resizing_is_asked_for(make_policy):
+    policy = make_policy().eval()
+    step = single_steps(random_batch(policy.config, batch_size=2, time=1))[0]
+    step["observation.images.front"] = torch.rand(2, 3, 2 * IMAGE_SIZE, 2 * IMAGE_SIZE)
+    with pytest.raises(ValueError, match="resize_mismatched_images"):
+        policy.select_action(step)
+    resizing = make_policy(resize_mismatched_images=True).eval()
+    assert resizing.select_action(step).shape == (2, 4)
+
+
+def test_missing_camera_is_a_clear_error(make_policy):
+    policy = make_policy(cameras=TWO_CAMERAS)
+    batch = random_batch(policy.config)
+    del batch["observation.images.wrist"]
+    with pytest.raises(KeyError, match="observation.images.wrist.*rename_map"):
+        policy.forward(batch)
+
+
+def test_dataset_without_state_is_rejected_with_the_fix(tiny_vit_dir):
+    from lerobot_arvrm import ARVRMPolicy
+
+    config = small_config(tiny_vit_dir)
+    del config.input_features["observation.state"]
+    with pytest.raises(ValueError, match="observation.state"):
+        ARVRMPolicy(config)
+
+
+def test_unloadable_encoder_names_the_offline_options(tiny_vit_dir):
+    from lerobot_arvrm import ARVRMPolicy
+    from lerobot_arvrm.model.encoders import EncoderLoadError
+
+    with pytest.raises(EncoderLoadError, match="offline:minilm") as err:
+        ARVRMPolicy(small_config(tiny_vit_dir, text_encoder="no-such-org/no-such-text-model"))
+    assert "arvrm_offline.json" in str(err.value)
