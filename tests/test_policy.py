@@ -204,3 +204,27 @@ def test_unloadable_encoder_names_the_offline_options(tiny_vit_dir):
     with pytest.raises(EncoderLoadError, match="offline:minilm") as err:
         ARVRMPolicy(small_config(tiny_vit_dir, text_encoder="no-such-org/no-such-text-model"))
     assert "arvrm_offline.json" in str(err.value)
+
+
+def test_feature_cache_serves_repeated_frames_without_changing_the_loss(make_policy, monkeypatch):
+    plain = make_policy()
+    cached = make_policy(feature_cache_mb=16)
+    batch = random_batch(plain.config, batch_size=2)
+    batch["index"] = torch.tensor([10, 30])
+    batch["observation.state_is_pad"][1, :2] = True  # the second window starts at its episode start
+    loss_plain, _ = plain.forward(batch)
+    loss_cached, _ = cached.forward(batch)
+    torch.testing.assert_close(loss_cached, loss_plain)
+    # Only the frames of valid steps were encoded and stored.
+    assert len(cached._feature_cache) == 2 * cached.config.history_length - 2
+
+    def no_encoding(*_):
+        raise AssertionError("the frozen encoder ran for a cached frame")
+
+    monkeypatch.setattr(cached.image_encoder, "forward", no_encoding)
+    torch.testing.assert_close(cached.forward(batch)[0], loss_plain)
+
+
+def test_feature_cache_and_random_shift_cannot_be_combined(tiny_vit_dir):
+    with pytest.raises(ValueError, match="random_shift_ratio"):
+        small_config(tiny_vit_dir, feature_cache_mb=16, random_shift_ratio=0.05)

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig
+from lerobot.utils.constants import OBS_STATE
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 STAGES = ("pretrain", "finetune")
@@ -107,6 +108,11 @@ class ARVRMConfig(PreTrainedConfig):
     # 10 px on 200 px static frames = 0.05. 0 disables.
     random_shift_ratio: float = 0.05
 
+    # Training cache of the frozen image encoder's outputs per dataset frame, in MiB (0 = off).
+    # A frame sits in up to `history_length` training windows, so the cache saves up to that
+    # many encoder passes per frame. Needs random_shift_ratio = 0: shifted frames differ each time.
+    feature_cache_mb: int = 0
+
     # --- Normalization ------------------------------------------------------------------------
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -152,6 +158,13 @@ class ARVRMConfig(PreTrainedConfig):
             )
         if not 0.0 <= self.random_shift_ratio < 0.5:
             raise ValueError(f"`random_shift_ratio` must be in [0, 0.5), got {self.random_shift_ratio}.")
+        if self.feature_cache_mb < 0:
+            raise ValueError(f"`feature_cache_mb` must be >= 0, got {self.feature_cache_mb}.")
+        if self.feature_cache_mb and self.random_shift_ratio:
+            raise ValueError(
+                "`feature_cache_mb` caches the encoder's output for each frame, but random-shift augmentation "
+                f"(random_shift_ratio={self.random_shift_ratio}) changes the frame every time: set one of them to 0."
+            )
         if self.gripper_state_dims < 0:
             raise ValueError(f"`gripper_state_dims` must be >= 0, got {self.gripper_state_dims}.")
 
@@ -214,13 +227,13 @@ class ARVRMConfig(PreTrainedConfig):
             )
         if self.action_feature is None:
             raise ValueError("ARVRM needs an `action` output feature; the dataset has none.")
-        unsupported = [
-            key for key, ft in self.input_features.items() if ft.type not in (FeatureType.STATE, FeatureType.VISUAL)
+        unused = [
+            key for key, ft in self.input_features.items() if key != OBS_STATE and ft.type != FeatureType.VISUAL
         ]
-        if unsupported:
+        if unused:
             raise ValueError(
-                f"ARVRM reads `observation.state` and cameras only; unsupported input features {unsupported}. "
-                "Drop them from --policy.input_features or rename them."
+                f"ARVRM reads `{OBS_STATE}` and cameras only, so it would ignore the input features {unused}. "
+                f"Concatenate them into `{OBS_STATE}` when recording, or drop them from the dataset."
             )
 
     @property

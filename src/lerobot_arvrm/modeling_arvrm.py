@@ -51,6 +51,7 @@ class ARVRMPolicy(PreTrainedPolicy):
             text_dim=self.text_encoder.out_dim,
             image_dim=self.image_encoder.out_dim,
         )
+        self._feature_cache = FrameFeatureCache(config.feature_cache_mb * 2**20) if config.feature_cache_mb else None
         if config.freeze_backbone:
             trainable = ("embed_arm_state", "embed_gripper_state", "embed_state", "heads")
             for name, param in self.model.named_parameters():
@@ -134,15 +135,54 @@ class ARVRMPolicy(PreTrainedPolicy):
         frames = self._camera_frames(batch, has_time=True)  # (B, T, C, 3, H, W)
         if augment and self.config.random_shift_ratio > 0:
             frames = random_shift(frames, self.config.random_shift_ratio)
-        tokens = self.model.embed_observations(batch[OBS_STATE], *self._encode_frames(frames))
+        frame_ids = None
+        if self._feature_cache is not None and self.training and "index" in batch:
+            # Dataset index of every window step (the window ends at the sample's frame).
+            t = frames.shape[1]
+            frame_ids = batch["index"].view(-1, 1) - torch.arange(t - 1, -1, -1, device=frames.device)
+        cls, patches = self._encode_frames(frames, step_valid, frame_ids)
+        tokens = self.model.embed_observations(batch[OBS_STATE], cls, patches)
         act_out = self.model(self._language(batch), tokens, step_valid)
         return self.model.predict_actions(act_out)
 
-    def _encode_frames(self, frames: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, T, C, 3, H, W) -> cls (B, T, C, D), patches (B, T, C, P, D) from the frozen encoder."""
+    def _encode_frames(
+        self, frames: Tensor, step_valid: Tensor | None = None, frame_ids: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Frozen image features of the frames of valid steps.
+
+        Args:
+            frames: (B, T, C, 3, H, W).
+            step_valid: (B, T) bool or None (all valid). Padded steps are never encoded: their
+                tokens are hidden from every valid token by the attention mask, so they stay zero.
+            frame_ids: (B, T) dataset frame indices, to serve repeated frames from the training
+                feature cache, or None.
+        Returns:
+            cls (B, T, C, D), patches (B, T, C, P, D).
+        """
         b, t, c = frames.shape[:3]
-        cls, patches = self.image_encoder(frames.flatten(0, 2))
-        return cls.view(b, t, c, -1), patches.view(b, t, c, *patches.shape[1:])
+        flat = frames.flatten(0, 2)
+        need = torch.ones(b * t * c, dtype=torch.bool, device=frames.device)
+        if step_valid is not None:
+            need &= step_valid.repeat_interleave(c, dim=1).flatten()
+        keys = None
+        if frame_ids is not None:
+            cams = torch.arange(c, device=frames.device).repeat(b * t)
+            keys = list(zip(frame_ids.repeat_interleave(c, dim=1).flatten().tolist(), cams.tolist(), strict=True))
+        cached = {} if keys is None else self._feature_cache.lookup(keys, need)
+        todo = need.clone()
+        if cached:
+            todo[list(cached)] = False
+        dim, num_patches = self.image_encoder.out_dim, self.image_encoder.num_patches
+        cls = flat.new_zeros(b * t * c, dim)
+        patches = flat.new_zeros(b * t * c, num_patches, dim)
+        if todo.any():
+            cls[todo], patches[todo] = self.image_encoder(flat[todo])
+            if keys is not None:
+                rows = todo.nonzero().flatten().tolist()
+                self._feature_cache.store([keys[i] for i in rows], cls[rows], patches[rows])
+        for row, (cls_row, patch_row) in cached.items():
+            cls[row], patches[row] = cls_row, patch_row
+        return cls.view(b, t, c, dim), patches.view(b, t, c, num_patches, dim)
 
     def _language(self, batch: dict) -> Tensor:
         tasks = batch.get("task")
@@ -228,6 +268,38 @@ class ARVRMPolicy(PreTrainedPolicy):
                 f"{'...' if len(unexpected) > 8 else ''}. Was it saved with a different config.json?"
             )
         return model
+
+
+class FrameFeatureCache:
+    """Frozen image features per (dataset frame index, camera), bounded in bytes (FIFO eviction).
+
+    Training windows overlap: with history H every frame is encoded in up to H windows. The frozen
+    encoder's output for a frame never changes, so it is computed once and served from here.
+    """
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self._entries: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
+
+    def lookup(self, keys: list[tuple[int, int]], need: Tensor) -> dict[int, tuple[Tensor, Tensor]]:
+        """Rows (positions in ``keys``) whose features are cached, among the rows in ``need``."""
+        return {row: self._entries[key] for row, key in enumerate(keys) if need[row] and key in self._entries}
+
+    def store(self, keys: list[tuple[int, int]], cls: Tensor, patches: Tensor) -> None:
+        for key, cls_row, patch_row in zip(keys, cls, patches, strict=True):
+            if key in self._entries:
+                continue
+            size = (cls_row.numel() + patch_row.numel()) * cls_row.element_size()
+            while self._entries and self.bytes + size > self.max_bytes:
+                old_cls, old_patches = self._entries.pop(next(iter(self._entries)))
+                self.bytes -= (old_cls.numel() + old_patches.numel()) * old_cls.element_size()
+            if size <= self.max_bytes:
+                self._entries[key] = (cls_row.clone(), patch_row.clone())
+                self.bytes += size
+
+    def __len__(self) -> int:
+        return len(self._entries)
 
 
 def random_shift(frames: Tensor, ratio: float) -> Tensor:

@@ -1,0 +1,60 @@
+"""lerobot-eval end to end on Meta-World with an ARVRM checkpoint (built from a tiny dataset's stats)."""
+
+import json
+
+import pytest
+
+from cli import run_cli
+from conftest import small_config
+from synthetic import make_robot_dataset
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, tiny_vit_dir):
+    """A policy for 32x32 `observation.image` + 4-d state, saved in LeRobot's hub format."""
+    from lerobot_arvrm import ARVRMPolicy, make_arvrm_pre_post_processors
+
+    root = tmp_path_factory.mktemp("data") / "robot"
+    dataset = make_robot_dataset(root, episodes=2, frames=6)
+    config = small_config(tiny_vit_dir, cameras=("observation.image",))
+    path = tmp_path_factory.mktemp("checkpoint")
+    ARVRMPolicy(config).save_pretrained(path)
+    for pipeline in make_arvrm_pre_post_processors(config, dataset_stats=dataset.meta.stats):
+        pipeline.save_pretrained(path)
+    return path
+
+
+def eval_info(out) -> dict:
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    return info
+
+
+def test_lerobot_eval_on_the_fast_metaworld_env(checkpoint, tmp_path):
+    out = tmp_path / "eval"
+    run_cli(
+        "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", "--env.task=reach-v3",
+        "--env.observation_height=32", "--env.observation_width=32", "--eval.n_episodes=1", "--eval.batch_size=1",
+        "--policy.device=cpu", f"--output_dir={out}",
+    )
+    info = eval_info(out)
+    assert info["per_task"][0]["task_group"] == "reach-v3"
+    assert list((out / "videos").rglob("*.mp4"))
+
+
+def test_lerobot_eval_on_lerobots_own_metaworld_env(checkpoint, tmp_path):
+    """LeRobot's env renders 480x480: the 32x32 policy needs the explicit resize flag."""
+    out = tmp_path / "eval_stock"
+    with pytest.raises(AssertionError, match="resize_mismatched_images"):
+        run_cli(
+            "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=metaworld", "--env.task=reach-v3",
+            "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / 'refused'}",
+        )
+    run_cli(
+        "lerobot-eval", f"--policy.path={checkpoint}", "--policy.resize_mismatched_images=true", "--env.type=metaworld",
+        "--env.task=reach-v3", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
+    )
+    eval_info(out)
