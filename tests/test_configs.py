@@ -1,0 +1,38 @@
+"""The JSON configs under configs/ parse as LeRobot configs and carry the documented values."""
+
+import json
+from pathlib import Path
+
+import draccus
+import pytest
+
+from lerobot_arvrm import ARVRMConfig
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+@pytest.mark.parametrize("path", sorted((CONFIGS / "policy").glob("*.json")), ids=lambda p: p.name)
+def test_policy_configs_parse_as_lerobot_train_configs(path):
+    from lerobot.configs.train import TrainPipelineConfig
+
+    cfg = draccus.parse(TrainPipelineConfig, config_path=str(path), args=["--dataset.repo_id=local/any"])
+    assert isinstance(cfg.policy, ARVRMConfig)
+    for key, value in json.loads(path.read_text())["policy"].items():
+        if key != "type":
+            assert getattr(cfg.policy, key) == (tuple(value) if isinstance(value, list) else value), key
+
+
+def test_paper_config_has_the_papers_architecture():
+    policy = json.loads((CONFIGS / "policy" / "arvrm_paper.json").read_text())["policy"]
+    defaults = ARVRMConfig()
+    for key in ("dim_model", "n_layers", "n_heads", "history_length", "resampler_depth", "resampler_heads",
+                "resampler_dim_head", "resampler_num_latents", "num_keypoint_nodes", "num_robot_nodes"):
+        assert policy[key] == getattr(defaults, key), key
+    assert (defaults.dim_model, defaults.n_layers, defaults.n_heads, defaults.history_length) == (384, 12, 12, 10)
+    assert (defaults.resampler_depth, defaults.resampler_heads, defaults.resampler_dim_head) == (3, 4, 128)
+    assert (defaults.resampler_num_latents, defaults.num_keypoint_nodes, defaults.num_robot_nodes) == (9, 21, 4)
+
+
+def test_unimplemented_stage_is_refused_with_the_alternative():
+    with pytest.raises(ValueError, match="stage=finetune"):
+        ARVRMConfig(stage="pretrain")
