@@ -1,0 +1,9 @@
+"""Environments and data collection for the AR-VRM plugin.
+
+Importing this package registers ``--env.type=arvrm_metaworld`` (``metaworld_env``); Meta-World itself
+is only imported when envs are created. ``metaworld_collect`` is the ``arvrm-collect-metaworld`` CLI.
+"""
+
+from .metaworld_env import ArvrmMetaworldEnvConfig
+
+__all__ = ["ArvrmMetaworldEnvConfig"]

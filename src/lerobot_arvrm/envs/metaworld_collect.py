@@ -1,0 +1,758 @@
+"""``arvrm-collect-metaworld``: a LeRobotDataset v3 of Meta-World scripted-expert demonstrations.
+
+The episodes are rolled out in ``ArvrmMetaworldGymEnv`` (the env of ``--env.type=arvrm_metaworld``,
+i.e. LeRobot's Meta-World env rendered at ``--resolution``, shadows off), so every frame is exactly
+what ``lerobot-eval`` feeds a policy from that env, before LeRobot's ``preprocess_observation``:
+
+===================== ========================== ==============================================
+dataset key           dtype / shape              content
+===================== ========================== ==============================================
+``observation.image`` image or video (R, R, 3)   ``obs["pixels"]`` (corner2 camera, flipped as
+                                                 LeRobot does), uint8 HWC
+``observation.state`` float32 (4,)               ``obs["agent_pos"]`` (hand xyz, gripper)
+``action``            float32 (4,)               action executed at this frame: expert action
+                                                 + N(0, ``--action-noise``), clipped to [-1, 1]
+``next.reward``       float32 (1,)               Meta-World reward after the action
+``next.success``      bool (1,)                  ``info["is_success"]`` after the action
+``next.done``         bool (1,)                  True on the last frame of the episode
+task                  string                     the env's ``task_description`` (LeRobot's
+                                                 ``TASK_DESCRIPTIONS``)
+===================== ========================== ==============================================
+
+(the ``next.*`` keys follow LeRobot's ``lerobot-eval --eval.recording`` format; policies ignore
+them.) fps is 80 (LeRobot's Meta-World fps) and ``robot_type`` is ``sawyer``.
+
+Episodes, success and seeds
+---------------------------
+* Attempt ``a`` (0, 1, 2, ...) of task ``t`` resets the env with ``seed + a`` (this fixes the
+  object and goal positions, LeRobot's seeded reset) and, when ``--action-noise > 0``, draws the
+  noise from ``numpy.random.default_rng([seed + a, TASK_NAME_TO_ID[t]])``.
+* The expert is ``lerobot.envs.metaworld.TASK_POLICY_MAPPING[t]`` (``metaworld.policies``), fed the
+  full 39-d Meta-World state.
+* An attempt succeeds if ``info["is_success"]`` is true at some step (LeRobot's eval counts an
+  episode as a success the same way: its env terminates at the first success). A successful
+  attempt is recorded up to and including ``--post-success-steps`` (default 10) steps after the
+  first successful step, i.e. ``first_success_step + 1 + post_success_steps`` frames, capped at
+  the 500-step limit. Failed attempts (no success in 500 steps) are discarded.
+* Attempts run in order until ``--episodes-per-task`` successes or
+  ``ceil(max_attempts_factor * episodes_per_task)`` attempts. Dataset episode ``e`` of task ``t`` is
+  the ``e``-th successful attempt; its attempt index and seed are listed in
+  ``meta/arvrm_collect.json`` (with the per-task success rates). With experts that always succeed,
+  episode ``e`` uses seed ``seed + e``.
+* Keep ``[seed, seed + max_attempts)`` away from the seeds ``lerobot-eval`` uses (``--seed``,
+  default 1000, then 1000 + episode) if you evaluate on the same tasks.
+
+Resumability
+------------
+Everything happens in a work directory next to the output, ``<root>/../.<root name>.collect-work``:
+
+1. ``config.json`` holds the fingerprint of every argument that affects the output. A rerun with
+   the same arguments resumes; different arguments are refused (or wiped with ``--overwrite``).
+2. Each successful attempt is written to ``episodes/<task>/attempt_<a>.npz`` (temp file, fsync,
+   atomic rename) and then committed by one fsynced line in ``journal.jsonl`` (failed attempts get a
+   line too). A kill loses at most the attempt in flight; a torn last journal line is dropped on
+   resume. Resuming replays the journal in attempt order and continues with the first attempt that
+   is not journaled, so the result is identical to an uninterrupted run.
+3. When all tasks are done the dataset is built from the journal into ``<work>/dataset``
+   (``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize``), and renamed to
+   ``<root>`` in one ``rename``. A kill during the build just rebuilds on the next run. The work
+   directory is then deleted.
+
+So ``<root>`` either does not exist or is a complete, finalized dataset. Rerunning a finished
+collection with the same arguments only reports it. An existing ``<root>`` that was not made with
+the same arguments is an error (``--overwrite`` replaces it, but only once the new dataset is
+complete).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import json
+import math
+import os
+import shutil
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT_VERSION = 1
+FPS = 80  # LeRobot's Meta-World fps (lerobot.envs.configs.MetaworldEnv.fps)
+ROBOT_TYPE = "sawyer"
+MAX_EPISODE_STEPS = 500  # Meta-World's max_path_length, LeRobot's _max_episode_steps
+CAMERA_NAME = "corner2"
+STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper"]
+ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
+INFO_FILE = "arvrm_collect.json"  # written to <root>/meta/
+
+__all__ = ["CollectConfig", "CollectResult", "TaskStats", "collect", "dataset_features", "main"]
+
+
+class CollectError(RuntimeError):
+    """A user-facing error (bad arguments, conflicting output directory)."""
+
+
+@dataclass
+class CollectConfig:
+    """Arguments of :func:`collect` (the CLI flags, with ``-`` for ``_``)."""
+
+    tasks: str = "reach-v3"
+    """One task (``reach-v3``), a comma list, ``mt10``, ``mt50`` or easy/medium/hard/very_hard."""
+    episodes_per_task: int = 10
+    """Successful episodes to keep per task."""
+    seed: int = 0
+    """Base seed: attempt ``a`` of every task resets with ``seed + a``."""
+    resolution: int = 128
+    """Square image size (pixels)."""
+    action_noise: float = 0.0
+    """Std of gaussian noise added to the expert action (before clipping to [-1, 1])."""
+    root: str | Path | None = None
+    """Output directory; default ``$HF_LEROBOT_HOME/<repo_id>`` as for LeRobotDataset."""
+    repo_id: str = "local/metaworld"
+    max_attempts_factor: float = 3.0
+    """At most ``ceil(factor * episodes_per_task)`` attempts per task."""
+    video: bool = True
+    """Store ``observation.image`` as MP4 video (True) or as PNG images in the parquet (False)."""
+    post_success_steps: int = 10
+    """Steps recorded after the first successful step."""
+    shadows: bool = False
+    """Render shadows (LeRobot's look; ~3x slower on CPU)."""
+    overwrite: bool = False
+    """Replace an existing output / discard a work dir made with other arguments."""
+    progress: bool = True
+    """Show tqdm progress bars."""
+
+
+@dataclass
+class TaskStats:
+    task: str
+    description: str
+    attempts: int = 0
+    successes: int = 0
+    episodes: int = 0
+    frames: int = 0
+    seeds: list[int] = field(default_factory=list)  # seeds of the kept episodes, in order
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.attempts if self.attempts else float("nan")
+
+
+@dataclass
+class CollectResult:
+    root: Path
+    repo_id: str
+    tasks: dict[str, TaskStats]
+    num_episodes: int
+    num_frames: int
+    rollout_s: float = 0.0  # simulation + staging time of this run (0 for journaled attempts)
+    build_s: float = 0.0  # dataset writing time of this run
+    attempts_run: int = 0  # attempts simulated by this run
+    attempts_resumed: int = 0  # attempts taken from the journal of an interrupted run
+    already_complete: bool = False
+
+
+def dataset_features(resolution: int, video: bool) -> dict[str, dict]:
+    """The ``LeRobotDataset.create`` features of the collected dataset."""
+    return {
+        "observation.image": {
+            "dtype": "video" if video else "image",
+            "shape": (resolution, resolution, 3),
+            "names": ["height", "width", "channels"],
+        },
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": list(STATE_NAMES)},
+        "action": {"dtype": "float32", "shape": (4,), "names": list(ACTION_NAMES)},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+
+
+def resolve_tasks(tasks: str) -> list[str]:
+    """Flat, de-duplicated task list of a task string (see ``expand_metaworld_tasks``)."""
+    from .metaworld_env import expand_metaworld_tasks
+
+    try:
+        groups = expand_metaworld_tasks(tasks)
+    except ValueError as e:
+        raise CollectError(str(e)) from None
+    out: list[str] = []
+    for group_tasks in groups.values():
+        for t in group_tasks:
+            if t not in out:
+                out.append(t)
+    return out
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("lerobot", "metaworld", "mujoco"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:  # pragma: no cover
+            out[pkg] = "?"
+    return out
+
+
+def _fingerprint(cfg: CollectConfig, tasks: list[str]) -> dict[str, Any]:
+    return {
+        "format_version": FORMAT_VERSION,
+        "repo_id": cfg.repo_id,
+        "tasks": tasks,
+        "episodes_per_task": int(cfg.episodes_per_task),
+        "seed": int(cfg.seed),
+        "resolution": int(cfg.resolution),
+        "action_noise": float(cfg.action_noise),
+        "max_attempts_factor": float(cfg.max_attempts_factor),
+        "post_success_steps": int(cfg.post_success_steps),
+        "shadows": bool(cfg.shadows),
+        "video": bool(cfg.video),
+        "camera": CAMERA_NAME,
+        "fps": FPS,
+        "versions": _versions(),
+    }
+
+
+def _diff(a: dict, b: dict) -> str:
+    keys = sorted(set(a) | set(b))
+    parts = [f"{k}: {a.get(k)!r} (there) != {b.get(k)!r} (now)" for k in keys if a.get(k) != b.get(k)]
+    return "; ".join(parts) or "nothing"
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _atomic_write_json(path: Path, obj: Any) -> None:
+    _atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def _save_episode_npz(path: Path, ep: dict[str, np.ndarray]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **ep)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+_EP_KEYS = ("image", "state", "action", "reward", "success")
+
+
+def _load_episode_npz(path: Path, n_frames: int | None = None) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        ep = {k: z[k] for k in _EP_KEYS}
+    if n_frames is not None and any(len(v) != n_frames for v in ep.values()):
+        raise ValueError(f"{path}: expected {n_frames} frames")
+    return ep
+
+
+class _Journal:
+    """Append-only JSONL journal of finished attempts; one fsynced line per attempt."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.entries: dict[tuple[str, int], dict] = {}
+        lines = []
+        if path.exists():
+            for raw in path.read_bytes().split(b"\n"):
+                if not raw.strip():
+                    continue
+                try:
+                    e = json.loads(raw)
+                    key = (str(e["task"]), int(e["attempt"]))
+                    bool(e["success"]), int(e["seed"]), int(e["n_frames"])
+                except (ValueError, KeyError, TypeError):
+                    continue  # a torn line from a kill mid-write
+                self.entries[key] = e
+                lines.append(json.dumps(e, sort_keys=True))
+            # rewrite without torn lines so that appends start on a fresh line
+            _atomic_write_bytes(path, "".join(line + "\n" for line in lines).encode())
+        self._f = open(path, "ab")  # noqa: SIM115
+
+    def drop(self, key: tuple[str, int]) -> None:
+        self.entries.pop(key, None)
+
+    def append(self, entry: dict) -> None:
+        self._f.write((json.dumps(entry, sort_keys=True) + "\n").encode())
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self.entries[(entry["task"], entry["attempt"])] = entry
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _rollout(env, expert, seed: int, noise_rng, action_noise: float, post_success_steps: int):
+    """One attempt. Returns (success, first_success_step, episode arrays or None)."""
+    with warnings.catch_warnings():
+        # metaworld.policies warns on every step whose action exceeds [-1, 1] (we clip, as the env)
+        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+        return _rollout_inner(env, expert, seed, noise_rng, action_noise, post_success_steps)
+
+
+def _rollout_inner(env, expert, seed, noise_rng, action_noise, post_success_steps):
+    obs, _ = env.reset(seed=seed)
+    images, states, actions, rewards, successes = [], [], [], [], []
+    first_success = None
+    for t in range(MAX_EPISODE_STEPS):
+        action = np.asarray(expert.get_action(env.last_raw_obs), dtype=np.float64)
+        if action_noise > 0:
+            action = action + noise_rng.normal(0.0, action_noise, size=action.shape)
+        action = np.clip(action, -1.0, 1.0).astype(np.float32)
+        images.append(obs["pixels"])
+        states.append(np.asarray(obs["agent_pos"], dtype=np.float32))
+        actions.append(action)
+        obs, reward, _terminated, _truncated, info = env.step(action)
+        success = bool(info["is_success"])
+        rewards.append(np.float32(reward))
+        successes.append(success)
+        if success and first_success is None:
+            first_success = t
+        if first_success is not None and t - first_success >= post_success_steps:
+            break
+    if first_success is None:
+        return False, None, None
+    ep = {
+        "image": np.stack(images).astype(np.uint8),
+        "state": np.stack(states).astype(np.float32),
+        "action": np.stack(actions).astype(np.float32),
+        "reward": np.asarray(rewards, dtype=np.float32),
+        "success": np.asarray(successes, dtype=bool),
+    }
+    return True, first_success, ep
+
+
+def _tqdm(enabled: bool, **kw):
+    from tqdm.auto import tqdm
+
+    return tqdm(disable=not enabled, dynamic_ncols=True, file=sys.stderr, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# main entry point
+
+
+def collect(
+    cfg: CollectConfig,
+    *,
+    on_event: Callable[[str, dict], None] | None = None,
+) -> CollectResult:
+    """Collect (or resume collecting) the dataset described by ``cfg``; returns per-task stats.
+
+    ``on_event(kind, info)`` is called after each journaled attempt (``kind="attempt"``, info with
+    task/attempt/seed/success/n_frames) and after each episode written during the build
+    (``kind="build_episode"``, info with index/task/attempt). Exceptions it raises propagate
+    (the tests use this to simulate a kill).
+    """
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    t_start = time.perf_counter()
+    if cfg.episodes_per_task < 1:
+        raise CollectError("--episodes-per-task must be >= 1")
+    if cfg.resolution < 8:
+        raise CollectError("--resolution must be >= 8")
+    if cfg.seed < 0:
+        raise CollectError("--seed must be >= 0")
+    if cfg.action_noise < 0:
+        raise CollectError("--action-noise must be >= 0")
+    if cfg.post_success_steps < 0:
+        raise CollectError("--post-success-steps must be >= 0")
+    if cfg.max_attempts_factor < 1:
+        raise CollectError("--max-attempts-factor must be >= 1")
+    tasks = resolve_tasks(cfg.tasks)
+    max_attempts = math.ceil(cfg.max_attempts_factor * cfg.episodes_per_task)
+    root = Path(cfg.root) if cfg.root is not None else Path(HF_LEROBOT_HOME) / cfg.repo_id
+    root = root.expanduser().absolute()
+    work = root.parent / f".{root.name}.collect-work"
+    fp = _fingerprint(cfg, tasks)
+
+    # ---- an existing output -------------------------------------------------------------
+    if root.exists():
+        info_path = root / "meta" / INFO_FILE
+        old = None
+        if info_path.is_file():
+            with contextlib.suppress(ValueError, OSError):
+                old = json.loads(info_path.read_text())
+        if old is not None and old.get("fingerprint") == fp and not cfg.overwrite:
+            if work.exists():
+                shutil.rmtree(work)  # leftover of a run killed right after its final rename
+            print(f"{root} is already a complete collection with these arguments; nothing to do.")
+            res = _result_from_info(root, cfg.repo_id, old, already_complete=True)
+            _print_summary(res, 0.0)
+            return res
+        if not cfg.overwrite:
+            why = (
+                f"it was collected with other arguments ({_diff(old['fingerprint'], fp)})"
+                if old is not None and "fingerprint" in old
+                else "it is not an arvrm-collect-metaworld dataset"
+            )
+            raise CollectError(
+                f"Output directory {root} already exists and {why}. "
+                "Use another --root, delete it, or pass --overwrite to replace it."
+            )
+
+    work.mkdir(parents=True, exist_ok=True)
+    lock_f = open(work / "lock", "a+")  # noqa: SIM115
+    try:
+        try:
+            fcntl.flock(lock_f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise CollectError(f"Another collection is running in {work}.") from None
+
+        cfg_path = work / "config.json"
+        if cfg_path.exists():
+            try:
+                old_fp = json.loads(cfg_path.read_text())
+            except ValueError:
+                old_fp = None
+            if old_fp != fp:
+                if not cfg.overwrite:
+                    raise CollectError(
+                        f"{work} holds an interrupted collection with other arguments "
+                        f"({_diff(old_fp, fp) if isinstance(old_fp, dict) else 'unreadable config'}). "
+                        "Rerun with the same arguments to resume it, or pass --overwrite to discard it."
+                    )
+                for child in work.iterdir():
+                    if child.name != "lock":
+                        shutil.rmtree(child) if child.is_dir() else child.unlink()
+        _atomic_write_json(cfg_path, fp)
+        result = _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event)
+        shutil.rmtree(work, ignore_errors=True)
+        _fsync_dir(root.parent)
+    finally:
+        lock_f.close()
+    elapsed = time.perf_counter() - t_start
+    _print_summary(result, elapsed)
+    return result
+
+
+def _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event) -> CollectResult:
+    from lerobot.envs.metaworld import TASK_DESCRIPTIONS, TASK_NAME_TO_ID, TASK_POLICY_MAPPING
+
+    from .metaworld_sim import make_gym_env
+
+    journal = _Journal(work / "journal.jsonl")
+    stats = {t: TaskStats(task=t, description=TASK_DESCRIPTIONS[t]) for t in tasks}
+    kept: dict[str, list[dict]] = {t: [] for t in tasks}
+    n = cfg.episodes_per_task
+    attempts_run = attempts_resumed = 0
+    t0 = time.perf_counter()
+
+    if cfg.seed <= 1000 < cfg.seed + max_attempts:
+        print(
+            f"note: attempt seeds [{cfg.seed}, {cfg.seed + max_attempts}) include 1000, lerobot-eval's "
+            "default first seed; use another --seed if you evaluate on these tasks."
+        )
+
+    bar = _tqdm(cfg.progress, total=len(tasks) * n, desc="episodes", unit="ep")
+    try:
+        for task in tasks:
+            st = stats[task]
+            env = expert = None
+            try:
+                for attempt in range(max_attempts):
+                    if st.episodes >= n:
+                        break
+                    seed = cfg.seed + attempt
+                    entry = journal.entries.get((task, attempt))
+                    ep_path = work / "episodes" / task / f"attempt_{attempt:05d}.npz"
+                    if entry is not None and entry["success"]:
+                        try:  # a journaled success must have its (atomically written) file
+                            _load_episode_npz(ep_path, entry["n_frames"])
+                        except Exception:  # noqa: BLE001 - lost/corrupt file: redo this attempt
+                            journal.drop((task, attempt))
+                            entry = None
+                    if entry is None:
+                        if env is None:
+                            env = make_gym_env(
+                                task,
+                                camera_name=CAMERA_NAME,
+                                obs_type="pixels_agent_pos",
+                                observation_width=cfg.resolution,
+                                observation_height=cfg.resolution,
+                                shadows=cfg.shadows,
+                                reset_on_success=False,
+                            )
+                            expert = TASK_POLICY_MAPPING[task]()
+                        noise_rng = np.random.default_rng([seed, TASK_NAME_TO_ID[task]])
+                        success, first, ep = _rollout(
+                            env, expert, seed, noise_rng, cfg.action_noise, cfg.post_success_steps
+                        )
+                        if success:
+                            _save_episode_npz(ep_path, ep)
+                        entry = {
+                            "task": task,
+                            "attempt": attempt,
+                            "seed": seed,
+                            "success": success,
+                            "first_success_step": first,
+                            "n_frames": 0 if ep is None else len(ep["action"]),
+                        }
+                        journal.append(entry)
+                        attempts_run += 1
+                    else:
+                        attempts_resumed += 1
+                    st.attempts += 1
+                    if entry["success"]:
+                        st.successes += 1
+                        st.episodes += 1
+                        st.frames += entry["n_frames"]
+                        st.seeds.append(entry["seed"])
+                        kept[task].append(entry)
+                        bar.update(1)
+                    bar.set_postfix(task=task, attempt=attempt, ok=f"{st.successes}/{st.attempts}")
+                    if on_event is not None:
+                        on_event("attempt", dict(entry))
+            finally:
+                if env is not None:
+                    env.close()
+            if st.episodes < n:
+                bar.update(n - st.episodes)
+                print(
+                    f"warning: {task}: only {st.episodes}/{n} successful episodes in {max_attempts} "
+                    "attempts (raise --max-attempts-factor)."
+                )
+    finally:
+        bar.close()
+        journal.close()
+    rollout_s = time.perf_counter() - t0
+
+    total = sum(s.episodes for s in stats.values())
+    if total == 0:
+        raise CollectError("No successful episode was collected; nothing to write.")
+
+    # ---- build the dataset from the journal, then publish it with one rename ---------------
+    t1 = time.perf_counter()
+    build = work / "dataset"
+    if build.exists():
+        shutil.rmtree(build)  # a build interrupted by a kill
+    _build_dataset(cfg, tasks, kept, stats, work, build, on_event)
+    info = {
+        "fingerprint": fp,
+        "tasks": {t: _stats_json(s) for t, s in stats.items()},
+        "episodes": [
+            {
+                "episode_index": i,
+                "task": e["task"],
+                "attempt": e["attempt"],
+                "seed": e["seed"],
+                "first_success_step": e["first_success_step"],
+                "length": e["n_frames"],
+            }
+            for i, e in enumerate(e for t in tasks for e in kept[t])
+        ],
+    }
+    _atomic_write_json(build / "meta" / INFO_FILE, info)
+    if root.exists():  # --overwrite: replace only now that the new dataset is complete
+        shutil.rmtree(root)
+    os.rename(build, root)
+    build_s = time.perf_counter() - t1
+
+    res = _result_from_info(root, cfg.repo_id, info)
+    res.rollout_s, res.build_s = rollout_s, build_s
+    res.attempts_run, res.attempts_resumed = attempts_run, attempts_resumed
+    return res
+
+
+def _build_dataset(cfg, tasks, kept, stats, work, build, on_event) -> None:
+    import datasets
+
+    bars_were_on = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()  # one "Map" bar per episode otherwise
+    try:
+        _build_dataset_inner(cfg, tasks, kept, stats, work, build, on_event)
+    finally:
+        if bars_were_on:
+            datasets.enable_progress_bars()
+    images = build / "images"  # LeRobot's temporary frame files; empty after finalize()
+    if images.is_dir() and not any(p.is_file() for p in images.rglob("*")):
+        shutil.rmtree(images)
+
+
+def _build_dataset_inner(cfg, tasks, kept, stats, work, build, on_event) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset.create(
+        repo_id=cfg.repo_id,
+        fps=FPS,
+        features=dataset_features(cfg.resolution, cfg.video),
+        root=build,
+        robot_type=ROBOT_TYPE,
+        use_videos=cfg.video,
+        # video: encode while frames are added (same bitstream, ~1.7x faster than PNG temp files)
+        streaming_encoding=cfg.video,
+        image_writer_threads=0 if cfg.video else 2,
+    )
+    bar = _tqdm(cfg.progress, total=sum(len(v) for v in kept.values()), desc="writing", unit="ep")
+    try:
+        index = 0
+        for task in tasks:
+            desc = stats[task].description
+            for entry in kept[task]:
+                path = work / "episodes" / task / f"attempt_{entry['attempt']:05d}.npz"
+                ep = _load_episode_npz(path, entry["n_frames"])
+                n_frames = len(ep["action"])
+                for i in range(n_frames):
+                    ds.add_frame(
+                        {
+                            "observation.image": ep["image"][i],
+                            "observation.state": ep["state"][i],
+                            "action": ep["action"][i],
+                            "next.reward": ep["reward"][i : i + 1],
+                            "next.success": ep["success"][i : i + 1],
+                            "next.done": np.array([i == n_frames - 1]),
+                            "task": desc,
+                        }
+                    )
+                ds.save_episode()
+                bar.update(1)
+                if on_event is not None:
+                    on_event("build_episode", {"index": index, "task": task, "attempt": entry["attempt"]})
+                index += 1
+    finally:
+        bar.close()
+    ds.finalize()
+
+
+def _stats_json(s: TaskStats) -> dict:
+    d = asdict(s)
+    d["success_rate"] = s.success_rate
+    return d
+
+
+def _result_from_info(root: Path, repo_id: str, info: dict, already_complete: bool = False) -> CollectResult:
+    tasks = {}
+    for t, d in info["tasks"].items():
+        d = {k: v for k, v in d.items() if k != "success_rate"}
+        tasks[t] = TaskStats(**d)
+    return CollectResult(
+        root=root,
+        repo_id=repo_id,
+        tasks=tasks,
+        num_episodes=sum(s.episodes for s in tasks.values()),
+        num_frames=sum(s.frames for s in tasks.values()),
+        already_complete=already_complete,
+    )
+
+
+def _print_summary(res: CollectResult, elapsed: float) -> None:
+    print(f"\nMeta-World expert collection -> {res.root} (repo_id {res.repo_id})")
+    print(f"{'task':32s} {'success':>9s} {'rate':>6s} {'episodes':>8s} {'frames':>7s}")
+    for s in res.tasks.values():
+        print(
+            f"{s.task:32s} {s.successes:4d}/{s.attempts:<4d} {100 * s.success_rate:5.1f}% "
+            f"{s.episodes:8d} {s.frames:7d}"
+        )
+    att = sum(s.attempts for s in res.tasks.values())
+    suc = sum(s.successes for s in res.tasks.values())
+    if att:
+        print(f"{'all':32s} {suc:4d}/{att:<4d} {100 * suc / att:5.1f}% {res.num_episodes:8d} {res.num_frames:7d}")
+    if not res.already_complete:
+        print(
+            f"attempts simulated: {res.attempts_run} (+{res.attempts_resumed} from the journal); "
+            f"rollouts {res.rollout_s:.1f} s, dataset writing {res.build_s:.1f} s, total {elapsed:.1f} s"
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="arvrm-collect-metaworld",
+        description="Collect Meta-World scripted-expert demonstrations into a LeRobotDataset v3 "
+        "(format of --env.type=arvrm_metaworld). Rerun with the same arguments to resume.",
+    )
+    d = CollectConfig()
+    p.add_argument(
+        "--tasks",
+        "--task",
+        default=d.tasks,
+        help="task (reach-v3), comma list, mt10, mt50, or easy/medium/hard/very_hard (default %(default)s)",
+    )
+    p.add_argument("--episodes-per-task", "-n", type=int, default=d.episodes_per_task)
+    p.add_argument("--seed", type=int, default=d.seed, help="base seed; attempt a uses seed+a")
+    p.add_argument("--resolution", type=int, default=d.resolution, help="square image size (default 128)")
+    p.add_argument("--action-noise", type=float, default=d.action_noise, help="gaussian std on expert actions")
+    p.add_argument("--root", default=None, help="output dir (default $HF_LEROBOT_HOME/<repo-id>)")
+    p.add_argument("--repo-id", default=d.repo_id)
+    p.add_argument(
+        "--max-attempts-factor",
+        type=float,
+        default=d.max_attempts_factor,
+        help="at most ceil(factor * episodes-per-task) attempts per task (default %(default)s)",
+    )
+    p.add_argument(
+        "--video", action=argparse.BooleanOptionalAction, default=d.video, help="MP4 video or PNG image storage"
+    )
+    p.add_argument(
+        "--post-success-steps",
+        type=int,
+        default=d.post_success_steps,
+        help="steps kept after the first success (default %(default)s)",
+    )
+    p.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=d.shadows)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output / stale work dir")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    p.add_argument("--list-tasks", action="store_true", help="print the valid task names and exit")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (osmesa works too)
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its config per episode otherwise
+    with contextlib.suppress(Exception):
+        import av
+
+        av.logging.set_level(av.logging.ERROR)  # "[mp4] Starting second pass ..." per episode
+    if args.list_tasks:
+        from .metaworld_env import metaworld_task_groups, metaworld_task_names
+
+        for g, ts in metaworld_task_groups().items():
+            print(f"{g}: {','.join(ts)}")
+        print("tasks: " + ",".join(metaworld_task_names()))
+        return 0
+    kw = {k: v for k, v in vars(args).items() if k != "list_tasks"}
+    try:
+        collect(CollectConfig(**kw))
+    except CollectError as e:
+        print(f"arvrm-collect-metaworld: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""``--env.type=arvrm_metaworld``: LeRobot's Meta-World env at a configurable resolution, shadows off.
+
+This is LeRobot 0.6.1's own Meta-World environment (``lerobot.envs.metaworld.MetaworldEnv``, the
+``--env.type=metaworld`` choice) with two rendering changes and nothing else:
+
+* the camera image is rendered at ``observation_height x observation_width`` (default 128x128)
+  instead of MuJoCo's 480x480, directly by MuJoCo (no resize, so no interpolation artefacts);
+* shadows are switched off by default (``shadows=False``), which is ~3-4x faster on a CPU (Mesa
+  llvmpipe) renderer.
+
+Everything else is inherited unchanged from LeRobot: the ``corner2`` camera and its position patch,
+the 180-degree image flip, observation keys (``pixels`` HWC uint8 and ``agent_pos`` (4,) float64,
+mapped by ``features_map`` to ``observation.image`` / ``observation.state``), the
+``task_description`` text (``lerobot.envs.metaworld.TASK_DESCRIPTIONS``), ``info["is_success"]``,
+termination on success, 500-step episodes (``_max_episode_steps``), seeded object positions
+(``reset(seed=...)``), the ``Box(-1, 1, (4,), float32)`` action space and the vector-env layout
+``{task_group: {task_id: VectorEnv}}``.
+
+Task strings are the ones ``--env.type=metaworld`` accepts (a task like ``reach-v3``, optionally
+``metaworld-reach-v3``, a difficulty group ``easy``/``medium``/``hard``/``very_hard``, or a comma
+separated list of those), plus ``mt10`` and ``mt50`` (Meta-World's benchmark task lists). Unknown
+names raise a ``ValueError`` listing the valid ones (LeRobot itself fails later with a bare
+``KeyError``).
+
+This module must stay importable without Meta-World (the plugin imports it on every LeRobot CLI
+start): ``metaworld`` and ``lerobot.envs.metaworld`` are only imported inside functions, when envs
+are created or task names are resolved.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig, MetaworldEnv, _make_vec_env_cls
+
+__all__ = [
+    "ArvrmMetaworldEnvConfig",
+    "expand_metaworld_tasks",
+    "metaworld_task_names",
+    "metaworld_task_groups",
+]
+
+#: Benchmark task lists accepted in addition to LeRobot's difficulty groups.
+_BENCHMARK_GROUPS = ("mt10", "mt50")
+
+
+def _strip_prefix(name: str) -> str:
+    # LeRobot's MetaworldEnv accepts (and strips) a "metaworld-" prefix.
+    return name.removeprefix("metaworld-")
+
+
+def metaworld_task_names() -> list[str]:
+    """All single Meta-World v3 task names LeRobot knows (keys of its ``TASK_DESCRIPTIONS``)."""
+    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+
+    return list(TASK_DESCRIPTIONS)
+
+
+def metaworld_task_groups() -> dict[str, list[str]]:
+    """Task-group name -> task list: LeRobot's difficulty groups plus ``mt10`` and ``mt50``."""
+    import metaworld.env_dict as mw_env_dict
+    from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
+
+    groups = {name: list(tasks) for name, tasks in DIFFICULTY_TO_TASKS.items()}
+    groups["mt10"] = list(mw_env_dict.MT10_V3)
+    groups["mt50"] = list(mw_env_dict.MT50_V3)
+    return groups
+
+
+def expand_metaworld_tasks(task: str) -> dict[str, list[str]]:
+    """Resolve a task string the way LeRobot's ``create_metaworld_envs`` does, but strictly.
+
+    ``task`` is a comma-separated list of entries; each entry is a group (``easy``, ``medium``,
+    ``hard``, ``very_hard``, ``mt10``, ``mt50``) or a single task (``reach-v3`` or
+    ``metaworld-reach-v3``). Returns ``{entry: [task, ...]}`` in input order; a single task maps to
+    itself (prefix stripped), exactly like LeRobot's ``DIFFICULTY_TO_TASKS.get(group, [group])``.
+
+    Raises:
+        ValueError: for an empty string or any unknown name; the message lists the valid names.
+    """
+    entries = [t.strip() for t in str(task).split(",") if t.strip()]
+    if not entries:
+        raise ValueError("Meta-World task string is empty; give a task (e.g. reach-v3) or a group.")
+    names = metaworld_task_names()
+    known = set(names)
+    groups = metaworld_task_groups()
+    out: dict[str, list[str]] = {}
+    unknown = []
+    for entry in entries:
+        if entry in groups:
+            out[entry] = list(groups[entry])
+        elif _strip_prefix(entry) in known:
+            out[_strip_prefix(entry)] = [_strip_prefix(entry)]
+        else:
+            unknown.append(entry)
+    if unknown:
+        raise ValueError(
+            f"Unknown Meta-World task name(s): {', '.join(map(repr, unknown))}. "
+            f"Valid groups: {', '.join(groups)}. Valid tasks: {', '.join(sorted(names))}."
+        )
+    return out
+
+
+@EnvConfig.register_subclass("arvrm_metaworld")
+@dataclass
+class ArvrmMetaworldEnvConfig(MetaworldEnv):
+    """LeRobot's ``metaworld`` env config with a configurable render resolution and shadows off.
+
+    Fields (all settable from the CLI as ``--env.<field>=...``):
+
+    * ``task``: Meta-World task string: ``reach-v3`` (``metaworld-`` prefix allowed), a difficulty
+      group ``easy``/``medium``/``hard``/``very_hard``, ``mt10``, ``mt50``, or a comma list of these.
+    * ``fps``: 80, LeRobot's Meta-World fps (also the fps used for eval videos and datasets).
+    * ``episode_length``: informational only; like LeRobot's env, episodes are always Meta-World's
+      fixed 500 steps (``_max_episode_steps``). The default is therefore 500 (LeRobot says 400 but
+      does not use it either).
+    * ``obs_type``: ``pixels_agent_pos`` (image + 4-d state, the default) or ``pixels``.
+    * ``render_mode``: ``rgb_array`` (the only mode).
+    * ``multitask_eval``: kept from LeRobot's config (unused there as well).
+    * ``observation_height`` / ``observation_width``: camera image size in pixels (default 128x128;
+      480x480 gives LeRobot's resolution). MuJoCo renders at this size directly.
+    * ``camera_name``: Meta-World camera, ``corner2`` as in LeRobot (its position patch and the
+      image flip only apply to ``corner2``, as in LeRobot).
+    * ``shadows``: render shadows (LeRobot: on). Off by default: ~3-4x faster CPU rendering.
+    * ``features`` / ``features_map``: derived in ``__post_init__`` exactly like LeRobot's
+      (``pixels/top`` or ``top`` -> ``observation.image``, ``agent_pos`` -> ``observation.state``,
+      ``action`` (4,)), but with the configured image shape.
+    """
+
+    task: str = "reach-v3"
+    fps: int = 80
+    episode_length: int = 500
+    obs_type: str = "pixels_agent_pos"
+    render_mode: str = "rgb_array"
+    multitask_eval: bool = True
+    observation_height: int = 128
+    observation_width: int = 128
+    camera_name: str = "corner2"
+    shadows: bool = False
+
+    def __post_init__(self):
+        if self.observation_height <= 0 or self.observation_width <= 0:
+            raise ValueError(
+                f"observation_height/width must be positive, got "
+                f"{self.observation_height}x{self.observation_width}"
+            )
+        super().__post_init__()  # LeRobot's keys (and its obs_type check), with a 480x480 shape ...
+        shape = (self.observation_height, self.observation_width, 3)
+        for key in ("top", "pixels/top"):  # ... which we replace by the configured one
+            if key in self.features:
+                self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        return {
+            "obs_type": self.obs_type,
+            "render_mode": self.render_mode,
+            "camera_name": self.camera_name,
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "shadows": self.shadows,
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        """``{task_group: {task_id: VectorEnv}}`` of ``n_envs`` envs per task, as LeRobot's.
+
+        This mirrors ``lerobot.envs.metaworld.create_metaworld_envs`` (same grouping, task ids,
+        Sync/lazy-Async vector envs), which cannot be called directly because it hard-codes its env
+        class in the env factories.
+        """
+        import gymnasium as gym
+        from lerobot.envs.utils import _LazyAsyncVectorEnv
+
+        from .metaworld_sim import ArvrmMetaworldGymEnv
+
+        if self.task is None:
+            raise ValueError("MetaWorld requires a task to be specified")
+        if not isinstance(n_envs, int) or n_envs <= 0:
+            raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
+        groups = expand_metaworld_tasks(self.task)
+        env_cls = _make_vec_env_cls(use_async_envs, n_envs)
+        is_async = env_cls is gym.vector.AsyncVectorEnv
+        gym_kwargs = dict(self.gym_kwargs)
+        print(
+            f"Creating Meta-World envs | task_groups={list(groups)} | n_envs(per task)={n_envs} | "
+            f"{self.observation_height}x{self.observation_width} shadows={self.shadows}"
+        )
+        out: dict[str, dict[int, Any]] = {}
+        cached = None
+        for group, tasks in groups.items():
+            out[group] = {}
+            for tid, task_name in enumerate(tasks):
+                fns = [
+                    (lambda tn=task_name: ArvrmMetaworldGymEnv(task=tn, **gym_kwargs))
+                    for _ in range(n_envs)
+                ]
+                if is_async:
+                    lazy = _LazyAsyncVectorEnv(fns, *(cached or (None, None, None)))
+                    cached = cached or (lazy.observation_space, lazy.action_space, lazy.metadata)
+                    out[group][tid] = lazy
+                else:
+                    out[group][tid] = env_cls(fns)
+        return out

@@ -1,0 +1,203 @@
+"""--env.type=arvrm_metaworld: LeRobot's Meta-World env at a configurable resolution, shadows off."""
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+import draccus  # noqa: E402
+from lerobot.configs import FeatureType  # noqa: E402
+from lerobot.envs.configs import EnvConfig  # noqa: E402
+from lerobot.envs.factory import make_env  # noqa: E402
+from lerobot.envs.utils import env_to_policy_features, preprocess_observation  # noqa: E402
+
+from lerobot_arvrm.envs.metaworld_env import ArvrmMetaworldEnvConfig, expand_metaworld_tasks  # noqa: E402
+
+
+def _close_all(envs):
+    for group in envs.values():
+        for vec in group.values():
+            vec.close()
+
+
+def test_config_module_does_not_import_metaworld():
+    code = (
+        "import sys, lerobot_arvrm.envs.metaworld_env, lerobot_arvrm.envs.metaworld_sim, "
+        "lerobot_arvrm.envs.metaworld_collect; "
+        "bad = [m for m in ('metaworld', 'mujoco', 'lerobot.envs.metaworld') if m in sys.modules]; "
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_registered_and_parsed_from_cli():
+    assert EnvConfig.get_choice_class("arvrm_metaworld") is ArvrmMetaworldEnvConfig
+
+    @dataclass
+    class Wrapper:
+        env: EnvConfig
+
+    cfg = draccus.parse(
+        Wrapper,
+        args=["--env.type=arvrm_metaworld", "--env.task=push-v3", "--env.observation_height=96"],
+    ).env
+    assert isinstance(cfg, ArvrmMetaworldEnvConfig) and cfg.type == "arvrm_metaworld"
+    assert cfg.task == "push-v3" and cfg.fps == 80 and cfg.shadows is False
+    assert cfg.features["pixels/top"].shape == (96, 128, 3)
+    feats = env_to_policy_features(cfg)
+    assert feats["observation.image"].shape == (3, 96, 128)
+    assert feats["observation.image"].type is FeatureType.VISUAL
+    assert feats["observation.state"].shape == (4,)
+    assert feats["action"].shape == (4,)
+    pixels_only = ArvrmMetaworldEnvConfig(obs_type="pixels")
+    assert set(pixels_only.features) == {"action", "top"}
+    with pytest.raises(ValueError):
+        ArvrmMetaworldEnvConfig(obs_type="state")
+
+
+def test_task_strings():
+    assert expand_metaworld_tasks("reach-v3") == {"reach-v3": ["reach-v3"]}
+    assert expand_metaworld_tasks("metaworld-reach-v3") == {"reach-v3": ["reach-v3"]}
+    groups = expand_metaworld_tasks("reach-v3, hard,mt10")
+    assert list(groups) == ["reach-v3", "hard", "mt10"]
+    assert len(groups["hard"]) == 6 and len(groups["mt10"]) == 10
+    assert len(expand_metaworld_tasks("mt50")["mt50"]) == 50
+    with pytest.raises(ValueError, match=r"'nope-v3'.*Valid groups: easy.*reach-v3"):
+        expand_metaworld_tasks("reach-v3,nope-v3")
+    with pytest.raises(ValueError, match="nope-v3"):
+        ArvrmMetaworldEnvConfig(task="nope-v3").create_envs(n_envs=1)
+
+
+def test_multitask_layout_like_lerobot():
+    envs = make_env(ArvrmMetaworldEnvConfig(task="reach-v3,hard"), n_envs=2)
+    try:
+        assert list(envs) == ["reach-v3", "hard"]
+        assert list(envs["reach-v3"]) == [0]
+        assert len(envs["hard"]) == 6
+        assert envs["hard"][0].num_envs == 2
+        from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
+
+        assert [list(envs["hard"][i].call("task"))[0] for i in range(6)] == DIFFICULTY_TO_TASKS["hard"]
+    finally:
+        _close_all(envs)
+
+
+def test_observations_match_lerobot_format():
+    cfg = ArvrmMetaworldEnvConfig(task="reach-v3")
+    envs = make_env(cfg, n_envs=1)
+    vec = envs["reach-v3"][0]
+    try:
+        obs, info = vec.reset(seed=[7])
+        assert obs["pixels"].shape == (1, 128, 128, 3) and obs["pixels"].dtype == np.uint8
+        assert obs["agent_pos"].shape == (1, 4)
+        assert list(vec.call("task_description")) == ["Reach a goal position"]
+        assert vec.call("_max_episode_steps")[0] == 500
+        assert vec.single_action_space.shape == (4,) and vec.single_action_space.dtype == np.float32
+        assert float(vec.single_action_space.low.min()) == -1 and float(vec.single_action_space.high.max()) == 1
+        batch = preprocess_observation(obs)
+        assert set(batch) == {"observation.image", "observation.state"}
+        assert batch["observation.image"].shape == (1, 3, 128, 128)
+        assert batch["observation.state"].shape == (1, 4)
+        obs, reward, terminated, truncated, info = vec.step(np.zeros((1, 4), dtype=np.float32))
+        assert "is_success" in info
+    finally:
+        vec.close()
+
+
+def test_same_images_as_lerobot_at_480_with_shadows():
+    """At LeRobot's settings the frames are bit-identical to LeRobot's own env."""
+    from lerobot.envs.metaworld import MetaworldEnv
+
+    from lerobot_arvrm.envs.metaworld_sim import ArvrmMetaworldGymEnv
+
+    ours = ArvrmMetaworldGymEnv("push-v3", observation_width=480, observation_height=480, shadows=True)
+    ref = MetaworldEnv("push-v3", obs_type="pixels_agent_pos")
+    try:
+        a, _ = ours.reset(seed=11)
+        b, _ = ref.reset(seed=11)
+        assert np.array_equal(a["pixels"], b["pixels"]) and np.array_equal(a["agent_pos"], b["agent_pos"])
+        act = np.array([0.5, -0.3, 0.2, 1.0], dtype=np.float32)
+        for _ in range(2):
+            sa, sb = ours.step(act), ref.step(act)
+            assert np.array_equal(sa[0]["pixels"], sb[0]["pixels"])
+            assert np.array_equal(sa[0]["agent_pos"], sb[0]["agent_pos"])
+            assert sa[1:4] == sb[1:4] and sa[4]["is_success"] == sb[4]["is_success"]
+        assert ours.observation_space == ref.observation_space
+        assert ours.task_description == ref.task_description
+    finally:
+        ours.close()
+        ref.close()
+
+
+def test_low_res_is_a_rendering_of_the_same_scene():
+    """Same seed -> same state; the 64x64 frame looks like a downscaled 480x480 frame without shadows."""
+    from lerobot_arvrm.envs.metaworld_sim import ArvrmMetaworldGymEnv
+
+    big = ArvrmMetaworldGymEnv("reach-v3", observation_width=256, observation_height=256)
+    small = ArvrmMetaworldGymEnv("reach-v3", observation_width=64, observation_height=64)
+    try:
+        a, _ = big.reset(seed=3)
+        b, _ = small.reset(seed=3)
+        assert np.array_equal(a["agent_pos"], b["agent_pos"])
+        down = a["pixels"].reshape(64, 4, 64, 4, 3).mean(axis=(1, 3))
+        assert np.abs(down - b["pixels"].astype(float)).mean() < 12  # orientation/flip/camera agree
+        flipped = down[::-1, ::-1]
+        assert np.abs(flipped - b["pixels"].astype(float)).mean() > np.abs(down - b["pixels"]).mean()
+    finally:
+        big.close()
+        small.close()
+
+
+@pytest.mark.slow
+def test_lerobot_eval_cli(tmp_path):
+    """lerobot-eval --env.type=arvrm_metaworld with a (random) ACT policy: runs, writes eval_info.json."""
+    import json
+    from pathlib import Path
+
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    res = 32
+    env_cfg = ArvrmMetaworldEnvConfig(task="reach-v3", observation_height=res, observation_width=res)
+    feats = env_to_policy_features(env_cfg)
+    cfg = ACTConfig(
+        input_features={k: v for k, v in feats.items() if k != "action"},
+        output_features={"action": feats["action"]},
+        pretrained_backbone_weights=None,
+        dim_model=32,
+        n_heads=2,
+        dim_feedforward=64,
+        n_encoder_layers=1,
+        n_decoder_layers=1,
+        chunk_size=10,
+        n_action_steps=10,
+        use_vae=False,
+        device="cpu",
+        push_to_hub=False,
+    )
+    stats = {k: {"mean": np.zeros(4, np.float32), "std": np.ones(4, np.float32)} for k in ("observation.state", "action")}
+    policy_dir = tmp_path / "policy"
+    ACTPolicy(cfg).save_pretrained(policy_dir)
+    for proc in make_pre_post_processors(cfg, dataset_stats=stats):
+        proc.save_pretrained(policy_dir)
+    out = tmp_path / "eval"
+    bin_dir = Path(sys.executable).parent
+    cmd = [
+        str(bin_dir / "lerobot-eval"), f"--policy.path={policy_dir}", "--env.type=arvrm_metaworld",
+        "--env.task=reach-v3", f"--env.observation_height={res}", f"--env.observation_width={res}",
+        "--env.discover_packages_path=lerobot_arvrm.envs", "--eval.n_episodes=1", "--eval.batch_size=1",
+        "--policy.device=cpu", f"--output_dir={out}",
+    ]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1 and "pc_success" in info["overall"]
+    assert list((out / "videos" / "reach-v3_0").glob("*.mp4"))
