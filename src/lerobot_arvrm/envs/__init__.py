@@ -1,7 +1,9 @@
 """Environments and data collection for the AR-VRM plugin.
 
 Importing this package registers ``--env.type=arvrm_metaworld`` (``metaworld_env``); Meta-World itself
-is only imported when envs are created. ``metaworld_collect`` is the ``arvrm-collect-metaworld`` CLI.
+is only imported when envs are created. ``metaworld_collect`` is the ``arvrm-collect-metaworld`` CLI,
+``fewshot`` the ``arvrm-fewshot-split`` CLI (a deterministic fraction of episodes per task), and
+``paraphrases`` the held-out instructions of ``--env.instruction_set=paraphrase``.
 """
 
 from .metaworld_env import ArvrmMetaworldEnvConfig

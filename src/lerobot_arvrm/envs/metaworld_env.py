@@ -1,17 +1,22 @@
 """``--env.type=arvrm_metaworld``: LeRobot's Meta-World env at a configurable resolution, shadows off.
 
 This is LeRobot 0.6.1's own Meta-World environment (``lerobot.envs.metaworld.MetaworldEnv``, the
-``--env.type=metaworld`` choice) with two rendering changes and nothing else:
+``--env.type=metaworld`` choice) with two rendering changes:
 
 * the camera image is rendered at ``observation_height x observation_width`` (default 128x128)
   instead of MuJoCo's 480x480, directly by MuJoCo (no resize, so no interpolation artefacts);
 * shadows are switched off by default (``shadows=False``), which is ~3-4x faster on a CPU (Mesa
   llvmpipe) renderer.
 
+and one evaluation option, off by default: ``instruction_set=paraphrase`` replaces each task's
+instruction (``task_description``) by held-out paraphrases (``lerobot_arvrm.envs.paraphrases``) for
+the "unseen instruction" evaluation.
+
 Everything else is inherited unchanged from LeRobot: the ``corner2`` camera and its position patch,
 the 180-degree image flip, observation keys (``pixels`` HWC uint8 and ``agent_pos`` (4,) float64,
 mapped by ``features_map`` to ``observation.image`` / ``observation.state``), the
-``task_description`` text (``lerobot.envs.metaworld.TASK_DESCRIPTIONS``), ``info["is_success"]``,
+``task_description`` text (``lerobot.envs.metaworld.TASK_DESCRIPTIONS``, unless
+``instruction_set=paraphrase``), ``info["is_success"]``,
 termination on success, 500-step episodes (``_max_episode_steps``), seeded object positions
 (``reset(seed=...)``), the ``Box(-1, 1, (4,), float32)`` action space and the vector-env layout
 ``{task_group: {task_id: VectorEnv}}``.
@@ -34,6 +39,8 @@ from typing import Any
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, MetaworldEnv, _make_vec_env_cls
+
+from .paraphrases import INSTRUCTION_SETS
 
 __all__ = [
     "ArvrmMetaworldEnvConfig",
@@ -124,6 +131,10 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
     * ``camera_name``: Meta-World camera, ``corner2`` as in LeRobot (its position patch and the
       image flip only apply to ``corner2``, as in LeRobot).
     * ``shadows``: render shadows (LeRobot: on). Off by default: ~3-4x faster CPU rendering.
+    * ``instruction_set``: ``train`` (default) gives LeRobot's ``task_description``, the text of the
+      collected training data. ``paraphrase`` gives a held-out paraphrase instead, chosen from each
+      episode's reset seed (``lerobot_arvrm.envs.paraphrases.paraphrase_for_seed``): the "unseen
+      instruction" evaluation.
     * ``features`` / ``features_map``: derived in ``__post_init__`` exactly like LeRobot's
       (``pixels/top`` or ``top`` -> ``observation.image``, ``agent_pos`` -> ``observation.state``,
       ``action`` (4,)), but with the configured image shape.
@@ -139,8 +150,14 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
     observation_width: int = 128
     camera_name: str = "corner2"
     shadows: bool = False
+    instruction_set: str = "train"
 
     def __post_init__(self):
+        if self.instruction_set not in INSTRUCTION_SETS:
+            raise ValueError(
+                f"--env.instruction_set={self.instruction_set!r} is not valid; use one of "
+                f"{', '.join(INSTRUCTION_SETS)} (train: LeRobot's instructions, paraphrase: held-out ones)."
+            )
         if self.observation_height <= 0 or self.observation_width <= 0:
             raise ValueError(
                 f"observation_height/width must be positive, got "
@@ -161,6 +178,7 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
             "observation_height": self.observation_height,
             "observation_width": self.observation_width,
             "shadows": self.shadows,
+            "instruction_set": self.instruction_set,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
@@ -185,7 +203,8 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
         gym_kwargs = dict(self.gym_kwargs)
         print(
             f"Creating Meta-World envs | task_groups={list(groups)} | n_envs(per task)={n_envs} | "
-            f"{self.observation_height}x{self.observation_width} shadows={self.shadows}"
+            f"{self.observation_height}x{self.observation_width} shadows={self.shadows} "
+            f"instructions={self.instruction_set}"
         )
         out: dict[str, dict[int, Any]] = {}
         cached = None

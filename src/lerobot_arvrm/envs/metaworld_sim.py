@@ -10,6 +10,15 @@ default so that the env behaves exactly like LeRobot's:
 * ``last_raw_obs``: the full 39-d Meta-World state vector behind the latest observation (what the
   scripted experts in ``metaworld.policies`` need; LeRobot only exposes its first 4 entries).
 
+One addition for evaluation, also off by default (``instruction_set="train"``):
+
+* ``instruction_set="paraphrase"`` replaces ``task_description`` (LeRobot's instruction, which
+  ``lerobot-eval`` feeds the policy as ``task``) by a held-out paraphrase from
+  ``lerobot_arvrm.envs.paraphrases``: from construction on it is one of the task's paraphrases,
+  and every ``reset(seed=s)`` sets it to ``paraphrase_for_seed(task, s)``. A reset without a seed
+  (LeRobot's own reset inside ``step`` on success, Gymnasium's autoreset) keeps the current one, so
+  an episode's instruction depends only on the seed it was started with.
+
 The class is created on first access (PEP 562 module ``__getattr__``) because defining it requires
 importing ``lerobot.envs.metaworld``, which imports ``metaworld``/``mujoco``; this keeps every module
 of ``lerobot_arvrm.envs`` importable (``--env.discover_packages_path`` imports all of them) when the
@@ -28,6 +37,8 @@ def _build_class():
     import numpy as np
     from lerobot.envs import metaworld as lerobot_metaworld
 
+    from .paraphrases import INSTRUCTION_SETS, paraphrase_for_seed, paraphrases_of
+
     class ArvrmMetaworldGymEnv(lerobot_metaworld.MetaworldEnv):
         """LeRobot's Meta-World env rendering ``observation_height x observation_width`` frames.
 
@@ -39,6 +50,8 @@ def _build_class():
             observation_width, observation_height: rendered image size (default 128x128).
             shadows: keep MuJoCo shadows (LeRobot's look, ~3-4x slower on CPU). Default off.
             reset_on_success: LeRobot resets the env inside ``step`` on success (default True).
+            instruction_set: ``train`` (LeRobot's ``task_description``) or ``paraphrase`` (a
+                held-out paraphrase chosen from the reset seed).
         """
 
         def __init__(
@@ -51,7 +64,13 @@ def _build_class():
             observation_height: int = 128,
             shadows: bool = False,
             reset_on_success: bool = True,
+            instruction_set: str = "train",
         ):
+            if instruction_set not in INSTRUCTION_SETS:
+                raise ValueError(
+                    f"instruction_set={instruction_set!r} is not one of {INSTRUCTION_SETS} "
+                    "(--env.instruction_set of --env.type=arvrm_metaworld)."
+                )
             super().__init__(
                 task=task,
                 camera_name=camera_name,
@@ -66,6 +85,10 @@ def _build_class():
             self.reset_on_success = bool(reset_on_success)
             self.last_raw_obs: np.ndarray | None = None
             self._in_step = False
+            self.instruction_set = instruction_set
+            if instruction_set == "paraphrase":
+                # Replace LeRobot's text right away: no caller may ever see the training instruction.
+                self.task_description = paraphrases_of(self.task)[0]
 
         def _ensure_env(self) -> None:
             if self._env is not None:
@@ -110,6 +133,8 @@ def _build_class():
             if self._in_step and not self.reset_on_success:
                 # LeRobot's step() calls self.reset() on success and ignores its return value.
                 return None
+            if self.instruction_set == "paraphrase" and seed is not None:
+                self.task_description = paraphrase_for_seed(self.task, seed)
             return super().reset(seed=seed, **kwargs)
 
     ArvrmMetaworldGymEnv.__module__ = __name__
