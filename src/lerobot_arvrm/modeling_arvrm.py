@@ -80,7 +80,7 @@ class ARVRMPolicy(PreTrainedPolicy):
                 "the window comes from the policy's observation_delta_indices."
             )
         target = self._require(batch, ACTION)
-        step_valid = ~batch.get(f"{OBS_STATE}_is_pad", torch.zeros_like(state[..., 0], dtype=torch.bool))
+        step_valid = self._step_valid(batch)
         pred = self._predict_window(batch, step_valid, augment=self.training)
         weight = step_valid & ~batch.get(f"{ACTION}_is_pad", torch.zeros_like(step_valid))
         if self.config.loss_last_only:
@@ -126,8 +126,8 @@ class ARVRMPolicy(PreTrainedPolicy):
         The reference (uncached) computation: ``select_action`` over the same steps gives the same
         last-step actions.
         """
-        state = self._require(batch, OBS_STATE)
-        step_valid = ~batch.get(f"{OBS_STATE}_is_pad", torch.zeros_like(state[..., 0], dtype=torch.bool))
+        self._require(batch, OBS_STATE)
+        step_valid = self._step_valid(batch)
         return self._predict_window(batch, step_valid, augment=False)
 
     # ------------------------------------------------------------------ internals
@@ -144,6 +144,12 @@ class ARVRMPolicy(PreTrainedPolicy):
         tokens = self.model.embed_observations(batch[OBS_STATE], cls, patches)
         act_out = self.model(self._language(batch), tokens, step_valid)
         return self.model.predict_actions(act_out)
+
+    @staticmethod
+    def _step_valid(batch: dict) -> Tensor:
+        """(B, T) bool: False for the steps LeRobot padded before the episode start."""
+        pad = batch.get(f"{OBS_STATE}_is_pad")
+        return torch.ones(batch[OBS_STATE].shape[:2], dtype=torch.bool, device=batch[OBS_STATE].device) if pad is None else ~pad
 
     def _encode_frames(
         self, frames: Tensor, step_valid: Tensor | None = None, frame_ids: Tensor | None = None
