@@ -67,9 +67,6 @@ complete).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import fcntl
-import json
 import math
 import os
 import shutil
@@ -82,6 +79,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ..resumable import (
+    Journal,
+    atomic_write_json,
+    atomic_write_npz,
+    existing_output_info,
+    locked_work_dir,
+    publish_dir,
+    quiet_dataset_writing,
+    quiet_video_encoders,
+)
 
 FORMAT_VERSION = 1
 FPS = 80  # LeRobot's Meta-World fps (lerobot.envs.configs.MetaworldEnv.fps)
@@ -226,46 +234,6 @@ def _fingerprint(cfg: CollectConfig, tasks: list[str]) -> dict[str, Any]:
     }
 
 
-def _diff(a: dict, b: dict) -> str:
-    keys = sorted(set(a) | set(b))
-    parts = [f"{k}: {a.get(k)!r} (there) != {b.get(k)!r} (now)" for k in keys if a.get(k) != b.get(k)]
-    return "; ".join(parts) or "nothing"
-
-
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def _atomic_write_json(path: Path, obj: Any) -> None:
-    _atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
-
-
-def _save_episode_npz(path: Path, ep: dict[str, np.ndarray]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, **ep)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
 _EP_KEYS = ("image", "state", "action", "reward", "success")
 
 
@@ -277,40 +245,10 @@ def _load_episode_npz(path: Path, n_frames: int | None = None) -> dict[str, np.n
     return ep
 
 
-class _Journal:
-    """Append-only JSONL journal of finished attempts; one fsynced line per attempt."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.entries: dict[tuple[str, int], dict] = {}
-        lines = []
-        if path.exists():
-            for raw in path.read_bytes().split(b"\n"):
-                if not raw.strip():
-                    continue
-                try:
-                    e = json.loads(raw)
-                    key = (str(e["task"]), int(e["attempt"]))
-                    bool(e["success"]), int(e["seed"]), int(e["n_frames"])
-                except (ValueError, KeyError, TypeError):
-                    continue  # a torn line from a kill mid-write
-                self.entries[key] = e
-                lines.append(json.dumps(e, sort_keys=True))
-            # rewrite without torn lines so that appends start on a fresh line
-            _atomic_write_bytes(path, "".join(line + "\n" for line in lines).encode())
-        self._f = open(path, "ab")  # noqa: SIM115
-
-    def drop(self, key: tuple[str, int]) -> None:
-        self.entries.pop(key, None)
-
-    def append(self, entry: dict) -> None:
-        self._f.write((json.dumps(entry, sort_keys=True) + "\n").encode())
-        self._f.flush()
-        os.fsync(self._f.fileno())
-        self.entries[(entry["task"], entry["attempt"])] = entry
-
-    def close(self) -> None:
-        self._f.close()
+def _attempt_key(entry: dict) -> tuple[str, int]:
+    """Journal key of an attempt; raises on entries missing the fields the collector reads."""
+    bool(entry["success"]), int(entry["seed"]), int(entry["n_frames"])
+    return str(entry["task"]), int(entry["attempt"])
 
 
 def _rollout(env, expert, seed: int, noise_rng, action_noise: float, post_success_steps: int):
@@ -398,60 +336,20 @@ def collect(
     fp = _fingerprint(cfg, tasks)
 
     # ---- an existing output -------------------------------------------------------------
-    if root.exists():
-        info_path = root / "meta" / INFO_FILE
-        old = None
-        if info_path.is_file():
-            with contextlib.suppress(ValueError, OSError):
-                old = json.loads(info_path.read_text())
-        if old is not None and old.get("fingerprint") == fp and not cfg.overwrite:
-            if work.exists():
-                shutil.rmtree(work)  # leftover of a run killed right after its final rename
-            print(f"{root} is already a complete collection with these arguments; nothing to do.")
-            res = _result_from_info(root, cfg.repo_id, old, already_complete=True)
-            _print_summary(res, 0.0)
-            return res
-        if not cfg.overwrite:
-            why = (
-                f"it was collected with other arguments ({_diff(old['fingerprint'], fp)})"
-                if old is not None and "fingerprint" in old
-                else "it is not an arvrm-collect-metaworld dataset"
-            )
-            raise CollectError(
-                f"Output directory {root} already exists and {why}. "
-                "Use another --root, delete it, or pass --overwrite to replace it."
-            )
+    old = existing_output_info(
+        root, INFO_FILE, fp, overwrite=cfg.overwrite, tool="arvrm-collect-metaworld", error=CollectError
+    )
+    if old is not None:
+        if work.exists():
+            shutil.rmtree(work)  # leftover of a run killed right after its final rename
+        print(f"{root} is already a complete collection with these arguments; nothing to do.")
+        res = _result_from_info(root, cfg.repo_id, old, already_complete=True)
+        _print_summary(res, 0.0)
+        return res
 
-    work.mkdir(parents=True, exist_ok=True)
-    lock_f = open(work / "lock", "a+")  # noqa: SIM115
-    try:
-        try:
-            fcntl.flock(lock_f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise CollectError(f"Another collection is running in {work}.") from None
-
-        cfg_path = work / "config.json"
-        if cfg_path.exists():
-            try:
-                old_fp = json.loads(cfg_path.read_text())
-            except ValueError:
-                old_fp = None
-            if old_fp != fp:
-                if not cfg.overwrite:
-                    raise CollectError(
-                        f"{work} holds an interrupted collection with other arguments "
-                        f"({_diff(old_fp, fp) if isinstance(old_fp, dict) else 'unreadable config'}). "
-                        "Rerun with the same arguments to resume it, or pass --overwrite to discard it."
-                    )
-                for child in work.iterdir():
-                    if child.name != "lock":
-                        shutil.rmtree(child) if child.is_dir() else child.unlink()
-        _atomic_write_json(cfg_path, fp)
+    with locked_work_dir(work, fp, overwrite=cfg.overwrite, what="collection", error=CollectError):
         result = _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event)
         shutil.rmtree(work, ignore_errors=True)
-        _fsync_dir(root.parent)
-    finally:
-        lock_f.close()
     elapsed = time.perf_counter() - t_start
     _print_summary(result, elapsed)
     return result
@@ -462,7 +360,7 @@ def _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event) -> Colle
 
     from .metaworld_sim import make_gym_env
 
-    journal = _Journal(work / "journal.jsonl")
+    journal = Journal(work / "journal.jsonl", key=_attempt_key)
     stats = {t: TaskStats(task=t, description=TASK_DESCRIPTIONS[t]) for t in tasks}
     kept: dict[str, list[dict]] = {t: [] for t in tasks}
     n = cfg.episodes_per_task
@@ -510,7 +408,7 @@ def _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event) -> Colle
                             env, expert, seed, noise_rng, cfg.action_noise, cfg.post_success_steps
                         )
                         if success:
-                            _save_episode_npz(ep_path, ep)
+                            atomic_write_npz(ep_path, ep)
                         entry = {
                             "task": task,
                             "attempt": attempt,
@@ -573,10 +471,8 @@ def _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event) -> Colle
             for i, e in enumerate(e for t in tasks for e in kept[t])
         ],
     }
-    _atomic_write_json(build / "meta" / INFO_FILE, info)
-    if root.exists():  # --overwrite: replace only now that the new dataset is complete
-        shutil.rmtree(root)
-    os.rename(build, root)
+    atomic_write_json(build / "meta" / INFO_FILE, info)
+    publish_dir(build, root)  # --overwrite: an old root is replaced only now
     build_s = time.perf_counter() - t1
 
     res = _result_from_info(root, cfg.repo_id, info)
@@ -586,18 +482,8 @@ def _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event) -> Colle
 
 
 def _build_dataset(cfg, tasks, kept, stats, work, build, on_event) -> None:
-    import datasets
-
-    bars_were_on = datasets.is_progress_bar_enabled()
-    datasets.disable_progress_bars()  # one "Map" bar per episode otherwise
-    try:
+    with quiet_dataset_writing(build):
         _build_dataset_inner(cfg, tasks, kept, stats, work, build, on_event)
-    finally:
-        if bars_were_on:
-            datasets.enable_progress_bars()
-    images = build / "images"  # LeRobot's temporary frame files; empty after finalize()
-    if images.is_dir() and not any(p.is_file() for p in images.rglob("*")):
-        shutil.rmtree(images)
 
 
 def _build_dataset_inner(cfg, tasks, kept, stats, work, build, on_event) -> None:
@@ -733,11 +619,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (osmesa works too)
-    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its config per episode otherwise
-    with contextlib.suppress(Exception):
-        import av
-
-        av.logging.set_level(av.logging.ERROR)  # "[mp4] Starting second pass ..." per episode
+    quiet_video_encoders()
     if args.list_tasks:
         from .metaworld_env import metaworld_task_groups, metaworld_task_names
 
