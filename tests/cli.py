@@ -32,6 +32,7 @@ def tiny_policy_args(image_encoder: str, image_size: int = 32) -> list[str]:
         "--policy.history_length=4",
         "--policy.resampler_depth=1",
         "--policy.resampler_num_latents=3",
+        "--policy.human_branch=none",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",
     ]

@@ -2,8 +2,12 @@
 
 import os
 
-import pytest
-import torch
+# Before torch loads OpenMP: on a 2-core machine whose other core is busy, spinning OpenMP
+# barriers make every small op wait milliseconds (the Makefile sets the same).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -51,6 +55,7 @@ def small_config(image_encoder: str, cameras=("observation.images.front",), **ov
         resampler_num_latents=3,
         dropout=0.0,
         random_shift_ratio=0.0,
+        human_branch="none",
         device="cpu",
         push_to_hub=False,
     )
@@ -89,3 +94,77 @@ def random_batch(config: ARVRMConfig, batch_size: int = 2, time: int | None = No
         batch["observation.state_is_pad"] = torch.zeros(batch_size, t, dtype=torch.bool)
         batch["action_is_pad"] = torch.zeros(batch_size, t, dtype=torch.bool)
     return batch
+
+
+HUMAN_CAMERA = "observation.images.ego"
+
+
+def small_human_config(image_encoder: str, **overrides) -> ARVRMConfig:
+    """``small_config``'s architecture for stage 1 on a human dataset (one camera, hand keypoints)."""
+    config = small_config(image_encoder, cameras=(HUMAN_CAMERA,), **{"stage": "pretrain", **overrides})
+    config.input_features = {
+        HUMAN_CAMERA: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)),
+        "observation.hand_keypoints": PolicyFeature(FeatureType.STATE, (2, 21, 3)),
+        "observation.hand_present": PolicyFeature(FeatureType.STATE, (2,)),
+    }
+    config.output_features = {}
+    return config
+
+
+def moving_hands(batch_size: int, steps: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keypoints of hands translating at a constant, per-sample velocity: (B, T, 2, 21, 3), (B, T, 2).
+
+    The next step is predictable from the history, so a model that learns lowers its error.
+    """
+    g = torch.Generator().manual_seed(seed)
+    shape = torch.rand(batch_size, 1, 2, 21, 3, generator=g) * 0.1
+    start = torch.rand(batch_size, 1, 2, 1, 3, generator=g) * 0.5 + 0.2
+    velocity = (torch.rand(batch_size, 1, 2, 1, 3, generator=g) - 0.5) * 0.05
+    t = torch.arange(steps, dtype=torch.float32).view(1, steps, 1, 1, 1)
+    keypoints = start + shape + velocity * t
+    present = torch.ones(batch_size, steps, 2, dtype=torch.bool)
+    present[0, :, 0] = False  # sample 0 shows only its right hand
+    keypoints = keypoints * present[..., None, None]
+    return keypoints, present
+
+
+def random_human_batch(config: ARVRMConfig, batch_size: int = 2, seed: int = 0) -> dict:
+    """A stage-1 training batch: T+1 steps of frames, keypoints and presence."""
+    g = torch.Generator().manual_seed(seed)
+    steps = config.history_length + 1
+    keypoints, present = moving_hands(batch_size, steps, seed)
+    pad = torch.zeros(batch_size, steps, dtype=torch.bool)
+    return {
+        HUMAN_CAMERA: torch.rand(batch_size, steps, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g),
+        "observation.hand_keypoints": keypoints,
+        "observation.hand_present": present.float(),
+        "observation.hand_keypoints_is_pad": pad,
+        "observation.hand_present_is_pad": pad.clone(),
+        "task": (["pick up a cup", "open a drawer"] * batch_size)[:batch_size],
+    }
+
+
+def random_human_windows(policy: ARVRMPolicy, batch_size: int, num_windows: int, seed: int = 0):
+    """Retrieved human windows as RetrievalCollate attaches them, with random frame features."""
+    from lerobot_arvrm.retrieval.windows import HumanWindows
+
+    g = torch.Generator().manual_seed(seed)
+    t = policy.config.history_length
+    b, j = batch_size, num_windows
+    keypoints, present = moving_hands(b * j, t + 1, seed)
+    dim, patches = policy.image_encoder.out_dim, policy.image_encoder.num_patches
+    step_valid = torch.ones(b, j, t, dtype=torch.bool)
+    step_valid[0, 0, :2] = False  # a window at its clip's start
+    unflat = lambda x: x.view(b, j, *x.shape[1:])  # noqa: E731
+    return HumanWindows(
+        keypoints=unflat(keypoints[:, :t]),
+        present=unflat(present[:, :t]) & step_valid[..., None],
+        step_valid=step_valid,
+        cls=torch.randn(b, j, t, 1, dim, generator=g),
+        patches=torch.randn(b, j, t, 1, patches, dim, generator=g),
+        text_embedding=torch.nn.functional.normalize(torch.randn(b, j, policy.text_encoder.out_dim, generator=g), dim=-1),
+        next_keypoints=unflat(keypoints[:, 1:]),
+        next_present=unflat(present[:, 1:]) & step_valid[..., None],
+        frame_index=torch.arange(b * j).view(b, j),
+        scores=torch.rand(b, j, generator=g),
+    )

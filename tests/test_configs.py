@@ -33,6 +33,23 @@ def test_paper_config_has_the_papers_architecture():
     assert (defaults.resampler_num_latents, defaults.num_keypoint_nodes, defaults.num_robot_nodes) == (9, 21, 4)
 
 
-def test_unimplemented_stage_is_refused_with_the_alternative():
-    with pytest.raises(ValueError, match="stage=finetune"):
-        ARVRMConfig(stage="pretrain")
+def test_stage_one_loads_the_next_frame_and_has_no_action_target():
+    pretrain = ARVRMConfig(stage="pretrain", history_length=4)
+    assert pretrain.observation_delta_indices == [-3, -2, -1, 0, 1]
+    assert pretrain.action_delta_indices is None
+    finetune = ARVRMConfig(history_length=4)
+    assert finetune.observation_delta_indices == finetune.action_delta_indices == [-3, -2, -1, 0]
+
+
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        ({"stage": "finetuning"}, "`stage` must be one of"),
+        ({"human_branch": "analogy"}, "`human_branch` must be one of"),
+        ({"inference_head": "ar", "human_branch": "replay"}, "only human_branch='ar' trains"),
+        ({"stage": "pretrain", "stage1_checkpoint": "x"}, "initialises stage 2"),
+    ],
+)
+def test_inconsistent_stage_settings_are_refused(fields, message):
+    with pytest.raises(ValueError, match=message):
+        ARVRMConfig(**fields)

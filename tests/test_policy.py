@@ -98,10 +98,13 @@ def test_frozen_encoders_get_no_gradient_and_are_not_optimised(make_policy):
     assert not policy.image_encoder.training and not policy.text_encoder.model.training
 
 
-def test_freeze_backbone_trains_only_state_encoder_and_heads(make_policy):
-    policy = make_policy(freeze_backbone=True)
+def test_freeze_backbone_trains_only_the_robot_modules(make_policy):
+    policy = make_policy(freeze_backbone=True, cameras=TWO_CAMERAS)
     names = {n for n, p in policy.model.named_parameters() if p.requires_grad}
-    assert names and all(n.startswith(("embed_arm_state", "embed_gripper_state", "embed_state", "heads")) for n in names)
+    robot_only = ("embed_arm_state", "embed_gripper_state", "embed_state", "heads.state", "action_query",
+                  "embed_img.1", "embed_patch.1")  # the second camera's projections are new in stage 2
+    assert names and all(n.startswith(robot_only) for n in names)
+    assert {n.split(".")[0] for n in names} >= {"embed_state", "heads", "action_query", "embed_img"}
 
 
 def test_cached_select_action_equals_full_recompute(make_policy):

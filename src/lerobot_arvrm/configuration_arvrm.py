@@ -13,18 +13,25 @@ from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import OBS_STATE
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
-STAGES = ("pretrain", "finetune")
-IMPLEMENTED_STAGES = ("finetune",)
-INFERENCE_HEADS = ("state",)
+from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, NUM_HANDS, NUM_JOINTS
 
+STAGES = ("pretrain", "finetune")
+# What stage 2 does with human clips (notes A8-A11): nothing (GR-1-style robot training), replay
+# them through the keypoint head (the paper's "+ retrieval" ablation row), or the full method.
+HUMAN_BRANCHES = ("none", "replay", "ar")
+INFERENCE_HEADS = ("state", "ar", "mean")
+RETRIEVAL_BACKENDS = ("auto", "exact", "faiss")
 
 @PreTrainedConfig.register_subclass("arvrm")
 @dataclass
 class ARVRMConfig(PreTrainedConfig):
     """AR-VRM: a GR-1-style causal transformer over language, camera frames and robot state.
 
-    Inputs: ``observation.state`` (required), one or more ``observation.images.*`` /
-    ``observation.image`` cameras, and the ``task`` string of each sample. Output: ``action``.
+    Stage ``finetune`` (robot data) inputs: ``observation.state``, one or more
+    ``observation.images.*`` / ``observation.image`` cameras, and the ``task`` string of each
+    sample; output: ``action``. Stage ``pretrain`` (a human dataset from ``arvrm-convert-human``)
+    inputs: one camera, ``observation.hand_keypoints`` and ``observation.hand_present``; it predicts
+    the next step's keypoints and has no output feature.
     """
 
     # --- Temporal context -------------------------------------------------------------------
@@ -53,8 +60,9 @@ class ARVRMConfig(PreTrainedConfig):
     # The text and image encoders are always frozen (the paper freezes CLIP and MAE in both
     # stages). They are never written to model.safetensors: a checkpoint names them (above) and
     # loading resolves them again, which keeps checkpoints to the ~45M trainable parameters.
-    # Freeze the resampler, projections, timestep embedding, query and transformer too (the
-    # paper's "VLM frozen" ablation): only the state encoder and heads train.
+    # Freeze the resampler, projections, timestep embedding, queries and transformer too (the
+    # paper's "VLM frozen" ablation): only the robot-only modules (state encoder, extra cameras'
+    # projections, state head, analogical map) and, if not frozen, the keypoint modules train.
     freeze_backbone: bool = False
 
     # --- Perceiver resampler (flamingo-pytorch 0.1.0 as used by GR-1) ------------------------
@@ -86,19 +94,58 @@ class ARVRMConfig(PreTrainedConfig):
     num_robot_nodes: int = 4
     # K hand-keypoint nodes of the keypoint head (MediaPipe order, 21 joints); stage "pretrain".
     num_keypoint_nodes: int = 21
-    # Which head produces actions at inference (notes A10; "ar"/"mean" need retrieval).
+    # Which head produces actions at inference (notes A10): "state" (the state head alone; no
+    # human data needed at inference), "ar" (the analogical readout of the top-J human windows
+    # retrieved for the live observation history, averaged over j) or "mean" (the mean of both).
+    # "ar"/"mean" need the human dataset (human_root) and human_branch "ar".
     inference_head: str = "state"
 
-    # --- AR-VRM training stage and analogical reasoning (used from stage "finetune" with
-    # retrieval; notes A8-A9) ---------------------------------------------------------------------
-    # "pretrain": next hand-keypoint prediction on human clips; "finetune": robot training.
+    # --- Training stage ------------------------------------------------------------------------
+    # "pretrain" (stage 1): next hand-keypoint prediction on human clips (notes A2-A5);
+    # "finetune" (stage 2): robot training.
     stage: str = "finetune"
-    # Number of retrieved human clips per robot sample (notes A8: 2 for compute; paper fig: 4).
+    # HandFormer micro-action window (notes A4): the keypoint token of step t reads the w steps
+    # ending at t (w = 1 is the paper's literal per-frame HandFormer(k_t); 3 is the option).
+    keypoint_window: int = 1
+
+    # --- Stage 2: pretrained weights, human clips, analogical reasoning (notes A8-A11) ----------
+    # A stage-1 checkpoint (a `pretrained_model` directory or hub id) whose shared modules
+    # (language/image projections, resampler, timestep embedding, transformer) and keypoint
+    # modules initialise this policy; robot-only modules (state encoder, extra cameras, state
+    # head, analogical map) start fresh and the action query starts from the keypoint query.
+    # None trains from scratch (the paper's "no pretraining" ablation row).
+    stage1_checkpoint: str | None = None
+    # "ar": L = L_state + ar_loss_weight * L_AR with retrieved human windows (the full method);
+    # "replay": L = L_state + replay_loss_weight * L_kpt on the retrieved windows (ablation row
+    # "+ retrieval", no analogical map); "none": L_state only (GR-1-style; no human data).
+    human_branch: str = "ar"
+    # The human LeRobotDataset (from arvrm-convert-human) that stage 2 retrieves from. Its frozen
+    # features and retrieval index are computed once and stored under
+    # <human_root>/arvrm_features/<encoder fingerprint>/ for reuse.
+    human_repo_id: str | None = None
+    human_root: str | None = None
+    # Number of retrieved human windows per robot sample, J (notes A8: 2 for compute; the
+    # paper's figure shows 4).
     num_retrieved: int = 2
-    # Initial value of the learnable mixing weight alpha in f* = (1-a) m f_k + a f_s.
+    # Retrieval's first stage keeps the human windows of the best-matching texts until at least
+    # this many are shortlisted; the second stage re-ranks them by the full score (notes A8).
+    retrieval_shortlist: int = 1000
+    # Text search of the first stage: "exact", "faiss" (approximate; extra `retrieval`), or
+    # "auto" (faiss for large corpora, exact otherwise).
+    retrieval_backend: str = "auto"
+    # Divide the visual sum of the score by the number of paired steps (notes A8's flag; the
+    # paper's score sums it, so a window's vision counts up to T times its language).
+    retrieval_vis_sum_normalize: bool = False
+    # Initial value of the learnable mixing weight alpha in f* = (1 - alpha) m f_k + alpha f_s
+    # (notes A9; unconstrained, as the paper's alpha in R).
     alpha_init: float = 0.5
-    # Weight of L_AR in L_finetune = L_state + beta * L_AR.
+    # beta in L_finetune = L_state + beta * L_AR (not given by the paper; notes A9).
     ar_loss_weight: float = 1.0
+    # gamma in L_state + gamma * L_kpt of human_branch "replay".
+    replay_loss_weight: float = 1.0
+    # Freeze the keypoint encoder and keypoint head in stage 2 (notes A11; the paper's best
+    # row). With freeze_backbone this gives the paper's four frozen/trainable combinations.
+    freeze_keypoint_modules: bool = True
 
     # --- Loss ---------------------------------------------------------------------------------
     # Loss on every valid step of the window (GR-1, the paper's sum over t) or only the last.
@@ -137,17 +184,25 @@ class ARVRMConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.stage not in STAGES:
-            raise ValueError(f"`stage` must be one of {STAGES}, got {self.stage!r}.")
-        if self.stage not in IMPLEMENTED_STAGES:
+        for name, allowed in (
+            ("stage", STAGES),
+            ("human_branch", HUMAN_BRANCHES),
+            ("inference_head", INFERENCE_HEADS),
+            ("retrieval_backend", RETRIEVAL_BACKENDS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
+        if self.inference_head != "state" and self.human_branch != "ar":
             raise ValueError(
-                f"stage={self.stage!r} (keypoint pretraining on human clips) is not available in this "
-                f"release; use --policy.stage=finetune to train on robot data."
+                f"inference_head={self.inference_head!r} reads the analogical map, which only "
+                f"human_branch='ar' trains (got human_branch={self.human_branch!r})."
             )
-        if self.inference_head not in INFERENCE_HEADS:
-            raise ValueError(
-                f"`inference_head` must be one of {INFERENCE_HEADS} in this release, got {self.inference_head!r}."
-            )
+        if self.stage == "pretrain" and self.stage1_checkpoint:
+            raise ValueError("`stage1_checkpoint` initialises stage 2 (finetune); stage 'pretrain' starts fresh.")
+        if self.keypoint_window < 1:
+            raise ValueError(f"`keypoint_window` must be >= 1, got {self.keypoint_window}.")
+        if self.num_retrieved < 1:
+            raise ValueError(f"`num_retrieved` must be >= 1, got {self.num_retrieved}.")
         if self.history_length < 1:
             raise ValueError(f"`history_length` must be >= 1, got {self.history_length}.")
         if self.n_action_steps != 1:
@@ -187,14 +242,26 @@ class ARVRMConfig(PreTrainedConfig):
         )
 
     @property
-    def observation_delta_indices(self) -> list[int]:
-        # The window ends at the current frame: t-H+1 ... t.
-        return list(range(1 - self.history_length, 1))
+    def uses_human_clips(self) -> bool:
+        """Stage 2 retrieves human windows (human_branch "replay" or "ar")."""
+        return self.stage == "finetune" and self.human_branch != "none"
 
     @property
-    def action_delta_indices(self) -> list[int]:
+    def has_keypoint_modules(self) -> bool:
+        """The model holds the keypoint encoder, keypoint query and keypoint head."""
+        return self.stage == "pretrain" or self.uses_human_clips
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        # The window ends at the current frame: t-H+1 ... t. Stage 1 also loads t+1: the query of
+        # step t is trained to predict the keypoints of the next frame (notes A2).
+        last = 1 if self.stage == "pretrain" else 0
+        return list(range(1 - self.history_length, last + 1))
+
+    @property
+    def action_delta_indices(self) -> list[int] | None:
         # One action target per step of the window (the [ACT] query of step t predicts a_t).
-        return list(range(1 - self.history_length, 1))
+        return None if self.stage == "pretrain" else list(range(1 - self.history_length, 1))
 
     @property
     def reward_delta_indices(self) -> None:
@@ -202,12 +269,6 @@ class ARVRMConfig(PreTrainedConfig):
 
     def validate_features(self) -> None:
         """Check the dataset/env features; raise with what is missing and how to fix it."""
-        if self.robot_state_feature is None:
-            raise ValueError(
-                "ARVRM needs the robot state `observation.state` (GR-1's state token) among the input "
-                f"features, but got {sorted(self.input_features)}. Record the proprioceptive state under "
-                "`observation.state`, or map your key to it with `--rename_map='{\"your.key\": \"observation.state\"}'`."
-            )
         if not self.image_features:
             raise ValueError(
                 "ARVRM needs at least one camera (a VISUAL feature such as `observation.image` or "
@@ -219,6 +280,44 @@ class ARVRMConfig(PreTrainedConfig):
                     f"Camera `{key}` must be an RGB image (3, H, W), got shape {tuple(feature.shape)}. "
                     "Store RGB frames with names ['height', 'width', 'channels'] in the dataset."
                 )
+        if self.stage == "pretrain":
+            self._validate_human_features()
+        else:
+            self._validate_robot_features()
+
+    def _validate_human_features(self) -> None:
+        fix = "Make the human dataset with `arvrm-convert-human` (or `arvrm-make-human-corpus` + it)."
+        expected = {HAND_KEYPOINTS_KEY: (NUM_HANDS, NUM_JOINTS, 3), HAND_PRESENT_KEY: (NUM_HANDS,)}
+        for key, shape in expected.items():
+            feature = self.input_features.get(key)
+            if feature is None:
+                raise ValueError(
+                    f"stage='pretrain' trains on hand keypoints: the dataset needs `{key}` {shape}, but its "
+                    f"features are {sorted(self.input_features)}. {fix}"
+                )
+            if tuple(feature.shape) != shape:
+                raise ValueError(f"`{key}` must have shape {shape}, got {tuple(feature.shape)}. {fix}")
+        if len(self.image_features) != 1:
+            raise ValueError(
+                "stage='pretrain' reads one egocentric camera, but the dataset has "
+                f"{sorted(self.image_features)}. {fix} It writes the one camera `observation.images.ego`."
+            )
+        unused = sorted(set(self.input_features) - set(expected) - set(self.image_features))
+        if unused:
+            raise ValueError(f"stage='pretrain' would ignore the input features {unused}. {fix}")
+
+    def _validate_robot_features(self) -> None:
+        if self.robot_state_feature is None:
+            raise ValueError(
+                "ARVRM needs the robot state `observation.state` (GR-1's state token) among the input "
+                f"features, but got {sorted(self.input_features)}. Record the proprioceptive state under "
+                "`observation.state`, or map your key to it with `--rename_map='{\"your.key\": \"observation.state\"}'`."
+                + (
+                    " This looks like a human dataset: train it with --policy.stage=pretrain."
+                    if HAND_KEYPOINTS_KEY in self.input_features
+                    else ""
+                )
+            )
         state_dim = self.robot_state_feature.shape[0]
         if self.gripper_state_dims >= state_dim:
             raise ValueError(
@@ -238,5 +337,9 @@ class ARVRMConfig(PreTrainedConfig):
 
     @property
     def camera_keys(self) -> list[str]:
-        """Camera feature keys in a fixed (sorted) order: the order of the per-camera tokens."""
+        """Camera feature keys in a fixed (sorted) order: the order of the per-camera tokens.
+
+        The first one is the camera that human clips stand in for: it shares its projections with
+        the egocentric camera of stage 1 and its frames are compared with human frames in retrieval.
+        """
         return sorted(self.image_features)

@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
         _run([
             _bin("lerobot-train"), f"--config_path={args.config}", "--dataset.repo_id=local/arvrm_demo",
             f"--dataset.root={data}", f"--output_dir={train}", f"--steps={args.steps}",
-            f"--batch_size={args.batch_size}", f"--save_freq={max(1, args.steps // 4)}", "--policy.device=cpu",
+            f"--batch_size={args.batch_size}", f"--save_freq={max(1, args.steps // 4)}", "--policy.device=cpu", "--policy.human_branch=none",
         ])
     elif done < args.steps:
         last = train / "checkpoints" / "last" / "pretrained_model" / "train_config.json"

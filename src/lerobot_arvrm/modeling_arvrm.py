@@ -3,16 +3,26 @@
 The policy owns the frozen encoders and the batch <-> tensor plumbing; ``model.arvrm.ARVRM`` owns
 every trainable weight. Normalisation happens outside, in the processors of ``processor_arvrm``.
 
-Batch layout (after LeRobot's preprocessor), B samples, window of T = history_length steps:
+Stage ``finetune`` batch (after LeRobot's preprocessor), B samples, window of T = history_length:
     observation.state          (B, T, S)        normalised
     observation.state_is_pad   (B, T)           True for steps before the episode start
     <camera key>               (B, T, 3, H, W)  float in [0, 1], one entry per camera
     action                     (B, T, A)        normalised targets, one per step
     action_is_pad              (B, T)
     task                       list[str] of length B
+    observation.human.*        optional: the top-J human windows of each sample, attached by
+                               ``retrieval.RetrievalCollate``; without them the policy retrieves
+                               them itself (``human_branch`` "replay"/"ar"), as in lerobot-train.
 At inference (``select_action``) the same keys come without the T axis, one control step a call.
+
+Stage ``pretrain`` batch: one camera, ``observation.hand_keypoints`` (B, T+1, 2, 21, 3),
+``observation.hand_present`` (B, T+1, 2), their ``_is_pad`` masks and ``task``: the query of step
+t predicts the keypoints of step t+1.
 """
 
+import contextlib
+import contextvars
+import logging
 from collections import deque
 
 import safetensors.torch
@@ -23,11 +33,18 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
 from .configuration_arvrm import ARVRMConfig
+from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY
 from .model.arvrm import ARVRM
 from .model.encoders import FrozenImageEncoder, FrozenTextEncoder
+from .retrieval.windows import HumanWindows
+from .stage1 import load_stage1_weights
 
 # Submodules that are loaded from their own spec and never saved in model.safetensors.
 FROZEN_PREFIXES = ("text_encoder.", "image_encoder.")
+
+# True while from_pretrained builds the policy: its weights then come from the checkpoint, so the
+# stage-1 initialisation (and the human-data check) of a fresh training run is skipped.
+_LOADING_CHECKPOINT = contextvars.ContextVar("arvrm_loading_checkpoint", default=False)
 
 
 class ARVRMPolicy(PreTrainedPolicy):
@@ -43,20 +60,60 @@ class ARVRMPolicy(PreTrainedPolicy):
         self.text_encoder = FrozenTextEncoder(config.text_encoder)
         self.image_encoder = FrozenImageEncoder(config.image_encoder, config.image_encoder_size)
         self.camera_keys = config.camera_keys
+        robot = config.stage == "finetune"
         self.model = ARVRM(
             config,
-            state_dim=config.robot_state_feature.shape[0],
-            action_dim=config.action_feature.shape[0],
             num_cameras=len(self.camera_keys),
             text_dim=self.text_encoder.out_dim,
             image_dim=self.image_encoder.out_dim,
+            state_dim=config.robot_state_feature.shape[0] if robot else None,
+            action_dim=config.action_feature.shape[0] if robot else None,
         )
         self._feature_cache = FrameFeatureCache(config.feature_cache_mb * 2**20) if config.feature_cache_mb else None
-        if config.freeze_backbone:
-            trainable = ("embed_arm_state", "embed_gripper_state", "embed_state", "heads")
-            for name, param in self.model.named_parameters():
-                param.requires_grad_(name.startswith(trainable))
+        if not _LOADING_CHECKPOINT.get():
+            # A fresh training run (a checkpoint brings its own weights and may be evaluated
+            # where neither the stage-1 checkpoint nor the human data exist).
+            if config.uses_human_clips and not (config.human_root or config.human_repo_id):
+                raise ValueError(
+                    f"human_branch={config.human_branch!r} retrieves human clips, but no human dataset is "
+                    "given: pass --policy.human_root=<dir> (and --policy.human_repo_id=<id>) of a dataset made "
+                    "by arvrm-convert-human, or --policy.human_branch=none to train on robot data only."
+                )
+            if config.stage1_checkpoint:
+                load_stage1_weights(self.model, config)
+        self._freeze_modules()
+        self._human_source = None  # retrieval over the human dataset, opened on first use
         self.reset()
+
+    @classmethod
+    def from_pretrained(cls, *args, **kwargs):
+        token = _LOADING_CHECKPOINT.set(True)
+        try:
+            return super().from_pretrained(*args, **kwargs)
+        finally:
+            _LOADING_CHECKPOINT.reset(token)
+
+    def _freeze_modules(self) -> None:
+        """Stage 2's frozen groups (notes A11): keypoint modules by default, the VLM optionally."""
+        cfg = self.config
+        frozen_groups = set()
+        if cfg.stage == "finetune":
+            if cfg.freeze_keypoint_modules:
+                frozen_groups.add("keypoint")
+            if cfg.freeze_backbone:
+                frozen_groups.add("shared")
+        elif cfg.freeze_backbone:
+            raise ValueError("freeze_backbone is a stage-2 ablation; stage 'pretrain' trains the backbone.")
+        for name, param in self.model.named_parameters():
+            param.requires_grad_(self.model.parameter_group(name) not in frozen_groups)
+        self._frozen_keypoint_encoder = "keypoint" in frozen_groups and cfg.has_keypoint_modules
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if getattr(self, "_frozen_keypoint_encoder", False):
+            # Frozen HandFormer: its BatchNorm statistics stay those of stage 1 (notes section 3).
+            self.model.keypoint_encoder.eval()
+        return self
 
     # ------------------------------------------------------------------ LeRobot interface
     def get_optim_params(self) -> list[Tensor]:
@@ -69,10 +126,15 @@ class ARVRMPolicy(PreTrainedPolicy):
         self._history: deque[Tensor] = deque(maxlen=self.config.history_length)
 
     def forward(self, batch: dict, reduction: str = "mean") -> tuple[Tensor, dict]:
-        """Masked MSE between predicted and target actions at every valid step of the window.
+        """The training loss of the configured stage and its logging metrics.
 
-        Returns the loss (scalar, or (B,) with ``reduction="none"``) and logging metrics.
+        Stage 1: masked MSE of the next keypoints (present hands, valid steps). Stage 2:
+        L_state (masked MSE of the actions at every valid step), plus ``ar_loss_weight * L_AR``
+        (human_branch "ar") or ``replay_loss_weight * L_kpt`` (human_branch "replay") on the
+        top-J human windows. Returns the loss (scalar, or (B,) with ``reduction="none"``).
         """
+        if self.config.stage == "pretrain":
+            return self._pretrain_loss(batch, reduction)
         state = self._require(batch, OBS_STATE)
         if state.ndim != 3:
             raise ValueError(
@@ -81,15 +143,60 @@ class ARVRMPolicy(PreTrainedPolicy):
             )
         target = self._require(batch, ACTION)
         step_valid = self._step_valid(batch)
-        pred = self._predict_window(batch, step_valid, augment=self.training)
+        lang = self._language(batch)
+        act_out, primary_cls = self._robot_window(batch, lang, step_valid, augment=self.training)
+        actions, state_nodes = self.model.state_nodes(act_out)
         weight = step_valid & ~batch.get(f"{ACTION}_is_pad", torch.zeros_like(step_valid))
         if self.config.loss_last_only:
             weight = weight & (torch.arange(weight.shape[1], device=weight.device) == weight.shape[1] - 1)
-        weight = weight.to(pred.dtype)
-        per_step = F.mse_loss(pred, target, reduction="none").mean(-1)  # (B, T)
-        per_sample = (per_step * weight).sum(1) / weight.sum(1).clamp(min=1.0)
-        loss = per_sample if reduction == "none" else (per_step * weight).sum() / weight.sum().clamp(min=1.0)
-        return loss, {"l_state": loss.mean().item()}
+        per_step = F.mse_loss(actions, target, reduction="none").mean(-1)  # (B, T)
+        l_state = _masked_mean(per_step, weight, reduction)
+        metrics = {"l_state": l_state.mean().item()}
+        if not self.config.uses_human_clips:
+            return l_state, metrics
+
+        human = HumanWindows.from_batch(batch)
+        if human is None:
+            human = self.human_source().retrieve(lang, primary_cls, step_valid)
+        kpt_out = self._human_window(human)  # (B, J, T, d)
+        if self.config.human_branch == "ar":
+            _, keypoint_nodes = self.model.predict_keypoints(kpt_out)  # (B, J, T, K, d)
+            ar_actions = self.model.analogy(keypoint_nodes, state_nodes[:, None])  # (B, J, T, A)
+            per_step = F.mse_loss(ar_actions, target[:, None].expand_as(ar_actions), reduction="none").mean(-1)
+            # The paper's sum over the J retrieved clips of a per-clip mean over paired steps.
+            aux = _masked_mean(per_step, weight[:, None] & human.step_valid, reduction, over=(2,)).sum(1 if reduction == "none" else 0)
+            total = l_state + self.config.ar_loss_weight * aux
+            metrics.update(l_ar=aux.mean().item(), alpha=self.model.analogy.alpha.item())
+        else:
+            pred, _ = self.model.predict_keypoints(kpt_out)
+            aux = _keypoint_mse(pred, human.next_keypoints, human.next_present & human.step_valid[..., None], reduction)
+            total = l_state + self.config.replay_loss_weight * aux
+            metrics["l_kpt"] = aux.mean().item()
+        metrics["retrieval_score"] = human.scores.mean().item()
+        return total, metrics
+
+    def _pretrain_loss(self, batch: dict, reduction: str) -> tuple[Tensor, dict]:
+        keypoints = self._require(batch, HAND_KEYPOINTS_KEY)
+        if keypoints.ndim != 5:
+            raise ValueError(
+                f"`{HAND_KEYPOINTS_KEY}` must be (batch, time, 2, 21, 3) in training, got {tuple(keypoints.shape)}."
+            )
+        present = self._require(batch, HAND_PRESENT_KEY) > 0.5  # (B, T+1, 2)
+        pad = batch.get(f"{HAND_KEYPOINTS_KEY}_is_pad")
+        if pad is None:
+            pad = torch.zeros(keypoints.shape[:2], dtype=torch.bool, device=keypoints.device)
+        t = keypoints.shape[1] - 1  # inputs 0..T-1, targets 1..T
+        step_valid = ~pad[:, :t]
+        frames = self._camera_frames(batch, has_time=True)[:, :t]
+        if self.training and self.config.random_shift_ratio > 0:
+            frames = random_shift(frames, self.config.random_shift_ratio)
+        cls, patches = self._encode_frames(frames, step_valid, self._window_frame_ids(batch, t))
+        tokens = self.model.embed_human_observations(keypoints[:, :t], present[:, :t], cls, patches)
+        kpt_out = self.model.forward_human(self._language(batch), tokens, step_valid)
+        pred, _ = self.model.predict_keypoints(kpt_out)
+        target_mask = present[:, 1:] & (step_valid & ~pad[:, 1:])[..., None]
+        loss = _keypoint_mse(pred, keypoints[:, 1:], target_mask, reduction)
+        return loss, {"l_kpt": loss.mean().item(), "hands_per_step": target_mask.float().sum(-1).mean().item()}
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict) -> Tensor:
@@ -132,18 +239,40 @@ class ARVRMPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------ internals
     def _predict_window(self, batch: dict, step_valid: Tensor, augment: bool) -> Tensor:
+        act_out, _ = self._robot_window(batch, self._language(batch), step_valid, augment)
+        return self.model.predict_actions(act_out)
+
+    def _robot_window(self, batch: dict, lang: Tensor, step_valid: Tensor, augment: bool) -> tuple[Tensor, Tensor]:
+        """ACT outputs (B, T, d) of a robot window and camera 0's frozen CLS features (B, T, D_img)."""
         frames = self._camera_frames(batch, has_time=True)  # (B, T, C, 3, H, W)
         if augment and self.config.random_shift_ratio > 0:
             frames = random_shift(frames, self.config.random_shift_ratio)
-        frame_ids = None
-        if self._feature_cache is not None and self.training and "index" in batch:
-            # Dataset index of every window step (the window ends at the sample's frame).
-            t = frames.shape[1]
-            frame_ids = batch["index"].view(-1, 1) - torch.arange(t - 1, -1, -1, device=frames.device)
-        cls, patches = self._encode_frames(frames, step_valid, frame_ids)
+        cls, patches = self._encode_frames(frames, step_valid, self._window_frame_ids(batch, frames.shape[1]))
         tokens = self.model.embed_observations(batch[OBS_STATE], cls, patches)
-        act_out = self.model(self._language(batch), tokens, step_valid)
-        return self.model.predict_actions(act_out)
+        return self.model(lang, tokens, step_valid), cls[:, :, 0]
+
+    def _human_window(self, human: HumanWindows) -> Tensor:
+        """KPT outputs (B, J, T, d) of the retrieved human windows."""
+        b, j, t = human.step_valid.shape
+        flat = human.flatten()
+        tokens = self.model.embed_human_observations(flat.keypoints, flat.present, flat.cls, flat.patches)
+        lang = flat.text_embedding.to(self.model.embed_lang.weight.dtype)
+        return self.model.forward_human(lang, tokens, flat.step_valid).view(b, j, t, -1)
+
+    def human_source(self):
+        """The retrieval over ``config.human_root`` (built or loaded on first use)."""
+        if self._human_source is None:
+            from .retrieval.source import HumanClipSource
+
+            self._human_source = HumanClipSource.open(self.config, self.text_encoder, self.image_encoder)
+        return self._human_source
+
+    def _window_frame_ids(self, batch: dict, t: int) -> Tensor | None:
+        """(B, t) dataset index of every window step (the window ends at the sample's frame), for
+        the training feature cache; None when the cache is off."""
+        if self._feature_cache is None or not self.training or "index" not in batch:
+            return None
+        return batch["index"].view(-1, 1) - torch.arange(t - 1, -1, -1, device=batch["index"].device)
 
     @staticmethod
     def _step_valid(batch: dict) -> Tensor:
@@ -274,6 +403,26 @@ class ARVRMPolicy(PreTrainedPolicy):
                 f"{'...' if len(unexpected) > 8 else ''}. Was it saved with a different config.json?"
             )
         return model
+
+
+def _masked_mean(values: Tensor, weight: Tensor, reduction: str, over: tuple[int, ...] | None = None) -> Tensor:
+    """Mean of ``values`` over the entries where ``weight`` is True.
+
+    ``reduction="none"`` keeps the batch axis 0; ``over`` (default: all axes but the batch axis
+    for "none", all axes otherwise) names the axes averaged, the others are kept.
+    """
+    weight = weight.to(values.dtype)
+    if over is None:
+        over = tuple(range(1, values.ndim)) if reduction == "none" else tuple(range(values.ndim))
+    elif reduction != "none":
+        over = (0, *over)
+    return (values * weight).sum(over) / weight.sum(over).clamp(min=1.0)
+
+
+def _keypoint_mse(pred: Tensor, target: Tensor, hand_mask: Tensor, reduction: str) -> Tensor:
+    """MSE over the present hands only (notes A3): pred/target (.., 2, 21, 3), hand_mask (.., 2)."""
+    per_hand = F.mse_loss(pred, target, reduction="none").mean((-2, -1))
+    return _masked_mean(per_hand, hand_mask, reduction)
 
 
 class FrameFeatureCache:

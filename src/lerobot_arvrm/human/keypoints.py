@@ -30,6 +30,8 @@ import numpy as np
 __all__ = [
     "DEPTH_SCALE_M",
     "FINGERTIPS",
+    "HAND_KEYPOINTS_KEY",
+    "HAND_PRESENT_KEY",
     "HANDS",
     "INTERHAND_JOINT_NAMES",
     "INTERHAND_TO_MEDIAPIPE",
@@ -51,6 +53,10 @@ __all__ = [
 
 NUM_HANDS = 2
 NUM_JOINTS = 21
+#: LeRobotDataset keys of a human dataset (``arvrm-convert-human``): float32 ``(2, 21, 3)``
+#: canonical keypoints and float32 ``(2,)`` presence (1.0 = present), per frame.
+HAND_KEYPOINTS_KEY = "observation.hand_keypoints"
+HAND_PRESENT_KEY = "observation.hand_present"
 HANDS = ("left", "right")
 LEFT, RIGHT = 0, 1
 DEPTH_SCALE_M = 0.4

@@ -45,4 +45,20 @@ class StateHead(NodeHead):
         super().__init__(dim, num_nodes, action_dim, per_node_output=False)
 
 
-HEADS: dict[str, type[NodeHead]] = {"state": StateHead}
+class KeypointHead(NodeHead):
+    """K hand-joint nodes; node i predicts joint i of both hands: (.., K, 2 * 3) (left xyz, right xyz).
+
+    Each node carries both hands (notes A3: K = 21 joint-type nodes, targets masked per hand).
+    """
+
+    def __init__(self, dim: int, num_nodes: int):
+        super().__init__(dim, num_nodes, 2 * 3, per_node_output=True)
+
+    def keypoints(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """z (.., d) -> keypoints (.., 2, K, 3) in the canonical hand-first layout, nodes (.., K, d)."""
+        out, nodes = self(z)
+        per_hand = out.unflatten(-1, (2, 3)).transpose(-3, -2)  # (.., K, 2, 3) -> (.., 2, K, 3)
+        return per_hand, nodes
+
+
+HEADS: dict[str, type[NodeHead]] = {"state": StateHead, "keypoint": KeypointHead}

@@ -1,0 +1,184 @@
+"""Stage 1 (keypoint pretraining) and stage 2 (fine-tuning with retrieved human windows)."""
+
+import shutil
+
+import pytest
+import torch
+from conftest import (
+    random_batch,
+    random_human_batch,
+    random_human_windows,
+    small_config,
+    small_human_config,
+)
+
+from lerobot_arvrm import ARVRMPolicy
+
+
+@pytest.fixture
+def stage1_dir(tiny_vit_dir, tmp_path):
+    torch.manual_seed(0)
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir))
+    # One training step so that HandFormer's BatchNorm statistics differ from their init.
+    policy.train()
+    policy.forward(random_human_batch(policy.config, 4))
+    path = tmp_path / "stage1"
+    policy.save_pretrained(path)
+    return path
+
+
+def stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, **overrides) -> ARVRMPolicy:
+    torch.manual_seed(1)
+    fields = dict(stage1_checkpoint=str(stage1_dir), human_branch="ar", human_root=str(tmp_path / "no_human_data"))
+    return ARVRMPolicy(small_config(tiny_vit_dir, **{**fields, **overrides}))
+
+
+def with_human_windows(policy: ARVRMPolicy, batch_size: int = 2, seed: int = 0) -> dict:
+    batch = random_batch(policy.config, batch_size=batch_size, seed=seed)
+    batch.update(random_human_windows(policy, batch_size, policy.config.num_retrieved, seed).to_batch())
+    return batch
+
+
+def test_stage_one_loss_falls_on_moving_hands(tiny_vit_dir):
+    torch.manual_seed(0)
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir)).train()
+    batch = random_human_batch(policy.config, batch_size=4)
+    optimizer = torch.optim.Adam(policy.get_optim_params(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss, metrics = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert "l_kpt" in metrics
+    assert losses[-1] < 0.3 * losses[0]
+
+
+def test_stage_one_loss_counts_only_present_hands_of_valid_next_steps(tiny_vit_dir):
+    torch.manual_seed(0)
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir)).eval()
+    batch = random_human_batch(policy.config, batch_size=2)
+    base = policy.forward(batch)[0]
+
+    absent = {**batch, "observation.hand_keypoints": batch["observation.hand_keypoints"].clone()}
+    absent["observation.hand_keypoints"][0, 1:, 0] += 5.0  # sample 0's left hand is absent throughout
+    torch.testing.assert_close(policy.forward(absent)[0], base)
+
+    padded = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in batch.items()}
+    padded["observation.hand_keypoints_is_pad"][:, -1] = True  # past the clip's end
+    padded["observation.hand_keypoints"][:, -1] += 5.0
+    torch.testing.assert_close(policy.forward(padded)[0], policy.forward({**batch, "observation.hand_keypoints_is_pad": padded["observation.hand_keypoints_is_pad"]})[0])
+
+    present = {**batch, "observation.hand_keypoints": batch["observation.hand_keypoints"].clone()}
+    present["observation.hand_keypoints"][0, -1, 1] += 5.0  # a present hand's target
+    assert policy.forward(present)[0] > base
+
+
+def test_keypoint_query_reads_only_the_past(tiny_vit_dir):
+    torch.manual_seed(0)
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir)).eval()
+    batch = random_human_batch(policy.config, batch_size=2)
+    t = policy.config.history_length
+
+    def predictions(b):
+        frames = b["observation.images.ego"][:, :t, None]
+        cls, patches = policy._encode_frames(frames)
+        kp, present = b["observation.hand_keypoints"][:, :t], b["observation.hand_present"][:, :t] > 0.5
+        tokens = policy.model.embed_human_observations(kp, present, cls, patches)
+        out = policy.model.forward_human(policy._language(b), tokens, torch.ones(2, t, dtype=torch.bool))
+        return policy.model.predict_keypoints(out)[0]
+
+    changed = {**batch, "observation.hand_keypoints": batch["observation.hand_keypoints"].clone()}
+    changed["observation.hand_keypoints"][:, 2] += 0.3
+    before, after = predictions(batch), predictions(changed)
+    torch.testing.assert_close(before[:, :2], after[:, :2])
+    assert not torch.allclose(before[:, 2:], after[:, 2:])
+
+
+def test_stage_two_starts_from_the_stage_one_weights(tiny_vit_dir, stage1_dir, tmp_path):
+    import safetensors.torch
+
+    stage1 = {k.removeprefix("model."): v for k, v in safetensors.torch.load_file(stage1_dir / "model.safetensors").items()}
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path)
+    state = policy.model.state_dict()
+    shared_and_keypoint = [k for k in state if k.startswith(("transformer.", "resampler.", "embed_lang.", "keypoint_encoder.", "heads.keypoint.", "embed_img.0."))]
+    assert shared_and_keypoint
+    for key in shared_and_keypoint:
+        torch.testing.assert_close(state[key], stage1[key], msg=key)
+    # BatchNorm running statistics come along (they were updated by stage 1's training step).
+    running = [k for k in shared_and_keypoint if k.endswith("running_mean")]
+    assert running and any(stage1[k].abs().sum() > 0 for k in running)
+    torch.testing.assert_close(state["action_query"], stage1["keypoint_query"])
+    assert not any(k.startswith(("heads.state.", "analogy.", "embed_state.")) for k in stage1)
+
+
+def test_stage_two_without_pretraining_and_without_human_branch_has_no_keypoint_modules(make_policy):
+    policy = make_policy()  # human_branch="none", no stage-1 checkpoint: GR-1-style training
+    names = [n for n, _ in policy.model.named_parameters()]
+    assert not any(n.startswith(("keypoint_encoder.", "heads.keypoint.", "analogy.")) for n in names)
+
+
+def test_stage_one_checkpoint_of_another_architecture_is_refused(tiny_vit_dir, stage1_dir, tmp_path):
+    with pytest.raises(ValueError, match="dim_model: 32 in the checkpoint, 64 here"):
+        stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, dim_model=64)
+
+
+def test_human_branch_without_a_human_dataset_is_refused(tiny_vit_dir):
+    with pytest.raises(ValueError, match="--policy.human_root"):
+        ARVRMPolicy(small_config(tiny_vit_dir, human_branch="ar"))
+
+
+@pytest.mark.parametrize("freeze_backbone", [False, True])
+def test_stage_two_step_changes_only_the_trainable_modules(tiny_vit_dir, stage1_dir, tmp_path, freeze_backbone):
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, freeze_backbone=freeze_backbone).train()
+    before = {k: v.clone() for k, v in policy.model.state_dict().items()}
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    loss, metrics = policy.forward(with_human_windows(policy))
+    loss.backward()
+    optimizer.step()
+    after = policy.model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+
+    frozen = [k for k in before if k.startswith(("keypoint_encoder.", "heads.keypoint.", "keypoint_query"))]
+    assert frozen and not changed & set(frozen), sorted(changed & set(frozen))  # BN statistics included
+    for key in ("analogy.m", "analogy.alpha", "analogy.readout.weight", "embed_state.weight", "heads.state.out.weight"):
+        assert key in changed, key
+    transformer = {k for k in before if k.startswith("transformer.")}
+    assert (transformer <= changed) if not freeze_backbone else not (transformer & changed)
+    assert {"l_state", "l_ar", "alpha"} <= set(metrics)
+
+
+def test_ar_loss_pairs_only_valid_steps_of_both_windows(tiny_vit_dir, stage1_dir, tmp_path):
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path).eval()
+    batch = with_human_windows(policy)
+    base = policy.forward(batch)[1]["l_ar"]
+    # Sample 0's first window starts at its clip's first frame after 2 padded steps: values
+    # there must not matter.
+    edited = dict(batch)
+    edited["observation.human.cls"] = batch["observation.human.cls"].clone()
+    edited["observation.human.cls"][0, 0, :2] += 100.0
+    assert policy.forward(edited)[1]["l_ar"] == pytest.approx(base, rel=1e-6)
+    edited["observation.human.cls"][0, 0, 2] += 100.0
+    assert policy.forward(edited)[1]["l_ar"] != pytest.approx(base, rel=1e-6)
+
+
+def test_replay_branch_trains_the_keypoint_head_on_retrieved_windows(tiny_vit_dir, stage1_dir, tmp_path):
+    policy = stage2_policy(
+        tiny_vit_dir, stage1_dir, tmp_path, human_branch="replay", freeze_keypoint_modules=False
+    ).train()
+    loss, metrics = policy.forward(with_human_windows(policy))
+    loss.backward()
+    assert {"l_state", "l_kpt"} <= set(metrics) and "l_ar" not in metrics
+    assert not hasattr(policy.model, "analogy")
+    assert policy.model.heads["keypoint"].out.weight.grad.abs().sum() > 0
+
+
+def test_stage_two_checkpoint_acts_without_human_data_or_stage_one(tiny_vit_dir, stage1_dir, tmp_path):
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path).eval()
+    policy.save_pretrained(tmp_path / "stage2")
+    shutil.rmtree(stage1_dir)  # neither the stage-1 checkpoint nor the human data exist at eval
+    loaded = ARVRMPolicy.from_pretrained(tmp_path / "stage2").eval()
+    step = {k: (v[:, 0] if torch.is_tensor(v) else v) for k, v in random_batch(loaded.config, 2).items()}
+    policy.reset(), loaded.reset()
+    torch.testing.assert_close(loaded.select_action(step), policy.select_action(step))
