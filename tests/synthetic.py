@@ -44,3 +44,42 @@ def make_robot_dataset(
         dataset.save_episode()
     dataset.finalize()
     return dataset
+
+
+HUMAN_TASKS = ("open the drawer", "pick up a cup", "push the red block to the left")
+# One flat colour per human episode: frames of different episodes are far apart for the image
+# encoder, frames of the same episode identical, so the nearest human window is known.
+HUMAN_COLOURS = ((230, 40, 40), (40, 200, 60), (50, 60, 220), (220, 200, 40), (200, 60, 200), (40, 200, 200))
+
+
+def make_human_dataset(root: Path, episodes: int = 3, frames: int = 6, image_size: int = 32, fps: int = 3):
+    """A human keypoint dataset as arvrm-convert-human writes it (images instead of video for speed).
+
+    Episode e: task ``HUMAN_TASKS[e % 3]``, frames of colour ``HUMAN_COLOURS[e]``, a right hand
+    whose wrist x is ``0.1 * e + 0.01 * t`` at frame t, and a left hand present on even frames.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.images.ego": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
+        "observation.hand_keypoints": {"dtype": "float32", "shape": (2, 21, 3), "names": ["hand", "joint", "xyz"]},
+        "observation.hand_present": {"dtype": "float32", "shape": (2,), "names": ["left", "right"]},
+    }
+    dataset = LeRobotDataset.create(repo_id="local/human", fps=fps, features=features, root=root, use_videos=False, robot_type="human")
+    for ep in range(episodes):
+        for t in range(frames):
+            keypoints = np.zeros((2, 21, 3), dtype=np.float32)
+            keypoints[1, :, 0] = 0.1 * ep + 0.01 * t
+            keypoints[1, :, 1] = np.linspace(0.3, 0.6, 21)
+            left = t % 2 == 0
+            if left:
+                keypoints[0, :, 0] = 0.8
+            dataset.add_frame({
+                "observation.images.ego": np.full((image_size, image_size, 3), HUMAN_COLOURS[ep], dtype=np.uint8),
+                "observation.hand_keypoints": keypoints,
+                "observation.hand_present": np.array([float(left), 1.0], dtype=np.float32),
+                "task": HUMAN_TASKS[ep % len(HUMAN_TASKS)],
+            })
+        dataset.save_episode()
+    dataset.finalize()
+    return dataset
