@@ -259,6 +259,14 @@ class ARVRMPolicy(PreTrainedPolicy):
         lang = flat.text_embedding.to(self.model.embed_lang.weight.dtype)
         return self.model.forward_human(lang, tokens, flat.step_valid).view(b, j, t, -1)
 
+    @torch.no_grad()
+    def retrieve_human_windows(self, batch: dict) -> HumanWindows:
+        """The top-J human windows of each robot window of ``batch`` (language + camera 0, notes A8)."""
+        step_valid = self._step_valid(batch)
+        frames = self._camera_frames(batch, has_time=True)[:, :, :1]
+        cls, _ = self._encode_frames(frames, step_valid)
+        return self.human_source().retrieve(self._language(batch), cls[:, :, 0], step_valid)
+
     def human_source(self):
         """The retrieval over ``config.human_root`` (built or loaded on first use)."""
         if self._human_source is None:

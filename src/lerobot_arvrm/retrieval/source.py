@@ -1,0 +1,66 @@
+"""Stage 2's source of human windows: the feature store of the human dataset plus its search index."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .search import HumanWindowIndex
+from .store import HumanFeatureStore
+from .windows import HumanWindows
+
+
+class HumanClipSource:
+    """Retrieves the top-J human windows for robot windows (notes A8) and gathers them."""
+
+    def __init__(self, store: HumanFeatureStore, index: HumanWindowIndex, num_retrieved: int, window: int):
+        self.store, self.index = store, index
+        self.num_retrieved, self.window = num_retrieved, window
+
+    @classmethod
+    def open(cls, config, text_encoder, image_encoder) -> HumanClipSource:
+        """The store (built on first use) and index of ``config.human_root`` / ``human_repo_id``."""
+        if not (config.human_root or config.human_repo_id):
+            raise ValueError(
+                "No human dataset: pass --policy.human_root=<dir> (and --policy.human_repo_id=<id>) of a "
+                "dataset made by arvrm-convert-human."
+            )
+        repo_id = config.human_repo_id or f"local/{Path(config.human_root).name}"
+        store = HumanFeatureStore.build_or_load(
+            repo_id,
+            config.human_root,
+            text_encoder,
+            image_encoder,
+            image_encoder_spec=config.image_encoder,
+            text_encoder_spec=config.text_encoder,
+        )
+        index = HumanWindowIndex(
+            store.text_embeddings,
+            store.text_id,
+            store.cls,
+            store.episode[:, 0],
+            window=config.history_length,
+            shortlist=config.retrieval_shortlist,
+            backend=config.retrieval_backend,
+            vis_sum_normalize=config.retrieval_vis_sum_normalize,
+            # A window is retrieved for the hand motion it ends with: its last frame needs a hand.
+            valid_units=torch.from_numpy(store.present.any(-1).copy()),
+        )
+        return cls(store, index, config.num_retrieved, config.history_length)
+
+    @torch.no_grad()
+    def retrieve(self, lang: Tensor, robot_cls: Tensor, step_valid: Tensor) -> HumanWindows:
+        """Top-J windows for each robot window.
+
+        Args:
+            lang: (B, D_text) the robot instructions' frozen embedding.
+            robot_cls: (B, T, D_img) camera 0's frozen global feature per step.
+            step_valid: (B, T) bool, False at padded steps.
+        Returns:
+            :class:`HumanWindows` with J = ``num_retrieved``, on the device of ``lang``.
+        """
+        found = self.index.search(lang.float().cpu(), robot_cls.float().cpu(), step_valid.cpu(), k=self.num_retrieved)
+        windows = self.store.windows(found.frame_indices.numpy(), self.window, found.scores.numpy())
+        return windows.to(lang.device)

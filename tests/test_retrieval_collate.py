@@ -1,0 +1,99 @@
+"""Retrieval of human windows for robot samples: the collate, and the same inside policy.forward."""
+
+import pytest
+import torch
+from conftest import IMAGE_SIZE, random_batch, small_config
+from synthetic import HUMAN_COLOURS, HUMAN_TASKS, make_human_dataset, make_robot_dataset
+from torch.utils.data import DataLoader
+
+from lerobot_arvrm import ARVRMPolicy
+from lerobot_arvrm.retrieval.collate import RetrievalCollate
+
+HUMAN_FRAMES = 6
+
+
+@pytest.fixture(scope="module")
+def human_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "human"
+    make_human_dataset(root, episodes=3, frames=HUMAN_FRAMES)
+    return root
+
+
+@pytest.fixture
+def policy(tiny_vit_dir, human_root):
+    torch.manual_seed(0)
+    config = small_config(
+        tiny_vit_dir, cameras=("observation.image",), human_branch="ar", human_root=str(human_root),
+        human_repo_id="local/human", num_retrieved=2,
+    )
+    return ARVRMPolicy(config).eval()
+
+
+def coloured_window(policy, colour, task: str, batch_size: int = 1) -> dict:
+    batch = random_batch(policy.config, batch_size=batch_size)
+    frame = torch.tensor(colour, dtype=torch.float32).view(1, 1, 3, 1, 1) / 255
+    batch["observation.image"] = frame.expand(batch_size, policy.config.history_length, 3, IMAGE_SIZE, IMAGE_SIZE).clone()
+    batch["task"] = [task] * batch_size
+    return batch
+
+
+def test_retrieval_returns_the_clip_with_the_same_task_and_frames(policy):
+    t = policy.config.history_length
+    for episode in range(3):
+        batch = coloured_window(policy, HUMAN_COLOURS[episode], HUMAN_TASKS[episode])
+        windows = policy.retrieve_human_windows(batch)
+        best = int(windows.frame_index[0, 0])
+        # The first window of the clip with all T steps valid: language 1 + T visual cosines of 1.
+        assert best == episode * HUMAN_FRAMES + t - 1
+        assert windows.scores[0, 0].item() == pytest.approx(1 + t, abs=1e-3)
+        assert windows.scores[0, 1] <= windows.scores[0, 0]
+
+
+def test_padded_robot_steps_do_not_count(policy):
+    t = policy.config.history_length
+    batch = coloured_window(policy, HUMAN_COLOURS[1], HUMAN_TASKS[1])
+    batch["observation.state_is_pad"][:, :2] = True  # the robot episode started 2 steps ago
+    batch["observation.image"][:, :2] = 0.0  # and the padded frames look like nothing in the corpus
+    windows = policy.retrieve_human_windows(batch)
+    assert windows.scores[0, 0].item() == pytest.approx(1 + (t - 2), abs=1e-3)
+
+
+def test_collate_attaches_j_windows_with_their_masks(policy, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    make_robot_dataset(tmp_path / "robot", episodes=2, frames=6)
+    t = policy.config.history_length
+    deltas = [i / 10 for i in policy.config.observation_delta_indices]
+    robot = LeRobotDataset(
+        "local/synthetic", root=tmp_path / "robot",
+        delta_timestamps={"observation.image": deltas, "observation.state": deltas, "action": deltas},
+    )
+    loader = DataLoader(robot, batch_size=3, shuffle=False, collate_fn=RetrievalCollate(policy))
+    batch = next(iter(loader))
+    b, j = 3, policy.config.num_retrieved
+    dim, patches = policy.image_encoder.out_dim, policy.image_encoder.num_patches
+    expected = {
+        "keypoints": (b, j, t, 2, 21, 3), "present": (b, j, t, 2), "step_valid": (b, j, t),
+        "cls": (b, j, t, 1, dim), "patches": (b, j, t, 1, patches, dim), "next_keypoints": (b, j, t, 2, 21, 3),
+        "frame_index": (b, j), "scores": (b, j),
+    }
+    for name, shape in expected.items():
+        assert tuple(batch[f"observation.human.{name}"].shape) == shape, name
+    valid = batch["observation.human.step_valid"]
+    # a window's padded steps carry no hand and no features
+    assert not batch["observation.human.present"][~valid].any()
+    assert (batch["observation.human.cls"][~valid] == 0).all()
+    # every retrieved window ends at a frame with a hand (the last step is always a real frame)
+    assert valid[..., -1].all() and batch["observation.human.present"][..., -1, :].any(-1).all()
+
+    # policy.forward uses the attached windows, and retrieves the same ones itself without them
+    robot_keys = {k: v for k, v in batch.items() if not k.startswith("observation.human.")}
+    with_collate, metrics = policy.forward(batch)
+    by_itself, _ = policy.forward(robot_keys)
+    torch.testing.assert_close(with_collate, by_itself)
+    assert "l_ar" in metrics
+
+
+def test_collate_refuses_a_policy_without_human_branch(make_policy):
+    with pytest.raises(ValueError, match="human_branch"):
+        RetrievalCollate(make_policy())
