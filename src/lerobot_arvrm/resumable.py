@@ -130,14 +130,23 @@ class Journal:
 
 
 def fingerprint_diff(there: dict, now: dict) -> str:
-    """``"key: old (there) != new (now); ..."`` for every key whose value differs."""
-    keys = sorted(set(there) | set(now))
-    parts = [
-        f"{k}: {there.get(k)!r} (there) != {now.get(k)!r} (now)"
-        for k in keys
-        if there.get(k) != now.get(k)
-    ]
-    return "; ".join(parts) or "nothing"
+    """``"key: old (there) != new (now); ..."`` for every key whose value differs.
+
+    Nested dicts are compared key by key and named with dots (``source.fps``), so the message
+    points at the one argument that changed.
+    """
+    return "; ".join(_diff_parts(there, now, "")) or "nothing"
+
+
+def _diff_parts(there: dict, now: dict, prefix: str) -> list[str]:
+    parts = []
+    for key in sorted(set(there) | set(now)):
+        old, new = there.get(key), now.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            parts += _diff_parts(old, new, f"{prefix}{key}.")
+        elif old != new:
+            parts.append(f"{prefix}{key}: {old!r} (there) != {new!r} (now)")
+    return parts
 
 
 def existing_output_info(
