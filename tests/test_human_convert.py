@@ -1,5 +1,6 @@
 """arvrm-convert-human: dataset contract, skipped clips, resume after a kill, workers, errors."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -28,7 +29,7 @@ def corpus(tmp_path_factory):
 
 
 def _cfg(corpus, output, **overrides) -> ConvertConfig:
-    fields = dict(
+    base = ConvertConfig(
         manifest=corpus["manifest"],
         estimator="precomputed",
         keypoints_dir=corpus["keypoints_dir"],
@@ -38,8 +39,7 @@ def _cfg(corpus, output, **overrides) -> ConvertConfig:
         video=False,  # PNG frames: lossless, so runs can be compared pixel for pixel
         progress=False,
     )
-    fields.update(overrides)
-    return ConvertConfig(**fields)
+    return dataclasses.replace(base, **overrides)
 
 
 @pytest.fixture(scope="module")
