@@ -19,8 +19,11 @@ def run_cli(name: str, *args: str, timeout: int = 600) -> str:
     return output
 
 
-def tiny_policy_args(image_encoder: str, image_size: int = 32) -> list[str]:
-    """--policy.* flags for a CPU-sized ARVRM (tiny random ViT-MAE, MiniLM from its wheel)."""
+def tiny_policy_args(image_encoder: str, image_size: int = 32, human_branch: str = "none") -> list[str]:
+    """--policy.* flags for a CPU-sized ARVRM (tiny random ViT-MAE, MiniLM from its wheel).
+
+    ``human_branch="none"`` (GR-1-style robot training) unless a test gives human data.
+    """
     return [
         "--policy.type=arvrm",
         "--policy.text_encoder=offline:minilm",
@@ -32,7 +35,7 @@ def tiny_policy_args(image_encoder: str, image_size: int = 32) -> list[str]:
         "--policy.history_length=4",
         "--policy.resampler_depth=1",
         "--policy.resampler_num_latents=3",
-        "--policy.human_branch=none",
+        f"--policy.human_branch={human_branch}",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",
     ]
