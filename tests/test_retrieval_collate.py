@@ -97,3 +97,17 @@ def test_collate_attaches_j_windows_with_their_masks(policy, tmp_path):
 def test_collate_refuses_a_policy_without_human_branch(make_policy):
     with pytest.raises(ValueError, match="human_branch"):
         RetrievalCollate(make_policy())
+
+
+def test_ar_and_mean_inference_heads_read_the_retrieved_windows(policy):
+    batch = coloured_window(policy, HUMAN_COLOURS[0], HUMAN_TASKS[0], batch_size=2)
+    steps = [{k: (v[:, t] if torch.is_tensor(v) else v) for k, v in batch.items()} for t in range(3)]
+    actions = {}
+    for head in ("state", "ar", "mean"):
+        policy.config.inference_head = head
+        policy.reset()
+        actions[head] = [policy.select_action(step) for step in steps]
+    for t in range(3):
+        assert actions["ar"][t].shape == (2, 4) and torch.isfinite(actions["ar"][t]).all()
+        assert not torch.allclose(actions["ar"][t], actions["state"][t])
+        torch.testing.assert_close(actions["mean"][t], (actions["ar"][t] + actions["state"][t]) / 2)

@@ -124,6 +124,9 @@ class ARVRMPolicy(PreTrainedPolicy):
         # One entry per past control step: that step's observation tokens, so a step encodes
         # only its new frames instead of re-encoding the whole window (GR-1's reference does).
         self._history: deque[Tensor] = deque(maxlen=self.config.history_length)
+        # Camera 0's frozen global feature per past step: the visual query of retrieval for the
+        # "ar" / "mean" inference heads.
+        self._history_cls: deque[Tensor] = deque(maxlen=self.config.history_length)
 
     def forward(self, batch: dict, reduction: str = "mean") -> tuple[Tensor, dict]:
         """The training loss of the configured stage and its logging metrics.
@@ -209,17 +212,40 @@ class ARVRMPolicy(PreTrainedPolicy):
         if state.ndim != 2:
             raise ValueError(f"`{OBS_STATE}` must be (batch, dim) at inference, got {tuple(state.shape)}.")
         frames = self._camera_frames(batch, has_time=False)  # (B, 1, C, 3, H, W)
-        tokens = self.model.embed_observations(state[:, None], *self._encode_frames(frames))
+        cls, patches = self._encode_frames(frames)
+        tokens = self.model.embed_observations(state[:, None], cls, patches)
         if self._history and self._history[-1].shape[0] != tokens.shape[0]:
             raise ValueError(
                 f"batch size changed from {self._history[-1].shape[0]} to {tokens.shape[0]} within an "
                 "episode; call policy.reset() between episodes."
             )
         self._history.append(tokens[:, 0])
+        self._history_cls.append(cls[:, 0, 0])
         window = torch.stack(list(self._history), dim=1)
         step_valid = torch.ones(window.shape[:2], dtype=torch.bool, device=window.device)
-        act_out = self.model(self._language(batch), window, step_valid)
-        return self.model.predict_actions(act_out[:, -1:])
+        lang = self._language(batch)
+        act_out = self.model(lang, window, step_valid)[:, -1]
+        if self.config.inference_head == "state":
+            return self.model.predict_actions(act_out)[:, None]
+        actions, state_nodes = self.model.state_nodes(act_out)
+        ar_actions = self._analogical_actions(lang, state_nodes)
+        return (ar_actions if self.config.inference_head == "ar" else (actions + ar_actions) / 2)[:, None]
+
+    def _analogical_actions(self, lang: Tensor, state_nodes: Tensor) -> Tensor:
+        """Inference heads "ar"/"mean" (notes A10): the analogical readout of the top-J human
+        windows retrieved for the live instruction and observation history, averaged over j.
+
+        state_nodes (B, S, d) of the current step -> (B, action_dim).
+        """
+        t = self.config.history_length
+        history = torch.stack(list(self._history_cls), dim=1)  # (B, h, D), h <= T
+        pad = t - history.shape[1]
+        query = F.pad(history, (0, 0, pad, 0))  # padded at the start, like a training window
+        valid = (torch.arange(t, device=query.device) >= pad).expand(query.shape[0], t)
+        human = self.human_source().retrieve(lang, query, valid)
+        kpt_out = self._human_window(human)[:, :, -1]  # (B, J, d): the windows' last steps
+        _, keypoint_nodes = self.model.predict_keypoints(kpt_out)
+        return self.model.analogy(keypoint_nodes, state_nodes[:, None]).mean(1)
 
     @torch.no_grad()
     def select_action(self, batch: dict) -> Tensor:
