@@ -1,5 +1,6 @@
 """Retrieval of human windows for robot samples: the collate, and the same inside policy.forward."""
 
+import numpy as np
 import pytest
 import torch
 from conftest import IMAGE_SIZE, random_batch, small_config
@@ -111,3 +112,25 @@ def test_ar_and_mean_inference_heads_read_the_retrieved_windows(policy):
         assert actions["ar"][t].shape == (2, 4) and torch.isfinite(actions["ar"][t]).all()
         assert not torch.allclose(actions["ar"][t], actions["state"][t])
         torch.testing.assert_close(actions["mean"][t], (actions["ar"][t] + actions["state"][t]) / 2)
+
+
+def test_pictures_of_the_map_and_the_retrieved_clips(policy, tmp_path):
+    from PIL import Image
+
+    from lerobot_arvrm.pictures import write_pictures
+
+    make_robot_dataset(tmp_path / "robot", episodes=1, frames=6)
+    policy.save_pretrained(tmp_path / "checkpoint")
+    written = write_pictures(tmp_path / "checkpoint", tmp_path / "pictures", "local/synthetic", tmp_path / "robot")
+    assert [p.name for p in written] == ["analogical_map.png", "retrieval.png"]
+    for path in written:
+        image = np.asarray(Image.open(path).convert("L"))
+        assert image.shape[0] > 200 and image.std() > 10  # drawn, not blank
+
+
+def test_pictures_need_an_ar_checkpoint(make_policy, tmp_path):
+    from lerobot_arvrm.pictures import write_pictures
+
+    make_policy().save_pretrained(tmp_path / "checkpoint")
+    with pytest.raises(SystemExit, match="human_branch='ar'"):
+        write_pictures(tmp_path / "checkpoint", tmp_path / "pictures")
