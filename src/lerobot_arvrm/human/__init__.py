@@ -4,13 +4,18 @@
 * :mod:`.narration`: narrations -> task strings ("#C C picks up a knife" -> "pick up a knife").
 * :mod:`.keypoints`: the canonical hand-keypoint convention and InterHand2.6M conversions.
 * :mod:`.estimators`: the keypoint-estimator interface and precomputed keypoint files.
+* :mod:`.video`: a clip's sampling timestamps and their frames (PyAV).
+* :mod:`.convert` (``arvrm-convert-human``): clips -> a LeRobotDataset of hand-keypoint episodes;
+  :mod:`.view` (``arvrm-view-human``): keypoints drawn over a converted episode.
 
-Pure Python and NumPy: nothing here imports video decoders or pose estimators.
+Importing the package loads Python and NumPy only: video decoders, pose estimators and plotting
+are imported by the functions that use them.
 """
 
 from .clips import ClipWindowRule, HumanClip, SkipReport, read_ego4d, read_manifest
 from .estimators import HandKeypoints, KeypointEstimator, PrecomputedKeypoints
 from .narration import CleanedNarration, clean_narration, lemmatize_verb
+from .video import sample_timestamps
 
 __all__ = [
     "CleanedNarration",
@@ -24,4 +29,5 @@ __all__ = [
     "lemmatize_verb",
     "read_ego4d",
     "read_manifest",
+    "sample_timestamps",
 ]

@@ -54,11 +54,11 @@ from the journal in clip order into ``<work>/dataset`` and renamed to the output
 identical to an uninterrupted run's. A journaled clip is reused only if its video and window are
 unchanged. A kill during the build only restarts the build.
 
-Cost per frame in the work directory: the S x S frame as JPEG, quality 95 (about 10-20 KB at
-S = 224 for camera footage, against 150 KB raw), plus 0.5 KB of keypoints; with ``--no-video`` the
-frames are staged as PNG instead (lossless, as the dataset stores them; about 5x larger). For
-Ego4D's 8M frames that is roughly 100-160 GB, staged until the dataset is written. The video
-dataset's frames are these JPEG frames re-encoded by LeRobot (AV1, whose loss dominates).
+Cost per frame in the work directory: the S x S frame as JPEG, quality 95, plus 0.5 KB of
+keypoints. A 224 x 224 photograph takes 23 KB as JPEG against 78 KB as PNG and 147 KB raw, so
+Ego4D's 8M frames need about 200 GB of staging until the dataset is written. The video dataset's
+frames are these JPEG frames re-encoded by LeRobot (AV1 at crf 30, whose loss dominates). With
+``--no-video`` the frames are staged as PNG (lossless, as the dataset stores them; 3-4x larger).
 """
 
 from __future__ import annotations
@@ -226,14 +226,12 @@ def make_estimator(spec: dict) -> KeypointEstimator:
     settings = {k: v for k, v in spec.items() if k != "name"}
     if spec["name"] == "precomputed":
         return PrecomputedKeypoints(settings["keypoints_dir"], joint_order=settings["joint_order"])
-    try:
-        from .mediapipe_estimator import MediaPipeHandEstimator
-    except ImportError as e:
-        raise ConvertError(
-            f"--estimator mediapipe needs MediaPipe ({e}); install the extra: "
-            "pip install 'lerobot_policy_arvrm[human]'"
-        ) from e
-    return MediaPipeHandEstimator(**settings)
+    from .mediapipe_estimator import MediaPipeHandEstimator  # imports nothing heavy
+
+    try:  # the constructor imports mediapipe and reads the model file
+        return MediaPipeHandEstimator(**settings)
+    except (ImportError, FileNotFoundError) as e:
+        raise ConvertError(f"--estimator mediapipe: {e} (--mediapipe-model FILE)") from e
 
 
 def _estimator_spec(cfg: ConvertConfig) -> dict:
@@ -675,19 +673,11 @@ def _convert_locked(cfg, clips, reader_report, root, work, fp, on_event) -> Conv
         else:
             todo.append(clip)
     resumed = len(clips) - len(todo)
-    # Built here first, so that a missing MediaPipe or a bad model file is reported before any
-    # worker starts (an error inside a pool initializer only says "broken pool").
-    estimator = make_estimator(settings.estimator)
 
     t0 = time.perf_counter()
     bar = _tqdm(cfg.progress, total=len(clips), initial=resumed, desc="clips", unit="clip")
     bar.set_postfix(counts)
-    if cfg.backend == "ray":
-        results = _run_ray(todo, settings, cfg.workers, cfg.ray_address)
-    elif cfg.workers > 1:
-        results = _run_process_pool(todo, settings, cfg.workers)
-    else:
-        results = (convert_clip(clip, estimator, settings) for clip in todo)
+    results = _results(todo, settings, cfg)
     try:
         for entry in results:
             if (
@@ -706,7 +696,7 @@ def _convert_locked(cfg, clips, reader_report, root, work, fp, on_event) -> Conv
             if on_event is not None:
                 on_event("clip", dict(entry))
     finally:
-        results.close()
+        results.close()  # stops the workers of an interrupted run
         bar.close()
         journal.close()
     convert_s = time.perf_counter() - t0
@@ -754,6 +744,25 @@ def _convert_locked(cfg, clips, reader_report, root, work, fp, on_event) -> Conv
     result.clips_run, result.clips_resumed = len(clips) - resumed, resumed
     result.convert_s, result.build_s = convert_s, time.perf_counter() - t1
     return result
+
+
+def _results(
+    todo: list[HumanClip], settings: ClipSettings, cfg: ConvertConfig
+) -> Iterator[dict]:
+    """The journal entries of the clips in ``todo``, from the backend ``cfg`` asks for."""
+    if not todo:
+        return
+    # Built here first, so that a missing MediaPipe or a bad model file is reported before any
+    # worker starts (an error inside a pool initializer only says "broken pool").
+    estimator = make_estimator(settings.estimator)
+    workers = min(cfg.workers, len(todo))
+    if cfg.backend == "ray":
+        yield from _run_ray(todo, settings, workers, cfg.ray_address)
+    elif workers > 1:
+        yield from _run_process_pool(todo, settings, workers)
+    else:
+        for clip in todo:
+            yield convert_clip(clip, estimator, settings)
 
 
 def _count(counts: dict, entry: dict) -> None:

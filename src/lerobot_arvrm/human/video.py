@@ -40,7 +40,7 @@ _SLACK_SEC = 1e-6
 
 
 class VideoReadError(Exception):
-    """A clip's frames cannot be read; ``reason`` is :data:`UNREADABLE` or :data:`PAST_VIDEO_END`."""
+    """Unreadable clip frames; ``reason`` is :data:`UNREADABLE` or :data:`PAST_VIDEO_END`."""
 
     def __init__(self, reason: str, detail: str):
         super().__init__(detail)
