@@ -36,6 +36,8 @@ def tiny_policy_args(image_encoder: str, image_size: int = 32, human_branch: str
         "--policy.resampler_depth=1",
         "--policy.resampler_num_latents=3",
         f"--policy.human_branch={human_branch}",
+        "--policy.keypoint_encoder_channels=[8,16,16]",
+        "--policy.keypoint_encoder_blocks=1",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",
     ]

@@ -56,6 +56,8 @@ def small_config(image_encoder: str, cameras=("observation.images.front",), **ov
         dropout=0.0,
         random_shift_ratio=0.0,
         human_branch="none",
+        keypoint_encoder_channels=(8, 16, 16),
+        keypoint_encoder_blocks=1,
         device="cpu",
         push_to_hub=False,
     )

@@ -107,6 +107,11 @@ class ARVRMConfig(PreTrainedConfig):
     # HandFormer micro-action window (notes A4): the keypoint token of step t reads the w steps
     # ending at t (w = 1 is the paper's literal per-frame HandFormer(k_t); 3 is the option).
     keypoint_window: int = 1
+    # HandFormer's MicroactionEncoder widths of its three stages and MS-TCN blocks per stage
+    # (HandFormer: 64/128/256, 3 blocks). It runs its network on every joint of every hand of every
+    # step, so CPU configurations shrink it (arvrm_small_cpu.json: 16/32/64, 1 block: ~10x faster).
+    keypoint_encoder_channels: tuple[int, int, int] = (64, 128, 256)
+    keypoint_encoder_blocks: int = 3
 
     # --- Stage 2: pretrained weights, human clips, analogical reasoning (notes A8-A11) ----------
     # A stage-1 checkpoint (a `pretrained_model` directory or hub id) whose shared modules

@@ -36,6 +36,8 @@ MATCHING_FIELDS = (
     "resampler_num_latents",
     "resampler_ff_mult",
     "keypoint_window",
+    "keypoint_encoder_channels",
+    "keypoint_encoder_blocks",
     "num_keypoint_nodes",
 )
 
@@ -63,6 +65,11 @@ def _checkpoint_files(path: str) -> tuple[Path, Path]:
         ) from None
 
 
+def _comparable(value):
+    # JSON gives lists where the dataclass default is a tuple.
+    return tuple(value) if isinstance(value, list) else value
+
+
 def load_stage1_weights(model: ARVRM, config: ARVRMConfig) -> dict[str, list[str]]:
     """Copy the stage-1 weights named above into ``model``; returns the loaded/new parameter names."""
     config_file, weights_file = _checkpoint_files(config.stage1_checkpoint)
@@ -75,7 +82,7 @@ def load_stage1_weights(model: ARVRM, config: ARVRMConfig) -> dict[str, list[str
     mismatched = [
         f"{name}: {getattr(stage1, name)!r} in the checkpoint, {getattr(config, name)!r} here"
         for name in MATCHING_FIELDS
-        if getattr(stage1, name) != getattr(config, name)
+        if _comparable(getattr(stage1, name)) != _comparable(getattr(config, name))
     ]
     if mismatched:
         raise ValueError(

@@ -88,7 +88,12 @@ class ARVRM(nn.Module):
 
         # --- keypoint modules
         if config.has_keypoint_modules:
-            self.keypoint_encoder = HandKeypointEncoder(d, window=config.keypoint_window)
+            self.keypoint_encoder = HandKeypointEncoder(
+                d,
+                window=config.keypoint_window,
+                channels=tuple(config.keypoint_encoder_channels),
+                blocks_per_stage=config.keypoint_encoder_blocks,
+            )
             self.keypoint_query = nn.Parameter(torch.randn(1, d) * 0.02)
             self.heads["keypoint"] = KeypointHead(d, config.num_keypoint_nodes)
 
