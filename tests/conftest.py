@@ -167,6 +167,7 @@ def random_human_windows(policy: ARVRMPolicy, batch_size: int, num_windows: int,
         text_embedding=torch.nn.functional.normalize(torch.randn(b, j, policy.text_encoder.out_dim, generator=g), dim=-1),
         next_keypoints=unflat(keypoints[:, 1:]),
         next_present=unflat(present[:, 1:]) & step_valid[..., None],
-        frame_index=torch.arange(b * j).view(b, j),
+        # windows of distinct frames, as a store's windows of one frame index share its keypoints
+        frame_index=(torch.arange(b * j) * (t + 1) + t - 1).view(b, j),
         scores=torch.rand(b, j, generator=g),
     )

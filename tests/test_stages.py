@@ -85,7 +85,7 @@ def test_keypoint_query_reads_only_the_past(tiny_vit_dir):
         frames = b["observation.images.ego"][:, :t, None]
         cls, patches = policy._encode_frames(frames)
         kp, present = b["observation.hand_keypoints"][:, :t], b["observation.hand_present"][:, :t] > 0.5
-        tokens = policy.model.embed_human_observations(kp, present, cls, patches)
+        tokens = policy.model.embed_human_observations(policy.model.encode_keypoints(kp, present), cls, patches)
         out = policy.model.forward_human(policy._language(b), tokens, torch.ones(2, t, dtype=torch.bool))
         return policy.model.predict_keypoints(out)[0]
 
@@ -182,3 +182,12 @@ def test_stage_two_checkpoint_acts_without_human_data_or_stage_one(tiny_vit_dir,
     step = {k: (v[:, 0] if torch.is_tensor(v) else v) for k, v in random_batch(loaded.config, 2).items()}
     policy.reset(), loaded.reset()
     torch.testing.assert_close(loaded.select_action(step), policy.select_action(step))
+
+
+def test_cached_frozen_keypoint_tokens_equal_the_encoder(tiny_vit_dir, stage1_dir, tmp_path):
+    cached = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path).eval()  # frozen: tokens cached per frame
+    direct = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, freeze_keypoint_modules=False).eval()
+    batch = with_human_windows(cached)
+    first = cached.forward(batch)[0]
+    torch.testing.assert_close(cached.forward(batch)[0], first)  # served from the cache
+    torch.testing.assert_close(direct.forward(batch)[0], first)

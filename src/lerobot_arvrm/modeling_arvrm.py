@@ -83,6 +83,7 @@ class ARVRMPolicy(PreTrainedPolicy):
                 load_stage1_weights(self.model, config)
         self._freeze_modules()
         self._human_source = None  # retrieval over the human dataset, opened on first use
+        self._keypoint_tokens: dict[int, Tensor] = {}  # frozen keypoint token per human frame
         self.reset()
 
     @classmethod
@@ -194,7 +195,11 @@ class ARVRMPolicy(PreTrainedPolicy):
         if self.training and self.config.random_shift_ratio > 0:
             frames = random_shift(frames, self.config.random_shift_ratio)
         cls, patches = self._encode_frames(frames, step_valid, self._window_frame_ids(batch, t))
-        tokens = self.model.embed_human_observations(keypoints[:, :t], present[:, :t], cls, patches)
+        # Padded steps carry LeRobot's copy of an edge frame: mark their hands absent.
+        inputs_present = present[:, :t] & step_valid[..., None]
+        tokens = self.model.embed_human_observations(
+            self.model.encode_keypoints(keypoints[:, :t], inputs_present), cls, patches
+        )
         kpt_out = self.model.forward_human(self._language(batch), tokens, step_valid)
         pred, _ = self.model.predict_keypoints(kpt_out)
         target_mask = present[:, 1:] & (step_valid & ~pad[:, 1:])[..., None]
@@ -281,9 +286,37 @@ class ARVRMPolicy(PreTrainedPolicy):
         """KPT outputs (B, J, T, d) of the retrieved human windows."""
         b, j, t = human.step_valid.shape
         flat = human.flatten()
-        tokens = self.model.embed_human_observations(flat.keypoints, flat.present, flat.cls, flat.patches)
+        if self._frozen_keypoint_encoder and self.config.keypoint_window == 1:
+            keypoint_tokens = self._cached_keypoint_tokens(flat)
+        else:
+            keypoint_tokens = self.model.encode_keypoints(flat.keypoints, flat.present)
+        tokens = self.model.embed_human_observations(keypoint_tokens, flat.cls, flat.patches)
         lang = flat.text_embedding.to(self.model.embed_lang.weight.dtype)
         return self.model.forward_human(lang, tokens, flat.step_valid).view(b, j, t, -1)
+
+    @torch.no_grad()
+    def _cached_keypoint_tokens(self, flat: HumanWindows) -> Tensor:
+        """Keypoint tokens (N, T, d) of flattened human windows, each human frame encoded once.
+
+        Valid only for a frozen encoder (eval mode, fixed weights) with window 1: a frame's token
+        then depends on that frame alone, so it is computed the first time the frame is retrieved
+        and reused (HandFormer is the costliest part of a human window on a CPU). Padded steps
+        share the no-hand token (key -1).
+        """
+        n, t = flat.step_valid.shape
+        frame_ids = flat.frame_index[:, None] - torch.arange(t - 1, -1, -1, device=flat.frame_index.device)
+        keys = torch.where(flat.step_valid, frame_ids, -1).flatten()
+        unique, first_row, inverse = _unique_with_first_row(keys)
+        missing = [i for i, key in enumerate(unique.tolist()) if key not in self._keypoint_tokens]
+        if missing:
+            rows = first_row[missing]
+            keypoints = flat.keypoints.flatten(0, 1)[rows][:, None]
+            present = (flat.present & flat.step_valid[..., None]).flatten(0, 1)[rows][:, None]
+            computed = self.model.encode_keypoints(keypoints, present)[:, 0]
+            for i, token in zip(missing, computed, strict=True):
+                self._keypoint_tokens[int(unique[i])] = token
+        table = torch.stack([self._keypoint_tokens[key] for key in unique.tolist()])
+        return table[inverse].view(n, t, -1)
 
     @torch.no_grad()
     def retrieve_human_windows(self, batch: dict) -> HumanWindows:
@@ -437,6 +470,15 @@ class ARVRMPolicy(PreTrainedPolicy):
                 f"{'...' if len(unexpected) > 8 else ''}. Was it saved with a different config.json?"
             )
         return model
+
+
+def _unique_with_first_row(keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Sorted unique values of 1-D ``keys``, the first position of each, and the inverse map."""
+    unique, inverse = torch.unique(keys, return_inverse=True)
+    positions = torch.arange(len(keys), device=keys.device)
+    first_row = torch.full((len(unique),), len(keys), dtype=torch.long, device=keys.device)
+    first_row.scatter_reduce_(0, inverse, positions, reduce="amin")
+    return unique, first_row, inverse
 
 
 def _masked_mean(values: Tensor, weight: Tensor, reduction: str, over: tuple[int, ...] | None = None) -> Tensor:

@@ -153,20 +153,23 @@ class ARVRM(nn.Module):
             state_tok = self.embed_state(self.embed_arm_state(state))
         return torch.cat([state_tok.unsqueeze(2), self.embed_cameras(cls, patches)], dim=2)
 
+    def encode_keypoints(self, keypoints: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+        """HandFormer keypoint tokens: keypoints (B, T, 2, 21, 3), present (B, T, 2) -> (B, T, d)."""
+        return self.keypoint_encoder(keypoints, present)
+
     def embed_human_observations(
-        self, keypoints: torch.Tensor, present: torch.Tensor, cls: torch.Tensor, patches: torch.Tensor
+        self, keypoint_tokens: torch.Tensor, cls: torch.Tensor, patches: torch.Tensor
     ) -> torch.Tensor:
         """Human observation tokens: the keypoint token takes the state slot (notes A2).
 
         Args:
-            keypoints: (B, T, 2, 21, 3) canonical hand keypoints; present: (B, T, 2).
+            keypoint_tokens: (B, T, d) from ``encode_keypoints``.
             cls: (B, T, 1, D_img), patches: (B, T, 1, P, D_img): the egocentric camera, which uses
                 camera 0's projections.
         Returns:
             (B, T, 1 + M + 1, d).
         """
-        kpt_tok = self.keypoint_encoder(keypoints, present)
-        return torch.cat([kpt_tok.unsqueeze(2), self.embed_cameras(cls, patches)], dim=2)
+        return torch.cat([keypoint_tokens.unsqueeze(2), self.embed_cameras(cls, patches)], dim=2)
 
     # ------------------------------------------------------------------ transformer
     def run(self, lang: torch.Tensor, obs_tokens: torch.Tensor, step_valid: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
