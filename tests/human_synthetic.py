@@ -128,6 +128,8 @@ def assert_same_dataset(a: Path, b: Path, repo_id: str) -> None:
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_arvrm.resumable import fingerprint_diff
+
     da, db = LeRobotDataset(repo_id, root=a), LeRobotDataset(repo_id, root=b)
     assert da.num_episodes == db.num_episodes and len(da) == len(db)
     for i in range(len(da)):
@@ -139,6 +141,6 @@ def assert_same_dataset(a: Path, b: Path, repo_id: str) -> None:
             else:
                 assert x[key] == y[key], (i, key)
     for name in ("info.json", "stats.json", "arvrm_human.json"):
-        assert json.loads((a / "meta" / name).read_text()) == json.loads(
-            (b / "meta" / name).read_text()
-        ), name
+        meta_a = json.loads((a / "meta" / name).read_text())
+        meta_b = json.loads((b / "meta" / name).read_text())
+        assert meta_a == meta_b, f"{name}: {fingerprint_diff(meta_a, meta_b)}"

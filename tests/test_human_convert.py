@@ -239,8 +239,47 @@ def test_bad_inputs_name_the_file_and_the_fix(corpus, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_ray_backend_equals_local(corpus, reference, tmp_path):
+def test_sigkill_of_a_ray_run_then_resume_gives_identical_dataset(corpus, reference, tmp_path):
+    """The CLI with --backend ray, SIGKILLed once clips are journaled, then rerun: same dataset.
+
+    Workers and backend are not part of the run's fingerprint, so the rerun finishes with the
+    local backend; the clips Ray converted must therefore equal the local ones.
+    """
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
     pytest.importorskip("ray.data")
     root = tmp_path / "ds"
-    convert(_cfg(corpus, root, backend="ray", workers=2))
+    journal = tmp_path / ".ds.convert-work" / "journal.jsonl"
+    args = [
+        sys.executable, "-m", "lerobot_arvrm.human.convert", "--manifest", str(corpus["manifest"]),
+        "--estimator", "precomputed", "--keypoints-dir", str(corpus["keypoints_dir"]),
+        "--output", str(root), "--repo-id", REPO, "--resolution", str(RES), "--no-video",
+        "--no-progress",
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        [*args, "--backend", "ray", "--workers", "2"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            if journal.exists() and journal.read_text().count("\n") >= 1:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the conversion ended before it could be killed"
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert not root.exists()
+    rerun = subprocess.run(args, capture_output=True, text=True, check=False)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "from the journal" in rerun.stdout
     assert_same_dataset(reference[0], root, REPO)

@@ -74,7 +74,9 @@ def read_frames_at(path: str | Path, timestamps: np.ndarray) -> np.ndarray:
             stream = container.streams.video[0]
             return _decode_at(container, stream, timestamps, path)
     except av.FFmpegError as e:
-        raise VideoReadError(UNREADABLE, f"{path}: {e}") from e
+        # strerror only: str(e) appends FFmpeg's last log line when av logging is on, and the
+        # detail must not depend on the process's logging set-up (runs are compared exactly)
+        raise VideoReadError(UNREADABLE, f"{path}: {e.strerror}") from e
 
 
 def _decode_at(container, stream, timestamps: np.ndarray, path) -> np.ndarray:
