@@ -64,8 +64,10 @@ MANIFEST_CLIPS = [
     ("c3", "videos/v1.mp4", 0.5, 2.5, "close the drawer", "none"),
     ("c4", "videos/v1.mp4", 1.0, 3.4, "#C C puts the cup on the table", "some"),
     ("c5", "videos/missing.mp4", 0.0, 2.0, "stir the soup", "all"),
+    ("c6", "videos/v1.mp4", 3.0, 5.0, "wash the cup", "all"),
 ]
-CONVERTED = ["c0", "c1", "c4"]  # c2: video_unreadable, c3: no_hands, c5: video_missing (reader)
+# c2: video_unreadable, c3: no_hands, c5: video_missing (the reader's), c6: window_past_video_end
+CONVERTED = ["c0", "c1", "c4"]
 TASKS = {"c0": "pick up the cup", "c1": "open the drawer", "c4": "put the cup on the table"}
 
 

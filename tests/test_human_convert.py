@@ -59,7 +59,7 @@ def _episodes(ds):
 
 def test_dataset_contract(corpus, reference):
     root, result = reference
-    assert (result.num_episodes, result.clips_requested) == (3, 5)
+    assert (result.num_episodes, result.clips_requested) == (3, 6)
     assert not (root.parent / f".{root.name}.convert-work").exists()
     ds = LeRobotDataset(REPO, root=root)
     assert ds.meta.fps == 3 and ds.meta.robot_type == "human" and ds.num_episodes == 3
@@ -94,6 +94,7 @@ def test_dataset_contract(corpus, reference):
         "video_unreadable": 1,
         "no_hands": 1,
         "video_missing": 1,
+        "window_past_video_end": 1,
     }
     assert reasons["video_unreadable"]["examples"][0].startswith("c2: ")
     assert reasons["no_hands"]["examples"] == ["c3: hands in 0/6 frames"]
@@ -153,7 +154,7 @@ def test_resume_after_kill_gives_identical_dataset(corpus, reference, tmp_path):
     assert not root.exists() and (work / "dataset").exists()
 
     result = convert(_cfg(corpus, root))
-    assert (result.clips_run, result.clips_resumed) == (0, 5)
+    assert (result.clips_run, result.clips_resumed) == (0, 6)
     assert not work.exists()
     assert_same_dataset(reference[0], root, REPO)
 

@@ -88,8 +88,15 @@ from ..resumable import (
     quiet_dataset_writing,
     quiet_video_encoders,
 )
-from .clips import ClipWindowRule, HumanClip, SkipReport, read_ego4d, read_manifest
-from .estimators import KeypointEstimator, PrecomputedKeypoints
+from .clips import (
+    BOUNDARY_MODES,
+    ClipWindowRule,
+    HumanClip,
+    SkipReport,
+    read_ego4d,
+    read_manifest,
+)
+from .estimators import JOINT_ORDERS, KeypointEstimator, PrecomputedKeypoints
 from .keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, HANDS, NUM_HANDS, NUM_JOINTS
 from .video import VideoReadError, read_frames_at, resize_frames, sample_timestamps
 
@@ -158,7 +165,7 @@ class ConvertConfig:
     min_presence_confidence: float = 0.5
     min_tracking_confidence: float = 0.5
     mirrored: bool = False
-    """The videos are mirrored (selfie view): swap MediaPipe's handedness."""
+    """The videos are mirrored (selfie view), as MediaPipe's handedness labels assume."""
     fps: int = 3
     resolution: int = 224
     min_detection_rate: float = 0.5
@@ -746,9 +753,7 @@ def _convert_locked(cfg, clips, reader_report, root, work, fp, on_event) -> Conv
     return result
 
 
-def _results(
-    todo: list[HumanClip], settings: ClipSettings, cfg: ConvertConfig
-) -> Iterator[dict]:
+def _results(todo: list[HumanClip], settings: ClipSettings, cfg: ConvertConfig) -> Iterator[dict]:
     """The journal entries of the clips in ``todo``, from the backend ``cfg`` asks for."""
     if not todo:
         return
@@ -881,7 +886,7 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument(
         "--window-after", type=float, default=d.window_after, help="s after the narration"
     )
-    source.add_argument("--window-boundary", choices=("clip", "shift"), default=d.window_boundary)
+    source.add_argument("--window-boundary", choices=BOUNDARY_MODES, default=d.window_boundary)
     source.add_argument("--min-clip-duration", type=float, default=d.min_clip_duration)
 
     out = p.add_argument_group("output")
@@ -908,12 +913,13 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--estimator", choices=ESTIMATORS, default=d.estimator)
     est.add_argument("--keypoints-dir", help="precomputed: directory of <clip_id>.npz files")
     est.add_argument(
-        "--keypoints-joint-order", choices=("mediapipe", "interhand"), default="mediapipe"
+        "--keypoints-joint-order", choices=JOINT_ORDERS, default=d.keypoints_joint_order
     )
     est.add_argument("--mediapipe-model", help="hand_landmarker.task (default: from its wheel)")
-    for name in ("detection", "presence", "tracking"):
-        est.add_argument(f"--min-{name}-confidence", type=float, default=0.5)
-    est.add_argument("--mirrored", action="store_true", help="selfie-view videos")
+    est.add_argument("--min-detection-confidence", type=float, default=d.min_detection_confidence)
+    est.add_argument("--min-presence-confidence", type=float, default=d.min_presence_confidence)
+    est.add_argument("--min-tracking-confidence", type=float, default=d.min_tracking_confidence)
+    est.add_argument("--mirrored", action="store_true", help="selfie-view (mirrored) videos")
 
     scale = p.add_argument_group("scale")
     scale.add_argument("--workers", type=int, default=d.workers, help="processes / Ray actors")
