@@ -1,0 +1,163 @@
+"""Stage-2 training throughput with retrieval of human windows on and off, side by side.
+
+Rows (same robot batches, same model size, one process):
+
+* ``off``: ``human_branch=none`` (GR-1-style robot training): the reference.
+* ``replay`` / ``ar``: the policy retrieves the top-J human windows of every robot sample inside
+  ``forward`` (as in lerobot-train) from the feature store and runs them through the transformer.
+* the retrieval alone (search + gathering the windows from the store), per batch;
+* the reference for the store: producing the same windows without it, by decoding the human
+  frames from the LeRobotDataset and running the frozen image encoder on them, per batch.
+
+Each row first runs its batches once (filling the frame-feature caches, as an epoch of training
+does), then times a second pass. Forward + backward + AdamW step; samples/s = batch x steps / s.
+
+    .venv/bin/python benchmarks/bench_train_throughput.py --robot-root outputs/demo/robot \\
+        --human-root outputs/demo/human
+
+(``make demo`` makes both datasets.) Writes ``benchmarks/results/train_throughput.{md,json}``.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+CONFIG = Path(__file__).parents[1] / "configs" / "policy" / "arvrm_small_cpu.json"
+
+
+def make_policy(branch: str, meta, args):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_arvrm import ARVRMPolicy
+
+    fields = json.loads(CONFIG.read_text())["policy"]
+    fields.pop("type")
+    fields.update(human_branch=branch, human_root=str(args.human_root), human_repo_id=args.human_repo_id,
+                  num_retrieved=args.num_retrieved)  # fmt: skip
+    config = PreTrainedConfig.get_choice_class("arvrm")(**fields)
+    features = dataset_to_policy_features(meta.features)
+    config.output_features = {k: v for k, v in features.items() if k == "action"}
+    config.input_features = {k: v for k, v in features.items() if k != "action"}
+    torch.manual_seed(0)
+    return ARVRMPolicy(config).train()
+
+
+def robot_batches(policy, args) -> list[dict]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_arvrm.processor_arvrm import make_arvrm_pre_post_processors
+
+    meta_fps = LeRobotDataset(args.robot_repo_id, root=args.robot_root).meta.fps
+    deltas = [i / meta_fps for i in policy.config.observation_delta_indices]
+    keys = [*policy.config.image_features, "observation.state", "action"]
+    dataset = LeRobotDataset(args.robot_repo_id, root=args.robot_root, delta_timestamps={k: deltas for k in keys})
+    preprocessor, _ = make_arvrm_pre_post_processors(policy.config, dataset.meta.stats)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=True, generator=torch.Generator().manual_seed(0))
+    batches = []
+    for batch in loader:
+        batches.append(preprocessor(batch))
+        if len(batches) == args.steps:
+            return batches
+    raise SystemExit(f"the robot dataset gives only {len(batches)} batches of {args.batch_size}; lower --steps")
+
+
+def time_training(policy, batches) -> float:
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
+
+    def one_pass():
+        for batch in batches:
+            loss, _ = policy.forward(batch)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+
+    one_pass()  # warm-up: fills the frame-feature caches, builds the store / index
+    start = time.perf_counter()
+    one_pass()
+    return time.perf_counter() - start
+
+
+def time_retrieval(policy, batches, args) -> tuple[float, float]:
+    """Seconds per batch of (search + gather from the store, decode + encode instead of the store)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    human = LeRobotDataset(args.human_repo_id, root=args.human_root)
+    camera = human.meta.camera_keys[0]
+    retrieval, without_store = 0.0, 0.0
+    for batch in batches:
+        start = time.perf_counter()
+        windows = policy.retrieve_human_windows(batch)
+        retrieval += time.perf_counter() - start
+        start = time.perf_counter()
+        t = windows.step_valid.shape[-1]
+        ids = windows.frame_index.flatten()[:, None] - torch.arange(t - 1, -1, -1)
+        ids = ids[windows.step_valid.flatten(0, 1)]
+        frames = torch.stack([human[int(i)][camera] for i in ids])
+        with torch.no_grad():
+            policy.image_encoder(frames)
+        without_store += time.perf_counter() - start
+    return retrieval / len(batches), without_store / len(batches)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--robot-repo-id", default="local/arvrm_demo")
+    parser.add_argument("--robot-root", type=Path, default=Path("outputs/demo/robot"))
+    parser.add_argument("--human-repo-id", default="local/arvrm_demo_human")
+    parser.add_argument("--human-root", type=Path, default=Path("outputs/demo/human"))
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--num-retrieved", type=int, default=2)
+    args = parser.parse_args()
+    for root in (args.robot_root, args.human_root):
+        if not (root / "meta" / "info.json").is_file():
+            raise SystemExit(f"{root}: no LeRobotDataset; run `make demo` first (it writes both datasets)")
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata(args.robot_repo_id, root=args.robot_root)
+    rows = {}
+    batches = None
+    for branch in ("none", "replay", "ar"):
+        policy = make_policy(branch, meta, args)
+        if batches is None:
+            batches = robot_batches(policy, args)
+        seconds = time_training(policy, batches)
+        rows[branch] = {"seconds": seconds, "samples_per_s": args.batch_size * len(batches) / seconds}
+        if branch == "ar":
+            rows["retrieval_s_per_batch"], rows["decode_encode_s_per_batch"] = time_retrieval(policy, batches, args)
+        print(branch, rows[branch], flush=True)
+
+    off = rows["none"]["samples_per_s"]
+    lines = [
+        f"# Stage-2 training throughput, retrieval on vs off ({torch.get_num_threads()} threads, CPU)",
+        "",
+        f"`{' '.join(['benchmarks/bench_train_throughput.py', *sys.argv[1:]])}`; batch {args.batch_size}, "
+        f"{len(batches)} timed steps after a warm-up pass, J = {args.num_retrieved}, configs/policy/arvrm_small_cpu.json.",
+        "",
+        "| human_branch | samples/s | vs off |",
+        "|---|---:|---:|",
+        *(f"| {b} | {rows[b]['samples_per_s']:.2f} | {rows[b]['samples_per_s'] / off:.2f}x |" for b in ("none", "replay", "ar")),
+        "",
+        f"Retrieval alone (search + gather from the feature store): {rows['retrieval_s_per_batch'] * 1000:.1f} ms per batch.",
+        f"The same windows without the store (decode the human frames + frozen image encoder): "
+        f"{rows['decode_encode_s_per_batch'] * 1000:.0f} ms per batch.",
+        "",
+    ]
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "train_throughput.md").write_text("\n".join(lines))
+    (RESULTS / "train_throughput.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, **rows}, indent=2))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

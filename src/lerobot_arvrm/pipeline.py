@@ -1,0 +1,169 @@
+"""The steps of AR-VRM's whole method, each one of the package's or LeRobot's own commands.
+
+Used by the main job (``arvrm-demo``) and by the ablation experiment (``examples/``). Every step
+prints its command before it runs it, so a run doubles as a recipe, and every step is resumable:
+it is skipped when its output is complete, the data commands resume from their journals and
+training resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SMALL_CPU_CONFIG = REPO_ROOT / "configs" / "policy" / "arvrm_small_cpu.json"
+_LOG_LINE = re.compile(r"step:(\S+) .*?loss:(\S+)(.*)")
+_METRIC = re.compile(r"(\w+):(-?[\d.]+(?:e-?\d+)?)")
+
+
+def bin_path(name: str) -> str:
+    """A console script of this environment (the venv's, even when it is not on PATH)."""
+    return str(Path(sys.executable).parent / name)
+
+
+def run(cmd: list[str], log: Path | None = None) -> None:
+    """Run ``cmd``, streaming its output; with ``log``, also append the output to that file."""
+    print("\n$ " + shlex.join(cmd), flush=True)
+    if log is None:
+        subprocess.run(cmd, check=True)
+        return
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as sink:
+        sink.write("$ " + shlex.join(cmd) + "\n")
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        for line in proc.stdout:
+            sys.stdout.write(line)
+            sink.write(line)
+        if proc.wait() != 0:
+            raise subprocess.CalledProcessError(proc.returncode, cmd)
+
+
+def trained_steps(train_dir: Path) -> int:
+    step_file = train_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
+    return json.loads(step_file.read_text())["step"] if step_file.exists() else 0
+
+
+def checkpoint_of(train_dir: Path) -> Path:
+    return train_dir / "checkpoints" / "last" / "pretrained_model"
+
+
+def train(
+    train_dir: Path,
+    steps: int,
+    args: list[str],
+    config: Path = SMALL_CPU_CONFIG,
+) -> Path:
+    """``lerobot-train --config_path=config <args>`` into ``train_dir``, resumed if interrupted.
+
+    Returns the last checkpoint's ``pretrained_model`` directory. The output is logged to
+    ``train_dir/../<name>.log`` (outside ``train_dir``, which lerobot-train wants to create).
+    """
+    log = train_dir.parent / f"{train_dir.name}.log"
+    done = trained_steps(train_dir)
+    if done >= steps:
+        print(f"\n{train_dir.name}: already trained ({done} steps)")
+    elif done == 0:
+        shutil.rmtree(train_dir, ignore_errors=True)  # a run killed before its first checkpoint
+        log.unlink(missing_ok=True)
+        run(
+            [bin_path("lerobot-train"), f"--config_path={config}", f"--output_dir={train_dir}", f"--steps={steps}",
+             f"--save_freq={max(1, steps // 4)}", *args],
+            log,
+        )  # fmt: skip
+    else:
+        last = checkpoint_of(train_dir) / "train_config.json"
+        run([bin_path("lerobot-train"), f"--config_path={last}", "--resume=true", f"--steps={steps}"], log)
+    return checkpoint_of(train_dir)
+
+
+def evaluate(
+    checkpoint: Path, eval_dir: Path, tasks: str, episodes: int, resolution: int, seed: int = 1000, reuse: bool = False
+) -> dict:
+    """``lerobot-eval`` on ``arvrm_metaworld``; returns its eval_info.json.
+
+    With ``reuse``, an eval_info.json written after the checkpoint was saved is returned as it
+    is (a rerun of a long experiment does not evaluate finished rows again).
+    """
+    info = eval_dir / "eval_info.json"
+    if reuse and info.is_file() and info.stat().st_mtime > (checkpoint / "model.safetensors").stat().st_mtime:
+        print(f"\n{eval_dir.name}: reusing {info}")
+        return json.loads(info.read_text())
+    shutil.rmtree(eval_dir, ignore_errors=True)
+    run([
+        bin_path("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
+        f"--env.observation_height={resolution}", f"--env.observation_width={resolution}",
+        f"--eval.n_episodes={episodes}", "--eval.batch_size=1", "--policy.device=cpu", f"--seed={seed}",
+        f"--output_dir={eval_dir}",
+    ])  # fmt: skip
+    return json.loads((eval_dir / "eval_info.json").read_text())
+
+
+def parse_train_log(log: Path) -> list[dict[str, float]]:
+    """lerobot-train's periodic log lines -> [{"step": ..., "loss": ..., "l_state": ..., ...}].
+
+    A resumed run repeats no step (it continues after its checkpoint); a rerun after a crash
+    may log a step twice, the later one wins.
+    """
+    rows: dict[int, dict[str, float]] = {}
+    for line in log.read_text().splitlines() if log.is_file() else []:
+        match = _LOG_LINE.search(line)
+        if not match:
+            continue
+        step = _parse_count(match.group(1))
+        row = {"step": step, "loss": float(match.group(2))}
+        row.update({k: float(v) for k, v in _METRIC.findall(match.group(3)) if k not in ("smpl", "ep", "epch")})
+        rows[step] = row
+    return [rows[s] for s in sorted(rows)]
+
+
+def _parse_count(text: str) -> int:
+    # LeRobot abbreviates large counts: 1K, 2.5M.
+    scale = {"K": 1e3, "M": 1e6, "B": 1e9}.get(text[-1], 1)
+    return int(round(float(text[:-1] if scale != 1 else text) * scale))
+
+
+def plot_losses(curves: dict[str, list[dict[str, float]]], path: Path, metrics: tuple[str, ...]) -> None:
+    """One panel per metric, one line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [m for m in metrics if any(m in row for rows in curves.values() for row in rows)]
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.2), squeeze=False)
+    for ax, metric in zip(axes[0], shown, strict=True):
+        for name, rows in curves.items():
+            points = [(r["step"], r[metric]) for r in rows if metric in r]
+            if points:
+                ax.plot(*zip(*points, strict=True), label=name, linewidth=1.2)
+        ax.set_title(metric)
+        ax.set_xlabel("step")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def success_table(results: dict[str, dict]) -> str:
+    """Markdown: mean and per-task success of each run's eval_info.json."""
+    tasks = sorted({task for info in results.values() for task in info["per_group"]})
+    lines = [
+        "| run | mean success | " + " | ".join(tasks) + " | eval episodes |",
+        "|---|---:|" + "---:|" * len(tasks) + "---:|",
+    ]
+    for name, info in results.items():
+        groups = info["per_group"]
+        cells = [
+            f"{groups[t]['pc_success']:.1f}% ({groups[t]['n_episodes']})" if t in groups else "-" for t in tasks
+        ]
+        overall = info["overall"]
+        lines.append(f"| {name} | {overall['pc_success']:.1f}% | " + " | ".join(cells) + f" | {overall['n_episodes']} |")
+    return "\n".join(lines)

@@ -1,0 +1,40 @@
+"""The main job's helpers: lerobot-train log parsing, the success table, the loss plot."""
+
+from lerobot_arvrm.pipeline import parse_train_log, plot_losses, success_table
+
+LOG = """$ lerobot-train --config_path=x
+INFO 2026-12-14 22:51:55 ot_train.py:641 step:1 smpl:2 ep:0 epch:0.08 loss:1.705 grdn:4.902 lr:8.6e-06 updt_s:0.878 data_s:0.153 smp/s:2 l_state:0.572 l_ar:1.133 alpha:0.500
+Training:  50%|#####     | 2/4 [00:01<00:01,  1.23step/s]INFO 2026-12-14 22:51:56 ot_train.py:641 step:2 smpl:4 ep:0 epch:0.17 loss:1.557 grdn:1.427 lr:5.1e-06 l_state:0.540 l_ar:1.017 alpha:0.498
+$ lerobot-train --config_path=y --resume=true
+INFO 2026-12-14 22:53:00 ot_train.py:641 step:2K smpl:16K ep:3 epch:1.2 loss:0.9 l_state:0.4 l_ar:0.5
+"""
+
+
+def test_train_log_rows_keep_every_metric_per_step(tmp_path):
+    log = tmp_path / "stage2.log"
+    log.write_text(LOG)
+    rows = parse_train_log(log)
+    assert [r["step"] for r in rows] == [1, 2, 2000]
+    assert rows[0]["l_ar"] == 1.133 and rows[1]["alpha"] == 0.498 and rows[0]["lr"] == 8.6e-06
+    assert rows[2]["loss"] == 0.9 and "smpl" not in rows[2]
+    assert parse_train_log(tmp_path / "missing.log") == []
+
+
+def test_success_table_lists_each_task_with_its_episodes():
+    info = lambda per_task: {  # noqa: E731
+        "per_group": {t: {"pc_success": s, "n_episodes": n} for t, (s, n) in per_task.items()},
+        "overall": {"pc_success": sum(s * n for s, n in per_task.values()) / sum(n for _, n in per_task.values()),
+                    "n_episodes": sum(n for _, n in per_task.values())},
+    }
+    table = success_table({"a": info({"reach-v3": (100.0, 3), "push-v3": (0.0, 3)}), "b": info({"reach-v3": (33.3, 3)})})
+    lines = table.splitlines()
+    assert lines[0] == "| run | mean success | push-v3 | reach-v3 | eval episodes |"
+    assert lines[2] == "| a | 50.0% | 0.0% (3) | 100.0% (3) | 6 |"
+    assert lines[3] == "| b | 33.3% | - | 33.3% (3) | 3 |"
+
+
+def test_loss_plot_is_written(tmp_path):
+    log = tmp_path / "stage2.log"
+    log.write_text(LOG)
+    plot_losses({"AR": parse_train_log(log)}, tmp_path / "loss.png", ("l_state", "l_ar", "l_kpt"))
+    assert (tmp_path / "loss.png").stat().st_size > 5000
