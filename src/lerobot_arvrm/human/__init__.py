@@ -14,6 +14,7 @@ are imported by the functions that use them.
 
 from .clips import ClipWindowRule, HumanClip, SkipReport, read_ego4d, read_manifest
 from .estimators import HandKeypoints, KeypointEstimator, PrecomputedKeypoints
+from .mediapipe_estimator import MediaPipeHandEstimator
 from .narration import CleanedNarration, clean_narration, lemmatize_verb
 from .video import sample_timestamps
 
@@ -23,6 +24,7 @@ __all__ = [
     "HandKeypoints",
     "HumanClip",
     "KeypointEstimator",
+    "MediaPipeHandEstimator",
     "PrecomputedKeypoints",
     "SkipReport",
     "clean_narration",

@@ -1,0 +1,27 @@
+"""An offline egocentric hand-video corpus in Ego4D's layout, with exact keypoints (MuJoCo).
+
+* :mod:`.hand`: the procedural human hand (MJCF, 20 joints, 21 keypoint sites) and its arm.
+* :mod:`.scenes`: tasks, objects, scripted actions, narrations; :func:`draw_video_spec`.
+* :mod:`.render`: :class:`VideoRenderer`, frames and ground truth of one video.
+* :mod:`.generate`: the ``arvrm-make-human-corpus`` command (layout in its docstring).
+
+Importing this package imports NumPy only; MuJoCo and PyAV are imported when rendering.
+"""
+
+from .generate import CorpusConfig, CorpusError, CorpusResult, generate
+from .render import FrameTruth, VideoRenderer
+from .scenes import MT10_TASKS, TASKS, VideoSpec, draw_video_spec, is_dropped_narration
+
+__all__ = [
+    "MT10_TASKS",
+    "TASKS",
+    "CorpusConfig",
+    "CorpusError",
+    "CorpusResult",
+    "FrameTruth",
+    "VideoRenderer",
+    "VideoSpec",
+    "draw_video_spec",
+    "generate",
+    "is_dropped_narration",
+]
