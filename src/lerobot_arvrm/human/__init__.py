@@ -3,10 +3,13 @@
 * :mod:`.clips`: clip readers (Ego4D layout, CSV/JSONL manifests) -> ``HumanClip`` + ``SkipReport``.
 * :mod:`.narration`: narrations -> task strings ("#C C picks up a knife" -> "pick up a knife").
 * :mod:`.keypoints`: the canonical hand-keypoint convention and InterHand2.6M conversions.
-* :mod:`.estimators`: the keypoint-estimator interface and precomputed keypoint files.
+* :mod:`.estimators`: the keypoint-estimator interface and precomputed keypoint files;
+  :mod:`.mediapipe_estimator`: :class:`MediaPipeHandEstimator` (MediaPipe HandLandmarker).
 * :mod:`.video`: a clip's sampling timestamps and their frames (PyAV).
 * :mod:`.convert` (``arvrm-convert-human``): clips -> a LeRobotDataset of hand-keypoint episodes;
   :mod:`.view` (``arvrm-view-human``): keypoints drawn over a converted episode.
+* :mod:`.corpus` (``arvrm-make-human-corpus``, import it explicitly): an offline Ego4D-layout
+  corpus of rendered egocentric hand videos with exact keypoints (MuJoCo).
 
 Importing the package loads Python and NumPy only: video decoders, pose estimators and plotting
 are imported by the functions that use them.

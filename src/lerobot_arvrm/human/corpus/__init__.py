@@ -8,7 +8,7 @@
 Importing this package imports NumPy only; MuJoCo and PyAV are imported when rendering.
 """
 
-from .generate import CorpusConfig, CorpusError, CorpusResult, generate
+from .generate import CorpusConfig, CorpusError, CorpusResult, make_corpus
 from .render import FrameTruth, VideoRenderer
 from .scenes import MT10_TASKS, TASKS, VideoSpec, draw_video_spec, is_dropped_narration
 
@@ -22,6 +22,6 @@ __all__ = [
     "VideoRenderer",
     "VideoSpec",
     "draw_video_spec",
-    "generate",
     "is_dropped_narration",
+    "make_corpus",
 ]

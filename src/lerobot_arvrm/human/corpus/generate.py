@@ -74,7 +74,7 @@ from .scenes import (
     resolve_tasks,
 )
 
-__all__ = ["CorpusConfig", "CorpusError", "CorpusResult", "generate", "main", "parse_resolution"]
+__all__ = ["CorpusConfig", "CorpusError", "CorpusResult", "main", "make_corpus", "parse_resolution"]
 
 FORMAT_VERSION = 1
 NARRATION_FILE = "v2/annotations/narration.json"
@@ -91,7 +91,7 @@ class CorpusError(RuntimeError):
 
 @dataclass
 class CorpusConfig:
-    """Arguments of :func:`generate` (the CLI flags, with ``-`` for ``_``)."""
+    """Arguments of :func:`make_corpus` (the CLI flags, with ``-`` for ``_``)."""
 
     root: str | Path = "human_corpus"
     tasks: str = "all"
@@ -335,7 +335,7 @@ def _tqdm(enabled: bool, **kwargs):
     return tqdm(disable=not enabled, **kwargs)
 
 
-def generate(cfg: CorpusConfig) -> CorpusResult:
+def make_corpus(cfg: CorpusConfig) -> CorpusResult:
     """Write (or finish) the corpus of ``cfg`` under ``cfg.root``."""
     try:
         tasks = resolve_tasks(cfg.tasks)
@@ -476,7 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     kwargs = {k: v for k, v in vars(args).items() if k != "list_tasks"}
     cfg = CorpusConfig(**kwargs)
     try:
-        result = generate(cfg)
+        result = make_corpus(cfg)
     except CorpusError as e:
         print(f"arvrm-make-human-corpus: error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,213 @@
+"""arvrm-make-human-corpus: Ego4D layout read back by read_ego4d, keypoints on the rendered hand,
+presence, determinism, resuming a killed run."""
+
+import colorsys
+import dataclasses
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+av = pytest.importorskip("av")
+
+from lerobot_arvrm.human import clean_narration, read_ego4d
+from lerobot_arvrm.human.corpus import (
+    CorpusConfig,
+    CorpusError,
+    VideoRenderer,
+    draw_video_spec,
+    is_dropped_narration,
+    make_corpus,
+)
+from lerobot_arvrm.human.corpus import generate as generate_module
+from lerobot_arvrm.human.keypoints import LEFT, RIGHT
+
+# push and reach with 3 actions each: narration 1 of push and 2 of reach are written as ones the
+# reader drops (one "#unsure", one "#O"), the other four are kept.
+TASKS = "push,reach"
+SEED = 3
+
+
+def _config(root, **overrides) -> CorpusConfig:
+    """The tiny test corpus: 2 tasks x 1 video x 3 actions, 96x96 at 10 fps (~12 s each)."""
+    small = CorpusConfig(
+        root=root,
+        tasks=TASKS,
+        variants_per_task=1,
+        actions_per_video=3,
+        resolution="96",
+        fps=10.0,
+        seed=SEED,
+        workers=1,
+        progress=False,
+    )
+    return dataclasses.replace(small, **overrides)
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    root = tmp_path_factory.mktemp("corpus") / "ego4d"
+    result = make_corpus(_config(root))
+    return root, result
+
+
+def _specs():
+    return {
+        s.video_uid: s
+        for s in (draw_video_spec(t, 0, SEED, num_actions=3) for t in TASKS.split(","))
+    }
+
+
+def _decode(path) -> np.ndarray:
+    with av.open(str(path)) as container:
+        return np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])
+
+
+def test_read_ego4d_gets_one_clip_per_kept_narration(corpus):
+    root, result = corpus
+    specs = _specs()
+    assert result.videos == 2 and len(result.rendered) == 2
+    clips, report = read_ego4d(root)
+
+    # the generator's drop markers are exactly what the reader drops
+    assert report.counts == {"unsure": 1, "other_person": 1}
+    assert [is_dropped_narration(t, 0, i) for t in TASKS.split(",") for i in range(3)] == [
+        False, True, False, False, False, True,
+    ]  # fmt: skip
+    assert report.kept == len(clips) == 4
+    for clip in clips:
+        spec = specs[clip.video_path.stem]
+        index = int(clip.clip_id.rsplit("_", 1)[1])
+        action = spec.actions[index]
+        # the task string is the action's narration, cleaned
+        synonyms = {clean_narration(f"#C C {text}").text for text in action.texts}
+        assert any(clip.text.startswith(s) for s in synonyms), (clip.text, synonyms)
+        # the +-1.75 s window around the narration holds the whole manipulation
+        _, t_contact, t_release, _ = spec.timeline[index]
+        assert clip.start_sec <= t_contact and t_release <= clip.end_sec
+        assert clip.duration_sec == pytest.approx(3.5)
+
+
+def test_ground_truth_lies_on_the_rendered_hand(corpus):
+    root, _ = corpus
+    specs = _specs()
+    rng = np.random.default_rng(0)
+    on_skin, background = [], []
+    for uid in specs:
+        frames = _decode(root / "v2" / "full_scale" / f"{uid}.mp4")
+        with np.load(root / "ground_truth" / f"{uid}.npz") as gt:
+            assert float(gt["fps"]) == 10.0 and int(gt["width"]) == int(gt["height"]) == 96
+            keypoints, present, pixels = gt["keypoints"], gt["present"], gt["pixels"]
+        n = len(frames)
+        assert keypoints.shape == (n, 2, 21, 3) and keypoints.dtype == np.float32
+        assert present.shape == (n, 2) and present.dtype == bool
+        assert pixels.shape == (n, 2, 21, 2) and pixels.dtype == np.float32
+        assert present.any() and not keypoints[~present].any() and not pixels[~present].any()
+        # canonical x, y are the pixel positions over the frame size
+        np.testing.assert_allclose(keypoints[present][..., :2] * 96, pixels[present], atol=1e-3)
+        for i, hand in zip(*np.nonzero(present), strict=True):
+            for joint in (0, 5, 9, 13, 17):  # wrist and knuckles: on the back of the hand
+                u, v = pixels[i, hand, joint].astype(int)
+                if 0 <= u < 96 and 0 <= v < 96:
+                    on_skin.append(_is_skin(frames[i, v, u]))
+            background.append(_is_skin(frames[i, rng.integers(96), rng.integers(96)]))
+    # skin-coloured: reddish hue (skin tones), not grey/blue/green tables or named colours
+    assert np.mean(on_skin) > 0.9, np.mean(on_skin)
+    assert np.mean(background) < 0.3, np.mean(background)
+
+
+def _is_skin(rgb) -> bool:
+    h, s, v = colorsys.rgb_to_hsv(*(np.asarray(rgb) / 255.0))
+    return h <= 0.12 and s > 0.2 and v > 0.15
+
+
+def test_present_only_when_in_view():
+    spec = draw_video_spec("push", 0, SEED, acting="right", idle_hand="away", start_away=True)
+    renderer = VideoRenderer(spec, 96, 96)
+    t_contact = spec.timeline[0][1]
+    renderer.pose(0.0)
+    at_start = renderer.truth()
+    renderer.pose(t_contact)
+    at_contact = renderer.truth()
+    # the acting hand comes into view from the lap; the idle one stays there, zero-filled
+    assert not at_start.present[RIGHT] and at_contact.present[RIGHT]
+    assert not at_start.present[LEFT] and not at_contact.present[LEFT]
+    assert not at_contact.keypoints[LEFT].any() and not at_contact.pixels[LEFT].any()
+    u, v = at_contact.pixels[RIGHT].T
+    assert ((u >= 0) & (u < 96) & (v >= 0) & (v < 96)).mean() > 0.5
+
+    resting = draw_video_spec("push", 0, SEED, acting="right", idle_hand="resting")
+    renderer = VideoRenderer(resting, 96, 96)
+    renderer.pose(resting.timeline[0][1])
+    assert renderer.truth().present.all()
+
+
+def test_same_seed_same_ground_truth_and_other_seed_differs():
+    def truth(seed):
+        spec = draw_video_spec("drawer-open", 1, seed)
+        renderer = VideoRenderer(spec, 96, 96)
+        out = []
+        for t in (0.5, spec.timeline[0][1], spec.timeline[-1][2]):
+            renderer.pose(t)
+            out.append(renderer.truth().keypoints)
+        return spec, np.stack(out)
+
+    spec_a, a = truth(SEED)
+    spec_b, b = truth(SEED)
+    spec_c, c = truth(SEED + 1)
+    assert spec_a.video_uid == spec_b.video_uid != spec_c.video_uid
+    assert spec_a.narrations == spec_b.narrations
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+class Kill(Exception):
+    pass
+
+
+def test_killed_run_resumes_without_duplicates(tmp_path, corpus, monkeypatch):
+    reference_root, _ = corpus
+    root = tmp_path / "ego4d"
+    real_render = generate_module.render_video
+    calls = []
+
+    def render_then_die(*args, **kwargs):
+        if calls:
+            raise Kill  # killed while the second video renders
+        calls.append(real_render(*args, **kwargs))
+        return calls[-1]
+
+    monkeypatch.setattr(generate_module, "render_video", render_then_die)
+    with pytest.raises(Kill):
+        make_corpus(_config(root))
+    monkeypatch.setattr(generate_module, "render_video", real_render)
+    assert not (root / "ego4d.json").exists()  # metadata only once every video is there
+    assert len(list((root / "v2" / "full_scale").iterdir())) == 1
+    # a temp file of a write the kill interrupted
+    (root / "ground_truth" / f".{calls[0].video_uid}.npz.tmp999").write_bytes(b"torn")
+
+    result = make_corpus(_config(root))
+    assert len(result.rendered) == 1 and result.rendered[0].video_uid != calls[0].video_uid
+    for sub in ("v2/full_scale", "ground_truth"):
+        names = sorted(p.name for p in (root / sub).iterdir())
+        assert names == sorted(p.name for p in (reference_root / sub).iterdir())
+    # identical to the uninterrupted corpus: metadata, clips and ground truth
+    for name in ("ego4d.json", "v2/annotations/narration.json"):
+        assert json.loads((root / name).read_text()) == json.loads(
+            (reference_root / name).read_text()
+        )
+    assert [c.clip_id for c in read_ego4d(root)[0]] == [
+        c.clip_id for c in read_ego4d(reference_root)[0]
+    ]
+    for path in (root / "ground_truth").iterdir():
+        with np.load(path) as mine, np.load(reference_root / "ground_truth" / path.name) as ref:
+            np.testing.assert_array_equal(mine["keypoints"], ref["keypoints"])
+
+    # a finished corpus reruns as a no-op; other arguments are refused
+    assert make_corpus(_config(root)).rendered == []
+    with pytest.raises(CorpusError, match="other arguments.*fps"):
+        make_corpus(_config(root, fps=15.0))
