@@ -48,6 +48,8 @@ def test_retrieval_returns_the_clip_with_the_same_task_and_frames(policy):
         assert best == episode * HUMAN_FRAMES + t - 1
         assert windows.scores[0, 0].item() == pytest.approx(1 + t, abs=1e-3)
         assert windows.scores[0, 1] <= windows.scores[0, 0]
+    # the index is stored next to the human dataset's features, for the next run
+    assert (policy.human_source().store.directory / "index_auto" / "index.json").is_file()
 
 
 def test_padded_robot_steps_do_not_count(policy):

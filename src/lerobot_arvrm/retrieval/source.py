@@ -36,7 +36,9 @@ class HumanClipSource:
             image_encoder_spec=config.image_encoder,
             text_encoder_spec=config.text_encoder,
         )
-        index = HumanWindowIndex(
+        # Built once and saved next to the features (under the human dataset), one per backend.
+        index = HumanWindowIndex.load_or_build(
+            store.directory / f"index_{config.retrieval_backend}",
             store.text_embeddings,
             store.text_id,
             store.cls,
