@@ -1,0 +1,536 @@
+"""Top-J human windows for robot samples, by AR-VRM's similarity over frozen features.
+
+The paper scores a human window H for a robot sample R as (ARVRM-NOTES A8)::
+
+    sim(R, H) = cos(z_l^R, z_l^H) + sum_t cos(z_{o_t}^R, z_{o_t}^H)
+
+over precomputed frozen-encoder features: one text embedding per human episode, one visual
+embedding per human frame. A retrieval *unit* is the human window of T frames ending at frame i
+(frames i-T+1..i of i's episode, like a LeRobot sample with history); steps before the episode's
+first frame are padding. The robot window is aligned with it from the end: robot step T-1-s pairs
+with human frame i-s, and the visual sum runs over the steps valid in both windows.
+
+Search is two-stage, since a full scan of every window per robot sample is out of reach at
+Ego4D's scale (8M frames):
+
+1. Shortlist by language: rank the U distinct human texts by cosine to the query text and take
+   whole texts, in that order, until their units add up to at least ``shortlist``. Many frames
+   share one text, so a text is taken with all of its units or not at all; the shortlist can
+   therefore exceed ``shortlist`` by up to the units of its last text. The search over texts is an
+   exact matmul or a faiss IVF index (``backend``; :mod:`.text_index`).
+2. Re-rank the shortlisted units by the full score, vectorised per query: the distinct frames of
+   all its candidate windows are gathered once and scored against the T query steps with one
+   matmul, then each window sums its valid pairs.
+
+Scores are cosines: texts, frames and query steps are L2-normalised here (a no-op for normalised
+inputs, so raw encoder features such as the feature store's ``cls.npy`` can be passed as they are).
+
+Ties break deterministically: texts of equal language score by ascending text id, units of equal
+score by ascending frame index. (With faiss, which of several equal texts it proposes at the edge
+of its k is faiss's choice; equal embeddings share an IVF list, which keeps the lower id.)
+
+``vis_sum_normalize`` divides the visual sum by the number of paired steps (A8's flag): without
+it the visual part spans [-T, T] against [-1, 1] for language, which is the paper's formula.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import warnings
+from functools import cached_property
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..resumable import atomic_write_json, fingerprint_diff, publish_dir
+from .text_index import RETRIEVAL_EXTRA, ExactTexts, FaissTexts, try_import_faiss
+
+logger = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "exact", "faiss")
+# From benchmarks/results/retrieval.md (2 CPU cores): up to 250k texts the exact matmul is at
+# most ~2x slower than faiss for batches of 8 and as fast or faster for batches of 64, and it
+# keeps the 10-20% of the top-2 windows that faiss at the default nprobe misses; at 500k faiss is
+# 1.6-2x faster for batches of 64 and 4-6x for batches of 8. Exact cost grows with U, faiss's
+# with about sqrt(U).
+FAISS_MIN_TEXTS = 500_000
+FORMAT_VERSION = 1
+META_FILE = "index.json"
+DERIVED_ARRAYS = ("units_by_text", "text_unit_offsets", "step_in_episode")
+QUERY_SETTINGS = ("window", "shortlist", "vis_sum_normalize", "nprobe")
+# Rows of frame_visual hashed into the fingerprint: hashing all of an Ego4D-sized store (tens of
+# GB, memory-mapped) at every load would cost minutes, and nothing saved depends on its values.
+VISUAL_SAMPLE_ROWS = 1024
+
+
+class SearchResult(NamedTuple):
+    """Top-k human windows per query (B queries), best first.
+
+    Attributes:
+        frame_indices: (B, k) int64 global index of each window's last human frame.
+        scores: (B, k) float32 ``language + visual``.
+        language: (B, k) float32 cosine of the query text and the window's text.
+        visual: (B, k) float32 sum (or mean, with ``vis_sum_normalize``) of the per-step cosines.
+        paired_steps: (B, k) int64 number of steps valid in both windows.
+    """
+
+    frame_indices: Tensor
+    scores: Tensor
+    language: Tensor
+    visual: Tensor
+    paired_steps: Tensor
+
+
+class IndexMismatchError(ValueError):
+    """A saved index was built from other inputs or settings than the ones given."""
+
+
+class HumanWindowIndex:
+    """Search index over the human windows of a corpus of precomputed frozen features.
+
+    Args:
+        text_embeddings: (U, D_l) float, one embedding per distinct human text.
+        frame_text: (N,) int, row of ``text_embeddings`` of each frame's episode text.
+        frame_visual: (N, D_v) float (float16 is fine; a memory-mapped array is read only where
+            windows are gathered), one visual embedding per human frame.
+        frame_episode: (N,) int, episode of each frame; an episode's frames are contiguous and in
+            time order (as in a LeRobotDataset).
+        window: T, the number of steps of a window.
+        shortlist: units to re-rank per query (stage 1 takes whole texts until it has that many).
+        backend: ``"exact"``, ``"faiss"`` or ``"auto"`` (faiss from ``FAISS_MIN_TEXTS`` texts on,
+            when faiss is installed; a logged warning when it is needed but missing).
+        vis_sum_normalize: divide the visual sum by the number of paired steps.
+        valid_units: (N,) bool, the frames whose window may be returned (e.g. frames with a hand);
+            frames outside it still serve as the earlier steps of other windows. Default: all.
+        nlist: faiss inverted lists (default about sqrt(U), see ``text_index.default_nlist``).
+        nprobe: faiss lists probed per query (widened automatically for queries whose probed
+            lists hold fewer than ``shortlist`` units). 64 kept 0.85-0.89 of the exact top-2
+            windows on the benchmark's corpus at 100k and 500k texts (16: ~0.7, 128: 0.92-0.97);
+            measure it on the real corpus with :func:`measure_recall` against an exact index.
+        progress: show a progress bar while the faiss index is built.
+    """
+
+    def __init__(
+        self,
+        text_embeddings,
+        frame_text,
+        frame_visual,
+        frame_episode,
+        *,
+        window: int,
+        shortlist: int = 1000,
+        backend: str = "auto",
+        vis_sum_normalize: bool = False,
+        valid_units=None,
+        nlist: int | None = None,
+        nprobe: int = 64,
+        progress: bool = True,
+    ):
+        self._set_inputs(text_embeddings, frame_text, frame_visual, frame_episode, valid_units)
+        self._set_query_settings(window=window, shortlist=shortlist, vis_sum_normalize=vis_sum_normalize, nprobe=nprobe)
+        self._derive_units()
+        self.backend = resolve_backend(backend, self.num_texts)
+        searchable = self.text_unit_offsets.diff() > 0
+        if self.backend == "faiss":
+            self._texts = FaissTexts.build(self.text_embeddings, searchable, nlist, progress)
+        else:
+            self._texts = ExactTexts(self.text_embeddings, searchable)
+        logger.info(
+            "Human window index: %d texts, %d frames, %d units, backend %s%s",
+            self.num_texts, len(self.frame_text), self.num_units, self.backend,
+            f" (IVF-Flat, nlist {self._texts.nlist}, nprobe {nprobe})" if self.backend == "faiss" else "",
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------ inputs
+    def _set_inputs(self, text_embeddings, frame_text, frame_visual, frame_episode, valid_units) -> None:
+        texts = _tensor(text_embeddings, "text_embeddings")
+        self.frame_visual = _tensor(frame_visual, "frame_visual")
+        self.frame_text = _tensor(frame_text, "frame_text")
+        self.frame_episode = _tensor(frame_episode, "frame_episode")
+        n = len(self.frame_visual)
+        if texts.ndim != 2 or len(texts) == 0 or not texts.is_floating_point():
+            raise ValueError(f"text_embeddings must be a non-empty float (U, D_l) array, got {_describe(texts)}")
+        if self.frame_visual.ndim != 2 or n == 0 or not self.frame_visual.is_floating_point():
+            raise ValueError(
+                f"frame_visual must be a non-empty float (N, D_v) array, got {_describe(self.frame_visual)}"
+            )
+        for name in ("frame_text", "frame_episode"):
+            value = getattr(self, name)
+            if value.shape != (n,) or value.is_floating_point() or value.dtype == torch.bool:
+                raise ValueError(
+                    f"{name} must be an integer (N,) = ({n},) array like frame_visual's rows, got {_describe(value)}"
+                )
+        self.frame_text, self.frame_episode = self.frame_text.long(), self.frame_episode.long()
+        if valid_units is None:
+            self.valid_units = torch.ones(n, dtype=torch.bool)
+        else:
+            self.valid_units = _tensor(valid_units, "valid_units")
+            if self.valid_units.shape != (n,) or self.valid_units.dtype != torch.bool:
+                raise ValueError(f"valid_units must be a bool (N,) = ({n},) mask, got {_describe(self.valid_units)}")
+        bad = (self.frame_text < 0) | (self.frame_text >= len(texts))
+        if bad.any():
+            first = int(bad.nonzero()[0])
+            raise ValueError(
+                f"frame_text[{first}] = {int(self.frame_text[first])} is not a row of text_embeddings "
+                f"(U = {len(texts)}); frame_text must index the rows of text_embeddings"
+            )
+        self.text_embeddings = _unit_rows(texts.float())
+
+    def _set_query_settings(self, *, window: int, shortlist: int, vis_sum_normalize: bool, nprobe: int) -> None:
+        for name, value in (("window", window), ("shortlist", shortlist), ("nprobe", nprobe)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        self.window, self.shortlist, self.nprobe = window, shortlist, nprobe
+        self.vis_sum_normalize = bool(vis_sum_normalize)
+
+    def _derive_units(self) -> None:
+        """Units grouped by text (CSR: ``units_by_text[text_unit_offsets[u]:text_unit_offsets[u+1]]``
+        are the valid frames of text u, ascending) and each frame's step inside its episode."""
+        episode = self.frame_episode
+        run_starts = torch.cat([torch.zeros(1, dtype=torch.bool), episode[1:] != episode[:-1]]).nonzero().squeeze(1)
+        run_starts = torch.cat([torch.zeros(1, dtype=torch.long), run_starts])
+        if len(torch.unique(episode)) != len(run_starts):
+            ids, counts = torch.unique(episode[run_starts], return_counts=True)
+            split = int(ids[counts > 1][0])
+            raise ValueError(
+                f"frame_episode: the frames of episode {split} are not contiguous (it appears in "
+                f"{int(counts[counts > 1][0])} separate runs); order the frames by episode, then time, as a "
+                "LeRobotDataset stores them"
+            )
+        run_lengths = torch.diff(torch.cat([run_starts, torch.tensor([len(episode)])]))
+        self.step_in_episode = torch.arange(len(episode)) - run_starts.repeat_interleave(run_lengths)
+        valid_frames = self.valid_units.nonzero().squeeze(1)
+        if len(valid_frames) == 0:
+            raise ValueError("valid_units selects no frame: there is nothing to retrieve")
+        order = torch.sort(self.frame_text[valid_frames], stable=True).indices
+        self.units_by_text = valid_frames[order]
+        counts = torch.bincount(self.frame_text[valid_frames], minlength=self.num_texts)
+        self.text_unit_offsets = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+
+    @property
+    def num_texts(self) -> int:
+        return len(self.text_embeddings)
+
+    @property
+    def num_units(self) -> int:
+        return len(self.units_by_text)
+
+    # ------------------------------------------------------------------ search
+    @torch.no_grad()
+    def search(self, query_text, query_visual, query_valid, k: int) -> SearchResult:
+        """Top-k human windows of each robot sample.
+
+        Args:
+            query_text: (B, D_l) the robot instruction's embedding.
+            query_visual: (B, T, D_v) the robot window's per-step visual embeddings.
+            query_valid: (B, T) bool, False at padded steps.
+            k: windows per query, at most ``num_units``.
+
+        Returns:
+            A :class:`SearchResult` of CPU tensors, whatever device the queries are on.
+        """
+        text = F.normalize(_tensor(query_text, "query_text").cpu().float(), dim=-1)
+        visual = F.normalize(_tensor(query_visual, "query_visual").cpu().float(), dim=-1)
+        valid = _tensor(query_valid, "query_valid").cpu()
+        b, t = len(text), self.window
+        expected = {
+            "query_text": (text, (b, self.text_embeddings.shape[1])),
+            "query_visual": (visual, (b, t, self.frame_visual.shape[1])),
+            "query_valid": (valid, (b, t)),
+        }
+        for name, (value, shape) in expected.items():
+            if tuple(value.shape) != shape:
+                raise ValueError(f"{name} must have shape {shape} (B={b}, window={t}), got {tuple(value.shape)}")
+        if valid.dtype != torch.bool:
+            raise ValueError(f"query_valid must be bool (False at padded steps), got {valid.dtype}")
+        if not 1 <= k <= self.num_units:
+            raise ValueError(f"k must be in [1, {self.num_units}] (the number of retrievable units), got {k}")
+        rows = [
+            self._rerank(texts, language, visual[i], valid[i], k)
+            for i, (texts, language) in enumerate(self._shortlist(text, max(self.shortlist, k)))
+        ]
+        if not rows:
+            empty = torch.empty(0, k)
+            return SearchResult(empty.long(), empty, empty, empty, empty.long())
+        return SearchResult(*(torch.stack(column) for column in zip(*rows, strict=True)))
+
+    def _shortlist(self, text: Tensor, need: int) -> list[tuple[Tensor, Tensor]]:
+        """Stage 1: per query, the texts (m,) in rank order whose units first add up to ``need``,
+        with their language scores (m,).
+
+        The number of texts that holds ``need`` units varies per query, so the search asks for an
+        estimate and doubles it (and faiss's probes) for the queries still short of units; at
+        every text and every faiss list it is exhaustive.
+        """
+        units_per_text = self.text_unit_offsets.diff()
+        searchable = int((units_per_text > 0).sum())
+        k = min(searchable, 2 * math.ceil(need * searchable / self.num_units))
+        nprobe = self.nprobe
+        chosen: list[tuple[Tensor, Tensor] | None] = [None] * len(text)
+        pending = torch.arange(len(text))
+        while len(pending):
+            ids, language = self._rank_texts(text[pending], self._texts.candidates(text[pending], k, nprobe))
+            units = torch.where(ids >= 0, units_per_text[ids.clamp(min=0)], 0).cumsum(1)
+            exhaustive = k == searchable and self._texts.is_exhaustive(nprobe)
+            done = (units[:, -1] >= need) | exhaustive
+            for row in done.nonzero().squeeze(1).tolist():
+                found = int((ids[row] >= 0).sum())
+                taken = min(found, int(torch.searchsorted(units[row], need)) + 1)
+                chosen[int(pending[row])] = (ids[row, :taken], language[row, :taken])
+            pending = pending[~done]
+            k, nprobe = min(searchable, 2 * k), 2 * nprobe
+        return chosen
+
+    def _rank_texts(self, text: Tensor, ids: Tensor) -> tuple[Tensor, Tensor]:
+        """Candidate ids (B, k) -> (ids, language scores) sorted by score, then id; -1 ids last.
+
+        Scores are recomputed here for both backends, so that rank, ties and the reported
+        language score never depend on which backend proposed the texts."""
+        language = torch.einsum("bkd,bd->bk", self.text_embeddings[ids.clamp(min=0)], text)
+        language = language.masked_fill(ids < 0, -math.inf)
+        ids, by_id = ids.sort(dim=1)
+        language, by_score = language.gather(1, by_id).sort(dim=1, descending=True, stable=True)
+        return ids.gather(1, by_score), language
+
+    def _rerank(self, texts: Tensor, language: Tensor, visual: Tensor, valid: Tensor, k: int) -> tuple[Tensor, ...]:
+        """Stage 2 for one query: the full score of every unit of ``texts``, top k.
+
+        Args:
+            texts, language: (m,) shortlisted texts and their language scores.
+            visual: (T, D_v) unit-norm query steps; valid: (T,) their mask.
+        """
+        starts = self.text_unit_offsets[texts]
+        counts = self.text_unit_offsets[texts + 1] - starts
+        units = self.units_by_text.index_select(0, _ragged_arange(starts, counts))  # (C,) last frames
+        unit_language = language.repeat_interleave(counts)
+        back = torch.arange(self.window)  # s: human frame i-s pairs with query step T-1-s
+        paired = (back <= self.step_in_episode[units][:, None]) & valid.flip(0)  # (C, T)
+        frames = units[:, None] - back  # (C, T)
+        # Windows of one episode overlap, so their distinct frames are far fewer than C * T:
+        # gather each once and score it against every query step in one matmul.
+        # (index_select: measured ~6x faster than fancy indexing on float16 rows.)
+        needed, row_of_pair = torch.unique(frames[paired], return_inverse=True)
+        rows = self.frame_visual.index_select(0, needed).float()  # (F, D_v)
+        step_cos = (rows @ visual.flip(0).T) / rows.norm(dim=1, keepdim=True).clamp(min=1e-12)  # (F, T)
+        unit_of_pair, step_of_pair = paired.nonzero(as_tuple=True)
+        unit_visual = torch.zeros(len(units)).index_add_(0, unit_of_pair, step_cos[row_of_pair, step_of_pair])
+        paired_steps = paired.sum(1)
+        if self.vis_sum_normalize:
+            unit_visual = unit_visual / paired_steps.clamp(min=1)
+        scores = unit_language + unit_visual
+        units, by_frame = units.sort()
+        top = scores[by_frame].sort(descending=True, stable=True).indices[:k]
+        pick = by_frame[top]
+        return units[top], scores[pick], unit_language[pick], unit_visual[pick], paired_steps[pick]
+
+    # ------------------------------------------------------------------ save / load
+    @cached_property
+    def fingerprint(self) -> dict[str, str]:
+        """What a saved index depends on: dtype, shape and hash of each input."""
+        n = len(self.frame_visual)
+        rows = torch.linspace(0, n - 1, min(n, VISUAL_SAMPLE_ROWS)).long()
+        return {
+            "format_version": str(FORMAT_VERSION),
+            "text_embeddings": _digest(self.text_embeddings),
+            "frame_text": _digest(self.frame_text),
+            "frame_episode": _digest(self.frame_episode),
+            "valid_units": _digest(self.valid_units),
+            "frame_visual": _digest(self.frame_visual[rows], self.frame_visual.shape) + f" ({len(rows)} rows hashed)",
+        }
+
+    @property
+    def build_settings(self) -> dict:
+        return {"backend": self.backend, "nlist": self._texts.nlist if self.backend == "faiss" else None}
+
+    @property
+    def query_settings(self) -> dict:
+        return {name: getattr(self, name) for name in QUERY_SETTINGS}
+
+    def save(self, directory: str | Path) -> None:
+        """Write the index to ``directory``: ``index.json`` (fingerprint and settings), the unit
+        arrays as ``.npy`` and, for faiss, ``texts.faiss``. The directory is replaced in one
+        rename, so it is never seen half-written (a killed save leaves the old one)."""
+        directory = Path(directory)
+        if directory.exists() and not (directory / META_FILE).is_file():
+            raise FileExistsError(
+                f"{directory} exists and holds no saved HumanWindowIndex ({META_FILE}); saving replaces the "
+                "directory, so give the index a directory of its own (e.g. <human root>/arvrm_retrieval)"
+            )
+        for stale in directory.parent.glob(f".{directory.name}.tmp*"):
+            shutil.rmtree(stale)  # left by a save that was killed
+        build = directory.with_name(f".{directory.name}.tmp{os.getpid()}")
+        build.mkdir(parents=True)
+        for name in DERIVED_ARRAYS:
+            np.save(build / f"{name}.npy", getattr(self, name).numpy())
+        self._texts.save(build)
+        meta = {"fingerprint": self.fingerprint, "build": self.build_settings, "settings": self.query_settings}
+        atomic_write_json(build / META_FILE, meta)  # written last: its presence marks a complete index
+        publish_dir(build, directory)
+
+    @classmethod
+    def load(
+        cls,
+        directory: str | Path,
+        text_embeddings,
+        frame_text,
+        frame_visual,
+        frame_episode,
+        *,
+        valid_units=None,
+        **settings,
+    ) -> HumanWindowIndex:
+        """The index saved in ``directory`` for these inputs (the same arguments as the
+        constructor's); ``settings`` override the saved query settings (``QUERY_SETTINGS``).
+
+        Raises:
+            IndexMismatchError: the directory was built from other inputs.
+        """
+        directory = Path(directory)
+        meta_path = directory / META_FILE
+        if not meta_path.is_file():
+            raise FileNotFoundError(
+                f"{meta_path} not found: {directory} holds no saved HumanWindowIndex; "
+                f"build one with HumanWindowIndex(...).save({str(directory)!r})"
+            )
+        unknown = sorted(set(settings) - set(QUERY_SETTINGS))
+        if unknown:
+            raise TypeError(
+                f"load() takes only the query settings {QUERY_SETTINGS} (the rest is fixed by {meta_path}), "
+                f"got {unknown}"
+            )
+        meta = json.loads(meta_path.read_text())
+        index = cls.__new__(cls)
+        index._set_inputs(text_embeddings, frame_text, frame_visual, frame_episode, valid_units)
+        if index.fingerprint != meta["fingerprint"]:
+            raise IndexMismatchError(
+                f"{directory} was built from other inputs "
+                f"({fingerprint_diff(meta['fingerprint'], index.fingerprint)}). "
+                "Pass the inputs it was built from, or delete the directory to build an index for these."
+            )
+        index._set_query_settings(**{**meta["settings"], **settings})
+        for name in DERIVED_ARRAYS:
+            setattr(index, name, torch.from_numpy(np.load(directory / f"{name}.npy")))
+        index.backend = meta["build"]["backend"]
+        if index.backend == "faiss":
+            index._texts = FaissTexts.load(directory)
+        else:
+            index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0)
+        return index
+
+    @classmethod
+    def load_or_build(
+        cls,
+        directory: str | Path,
+        text_embeddings,
+        frame_text,
+        frame_visual,
+        frame_episode,
+        *,
+        window: int,
+        valid_units=None,
+        backend: str = "auto",
+        nlist: int | None = None,
+        progress: bool = True,
+        **settings,
+    ) -> HumanWindowIndex:
+        """The index saved in ``directory`` when there is one (it must have been built from these
+        inputs, with this backend and nlist), else a new index, saved there for the next run."""
+        if not (Path(directory) / META_FILE).is_file():
+            index = cls(
+                text_embeddings, frame_text, frame_visual, frame_episode, window=window, valid_units=valid_units,
+                backend=backend, nlist=nlist, progress=progress, **settings,
+            )  # fmt: skip
+            index.save(directory)
+            return index
+        inputs = (text_embeddings, frame_text, frame_visual, frame_episode)
+        index = cls.load(directory, *inputs, valid_units=valid_units, window=window, **settings)
+        saved = index.build_settings
+        wanted = {"backend": resolve_backend(backend, index.num_texts), "nlist": nlist or saved["nlist"]}
+        if wanted != saved:
+            raise IndexMismatchError(
+                f"{directory} was built with other settings ({fingerprint_diff(saved, wanted)}). "
+                "Delete the directory to rebuild it with these settings."
+            )
+        return index
+
+
+def resolve_backend(backend: str, num_texts: int) -> str:
+    """``"exact"`` or ``"faiss"`` for a corpus of ``num_texts`` texts (see ``HumanWindowIndex``)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "faiss" and try_import_faiss() is None:
+        raise ImportError(f"backend='faiss' needs faiss-cpu: {RETRIEVAL_EXTRA}")
+    if backend != "auto":
+        return backend
+    if num_texts < FAISS_MIN_TEXTS:
+        return "exact"
+    if try_import_faiss() is None:
+        logger.warning(
+            "Retrieval over %d human texts uses faiss from %d texts on, but faiss-cpu is not installed "
+            "(%s): searching exactly instead, at a cost per query that grows with the number of texts.",
+            num_texts, FAISS_MIN_TEXTS, RETRIEVAL_EXTRA,
+        )  # fmt: skip
+        return "exact"
+    return "faiss"
+
+
+def measure_recall(index_approx: HumanWindowIndex, index_exact: HumanWindowIndex, queries, k: int) -> float:
+    """Recall@k of one search against a reference over the same corpus: the mean fraction of each
+    query's reference top-k windows that ``index_approx`` also returns.
+
+    Args:
+        queries: ``(query_text, query_visual, query_valid)`` as :meth:`HumanWindowIndex.search` takes.
+    """
+    if index_approx.fingerprint != index_exact.fingerprint:
+        raise ValueError(
+            "measure_recall compares two indexes of one corpus; these differ in "
+            + fingerprint_diff(index_exact.fingerprint, index_approx.fingerprint)
+        )
+    found = index_approx.search(*queries, k).frame_indices
+    truth = index_exact.search(*queries, k).frame_indices
+    return float((found[:, :, None] == truth[:, None, :]).any(1).float().mean())
+
+
+def _tensor(value, name: str) -> Tensor:
+    """A tensor over ``value``'s memory (no copy for numpy arrays, memory maps included)."""
+    if isinstance(value, Tensor):
+        return value
+    with warnings.catch_warnings():
+        # Read-only memory maps (np.load(..., mmap_mode="r")) are fine: nothing here writes to them.
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+        try:
+            return torch.from_numpy(np.asarray(value))
+        except TypeError as err:
+            raise ValueError(f"{name}: cannot be read as a tensor ({err})") from None
+
+
+def _unit_rows(x: Tensor) -> Tensor:
+    """``x`` (R, D) with rows of norm 1; ``x`` itself (no copy) when they already are."""
+    if bool(((x.norm(dim=1) - 1).abs() < 1e-4).all()):
+        return x
+    return F.normalize(x, dim=1)
+
+
+def _ragged_arange(starts: Tensor, counts: Tensor) -> Tensor:
+    """Concatenation of ``arange(s, s + c)`` for each (s, c), without a Python loop."""
+    ends = counts.cumsum(0)
+    return torch.arange(int(ends[-1]) if len(ends) else 0) + (starts - (ends - counts)).repeat_interleave(counts)
+
+
+def _digest(x: Tensor, shape=None) -> str:
+    data = np.ascontiguousarray(x.numpy())
+    digest = hashlib.blake2b(data.data, digest_size=16).hexdigest()
+    return f"{x.dtype} {tuple(x.shape if shape is None else shape)} blake2b:{digest}"
+
+
+def _describe(x: Tensor) -> str:
+    return f"{x.dtype} {tuple(x.shape)}"

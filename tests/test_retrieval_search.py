@@ -1,0 +1,360 @@
+"""HumanWindowIndex: the paper's language + visual score, its two-stage search, faiss, persistence.
+
+Constructed corpora use orthonormal basis vectors, so every cosine in a test is known exactly:
+``e(i)`` is the i-th basis vector and ``mix(c, i, j)`` has cosine ``c`` with ``e(i)`` and 0 with
+every other ``e(t)``, t != j.
+"""
+
+import logging
+import math
+import sys
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from lerobot_arvrm.retrieval import HumanWindowIndex, IndexMismatchError, measure_recall
+from lerobot_arvrm.retrieval import search as search_module
+from lerobot_arvrm.retrieval.text_index import FaissTexts
+
+D_TEXT, D_VISUAL = 8, 16
+BACKENDS = ("exact", "faiss")
+
+
+def e(i: int, dim: int = D_VISUAL) -> torch.Tensor:
+    return F.one_hot(torch.tensor(i), dim).float()
+
+
+def mix(c: float, i: int, j: int, dim: int = D_VISUAL) -> torch.Tensor:
+    return c * e(i, dim) + math.sqrt(1 - c * c) * e(j, dim)
+
+
+def corpus(texts: list[torch.Tensor], episodes: list[tuple[int, list[torch.Tensor]]]) -> dict:
+    """Index inputs from ``episodes``: (text id, frames) each, stored one after the other."""
+    return {
+        "text_embeddings": torch.stack(texts),
+        "frame_text": torch.tensor([text for text, frames in episodes for _ in frames]),
+        "frame_visual": torch.stack([frame for _, frames in episodes for frame in frames]),
+        "frame_episode": torch.tensor([ep for ep, (_, frames) in enumerate(episodes) for _ in frames]),
+    }
+
+
+def query(steps: list[torch.Tensor], valid: list[bool] | None = None, text=None):
+    """One robot sample: (query_text (1, D_l), query_visual (1, T, D_v), query_valid (1, T))."""
+    text = e(0, D_TEXT) if text is None else text
+    valid = [True] * len(steps) if valid is None else valid
+    return text[None], torch.stack(steps)[None], torch.tensor([valid])
+
+
+QUERY_STEPS = [e(t) for t in range(4)]  # robot window, T = 4
+
+
+@pytest.fixture
+def matches():
+    """A full match, a text-only match, a visual-only match and a weaker text (T = 4)."""
+    return corpus(
+        texts=[e(0, D_TEXT), mix(0.5, 0, 1, D_TEXT), e(2, D_TEXT)],
+        episodes=[
+            (0, [e(10)] * 6),  # frames 0-5: query's text, unrelated frames
+            (0, [e(11), *QUERY_STEPS]),  # frames 6-10: query's text and, ending at 10, its frames
+            (2, list(QUERY_STEPS)),  # frames 11-14: other text, query's frames
+            (1, [e(12)] * 3),  # frames 15-17: text of cosine 0.5
+        ],
+    )
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_full_match_first_then_visual_only_then_language_only(matches, backend):
+    index = HumanWindowIndex(**matches, window=4, backend=backend)
+    result = index.search(*query(QUERY_STEPS), k=3)
+    # full match: 1 + 4 steps of cosine 1; visual only: 0 + 4; then the many windows of score 1
+    # (the query's text, no visual match) tie and come in frame order.
+    assert result.frame_indices.tolist() == [[10, 14, 0]]
+    torch.testing.assert_close(result.scores, torch.tensor([[5.0, 4.0, 1.0]]))
+    torch.testing.assert_close(result.language, torch.tensor([[1.0, 0.0, 1.0]]))
+    torch.testing.assert_close(result.visual, torch.tensor([[4.0, 4.0, 0.0]]))
+    assert result.paired_steps.tolist() == [[4, 4, 1]]  # frame 0 starts its episode
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_padded_query_steps_are_left_out_of_the_visual_sum(backend):
+    # A matches the query at its two padded steps; B matches the valid steps better.
+    inputs = corpus(
+        texts=[e(0, D_TEXT)],
+        episodes=[
+            (0, [QUERY_STEPS[0], QUERY_STEPS[1], mix(0.5, 2, 8), mix(0.5, 3, 8)]),  # A: frames 0-3
+            (0, [e(9), e(9), mix(0.6, 2, 8), mix(0.6, 3, 8)]),  # B: frames 4-7
+        ],
+    )
+    index = HumanWindowIndex(**inputs, window=4, backend=backend)
+    result = index.search(*query(QUERY_STEPS, valid=[False, False, True, True]), k=2)
+    assert result.frame_indices.tolist() == [[7, 3]]  # counting padded steps would put A (3.0) first
+    torch.testing.assert_close(result.visual, torch.tensor([[1.2, 1.0]]))
+    assert result.paired_steps.tolist() == [[2, 2]]
+
+
+def episode_start_corpus() -> dict:
+    """A: a 2-frame episode whose preceding frames (another episode) continue the match."""
+    return corpus(
+        texts=[e(0, D_TEXT), e(2, D_TEXT)],
+        episodes=[
+            (1, [e(9), e(9), QUERY_STEPS[0], QUERY_STEPS[1]]),  # Z: frames 0-3
+            (0, [QUERY_STEPS[2], QUERY_STEPS[3]]),  # A: frames 4-5, exact match of the last 2 steps
+            (0, [mix(0.9, t, 8) for t in range(4)]),  # B: frames 6-9, cosine 0.9 at every step
+        ],
+    )
+
+
+def test_episode_start_padding_is_left_out_of_the_visual_sum():
+    index = HumanWindowIndex(**episode_start_corpus(), window=4, backend="exact")
+    result = index.search(*query(QUERY_STEPS), k=2)
+    # B: 1 + 4 * 0.9 = 4.6; A: 1 + 2 = 3 (reaching back into Z would give A 5).
+    assert result.frame_indices.tolist() == [[9, 5]]
+    assert result.paired_steps.tolist() == [[4, 2]]
+    torch.testing.assert_close(result.scores, torch.tensor([[4.6, 3.0]]))
+
+
+def test_vis_sum_normalize_averages_over_paired_steps():
+    index = HumanWindowIndex(**episode_start_corpus(), window=4, backend="exact", vis_sum_normalize=True)
+    result = index.search(*query(QUERY_STEPS), k=2)
+    # The mean cosine is 1.0 for A's two steps against 0.9 for B's four: A now ranks first.
+    assert result.frame_indices.tolist() == [[5, 9]]
+    torch.testing.assert_close(result.visual, torch.tensor([[1.0, 0.9]]))
+
+
+def test_valid_units_drop_windows_but_keep_their_frames_as_history(matches):
+    valid_units = torch.ones(18, dtype=torch.bool)
+    valid_units[10] = False  # the full match's last frame, e.g. no hand visible
+    valid_units[11] = False  # the first frame of the visual-only match's window
+    index = HumanWindowIndex(**matches, window=4, backend="exact", valid_units=valid_units)
+    result = index.search(*query(QUERY_STEPS), k=2)
+    assert result.frame_indices.tolist() == [[14, 0]]
+    assert result.paired_steps[0, 0] == 4
+    torch.testing.assert_close(result.visual[0, 0], torch.tensor(4.0))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_shortlist_takes_whole_texts_in_language_order(backend):
+    t = [e(0), e(1)]  # T = 2
+    inputs = corpus(
+        texts=[mix(0.9, 0, 1, D_TEXT), mix(0.8, 0, 2, D_TEXT)],
+        episodes=[(0, [e(9)] * 3), (1, [t[0], t[1], t[0], t[1]])],  # text 0: frames 0-2; text 1: 3-6
+    )
+    text, visual, valid = query(t)
+    # 3 units fill the shortlist with text 0 alone, though text 1 has better windows (0.8 + 2).
+    first = HumanWindowIndex(**inputs, window=2, shortlist=3, backend=backend).search(text, visual, valid, k=3)
+    assert sorted(first.frame_indices[0].tolist()) == [0, 1, 2]
+    # One more unit takes all of text 1; its two equal best windows tie, the first frame wins.
+    second = HumanWindowIndex(**inputs, window=2, shortlist=4, backend=backend).search(text, visual, valid, k=2)
+    assert second.frame_indices.tolist() == [[4, 6]]
+    torch.testing.assert_close(second.scores, torch.tensor([[2.8, 2.8]]))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_equal_texts_break_ties_by_text_id(backend):
+    # Eight ids, one embedding; only text 0's window fails to match, and it comes last in frame order.
+    episodes = [(text, QUERY_STEPS[2:]) for text in range(1, 8)] + [(0, [e(9), e(9)])]
+    inputs = corpus(texts=[e(0, D_TEXT)] * 8, episodes=episodes)
+    index = HumanWindowIndex(**inputs, window=2, shortlist=2, backend=backend)
+    result = index.search(*query(QUERY_STEPS[2:]), k=1)
+    assert result.frame_indices.tolist() == [[14]]  # text 0 alone fills the shortlist; frame 14 < 15
+
+
+# ---------------------------------------------------------------------- random corpora
+def random_corpus(seed: int, texts: int = 40, episodes: int = 80, clusters: int = 0) -> dict:
+    """Episodes of 1-11 frames; with ``clusters``, texts lie around that many centres."""
+    g = torch.Generator().manual_seed(seed)
+    if clusters:
+        centres = F.normalize(torch.randn(clusters, D_TEXT, generator=g), dim=-1)
+        noise = 0.05 * torch.randn(texts, D_TEXT, generator=g)
+        text_embeddings = centres.repeat_interleave(texts // clusters, 0) + noise
+    else:
+        text_embeddings = torch.randn(texts, D_TEXT, generator=g)
+    lengths = torch.randint(1, 12, (episodes,), generator=g)
+    episode_text = torch.randint(0, texts, (episodes,), generator=g)
+    frame_episode = torch.arange(episodes).repeat_interleave(lengths)
+    return {
+        "text_embeddings": F.normalize(text_embeddings, dim=-1),
+        "frame_text": episode_text[frame_episode],
+        "frame_visual": F.normalize(torch.randn(len(frame_episode), D_VISUAL, generator=g), dim=-1),
+        "frame_episode": frame_episode,
+    }
+
+
+def random_queries(seed: int, batch: int, window: int, text_embeddings: torch.Tensor | None = None):
+    """Robot samples with 0..T-1 padded first steps; texts near corpus texts when given."""
+    g = torch.Generator().manual_seed(seed)
+    if text_embeddings is None:
+        text = torch.randn(batch, D_TEXT, generator=g)
+    else:
+        text = text_embeddings[torch.randint(0, len(text_embeddings), (batch,), generator=g)]
+        text = text + 0.05 * torch.randn(batch, D_TEXT, generator=g)
+    visual = torch.randn(batch, window, D_VISUAL, generator=g)
+    padded = torch.randint(0, window, (batch,), generator=g)
+    valid = torch.arange(window)[None] >= padded[:, None]
+    return F.normalize(text, dim=-1), F.normalize(visual, dim=-1), valid
+
+
+def reference_scores(inputs: dict, valid_units, text, visual, valid, normalize: bool) -> torch.Tensor:
+    """(B, N) the full score of every window, one frame and one step at a time; -inf if not a unit."""
+    episode, frames = inputs["frame_episode"], inputs["frame_visual"]
+    window = visual.shape[1]
+    scores = torch.full((len(text), len(frames)), -math.inf)
+    for b in range(len(text)):
+        for i in range(len(frames)):
+            if not valid_units[i]:
+                continue
+            pairs = [
+                float(frames[i - s] @ visual[b, window - 1 - s])
+                for s in range(window)
+                if i - s >= 0 and episode[i - s] == episode[i] and valid[b, window - 1 - s]
+            ]
+            visual_part = sum(pairs) / max(len(pairs), 1) if normalize else sum(pairs)
+            scores[b, i] = float(inputs["text_embeddings"][inputs["frame_text"][i]] @ text[b]) + visual_part
+    return scores
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("normalize", [False, True])
+def test_search_over_all_units_equals_the_reference_score(backend, normalize):
+    inputs = random_corpus(seed=1)
+    valid_units = torch.rand(len(inputs["frame_text"]), generator=torch.Generator().manual_seed(2)) > 0.3
+    queries = random_queries(seed=3, batch=4, window=3)
+    # faiss probes one list of four at first: the search must widen until it has every unit.
+    index = HumanWindowIndex(
+        **inputs, window=3, shortlist=10**6, backend=backend, vis_sum_normalize=normalize,
+        valid_units=valid_units, nlist=4, nprobe=1,
+    )  # fmt: skip
+    result = index.search(*queries, k=5)
+    expected = reference_scores(inputs, valid_units, *queries, normalize).topk(5, dim=1)
+    assert result.frame_indices.tolist() == expected.indices.tolist()
+    torch.testing.assert_close(result.scores, expected.values)
+    torch.testing.assert_close(result.scores, result.language + result.visual)
+
+
+def test_faiss_agrees_with_exact_on_a_clustered_corpus():
+    inputs = random_corpus(seed=4, texts=320, episodes=600, clusters=8)
+    queries = random_queries(seed=5, batch=16, window=4, text_embeddings=inputs["text_embeddings"])
+    exact = HumanWindowIndex(**inputs, window=4, shortlist=60, backend="exact")
+    approx = HumanWindowIndex(**inputs, window=4, shortlist=60, backend="faiss", nlist=8, nprobe=2)
+    assert approx.build_settings == {"backend": "faiss", "nlist": 8}
+    for k in (2, 4):
+        assert measure_recall(approx, exact, queries, k) == 1.0
+
+
+def test_measure_recall_counts_the_missed_reference_windows():
+    inputs = random_corpus(seed=6)
+    queries = random_queries(seed=7, batch=8, window=3)
+    full = HumanWindowIndex(**inputs, window=3, shortlist=10**6, backend="exact")
+    narrow = HumanWindowIndex(**inputs, window=3, shortlist=1, backend="exact")  # one text per query
+    truth = full.search(*queries, k=4).frame_indices
+    found = narrow.search(*queries, k=4).frame_indices
+    hits = sum(len(set(f) & set(t)) for f, t in zip(found.tolist(), truth.tolist(), strict=True))
+    assert measure_recall(narrow, full, queries, k=4) == pytest.approx(hits / truth.numel())
+    assert measure_recall(full, full, queries, k=4) == 1.0
+
+
+# ---------------------------------------------------------------------- backend choice
+def test_auto_backend_uses_faiss_from_the_threshold_on(monkeypatch):
+    inputs = random_corpus(seed=8)  # 40 texts
+    monkeypatch.setattr(search_module, "FAISS_MIN_TEXTS", 41)
+    assert HumanWindowIndex(**inputs, window=3).backend == "exact"
+    monkeypatch.setattr(search_module, "FAISS_MIN_TEXTS", 40)
+    assert HumanWindowIndex(**inputs, window=3).backend == "faiss"
+
+
+def test_auto_backend_without_faiss_warns_and_searches_exactly(monkeypatch, caplog):
+    inputs = random_corpus(seed=8)
+    monkeypatch.setattr(search_module, "FAISS_MIN_TEXTS", 40)
+    monkeypatch.setitem(sys.modules, "faiss", None)  # `import faiss` now raises ImportError
+    with caplog.at_level(logging.WARNING, logger=search_module.__name__):
+        index = HumanWindowIndex(**inputs, window=3)
+    assert index.backend == "exact"
+    assert "faiss-cpu is not installed" in caplog.text and "lerobot_policy_arvrm[retrieval]" in caplog.text
+
+
+def test_faiss_backend_without_faiss_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "faiss", None)
+    with pytest.raises(ImportError, match=r"lerobot_policy_arvrm\[retrieval\]"):
+        HumanWindowIndex(**random_corpus(seed=8), window=3, backend="faiss")
+
+
+# ---------------------------------------------------------------------- save / load
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_saved_index_loads_and_searches_the_same(tmp_path, backend, monkeypatch):
+    inputs = random_corpus(seed=9, texts=80, episodes=150, clusters=4)
+    queries = random_queries(seed=10, batch=6, window=4, text_embeddings=inputs["text_embeddings"])
+    settings = dict(window=4, shortlist=30, backend=backend)
+    built = HumanWindowIndex.load_or_build(tmp_path / "index", **inputs, **settings, nlist=4)
+    expected = built.search(*queries, k=3)
+
+    monkeypatch.setattr(FaissTexts, "build", None)  # a second build would fail: it must load
+    loaded = HumanWindowIndex.load_or_build(tmp_path / "index", **inputs, **settings)
+    assert loaded.backend == backend and loaded.query_settings == built.query_settings
+    for got, want in zip(loaded.search(*queries, k=3), expected, strict=True):
+        assert torch.equal(got, want)
+    wider = HumanWindowIndex.load(tmp_path / "index", **inputs, shortlist=10**6)
+    assert wider.shortlist == 10**6 and wider.window == 4
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        (lambda inputs: inputs["frame_text"].__setitem__(0, (inputs["frame_text"][0] + 1) % 40), "frame_text"),
+        (lambda inputs: inputs["text_embeddings"].__setitem__(0, -inputs["text_embeddings"][0]), "text_embeddings"),
+        (lambda inputs: inputs.update(frame_visual=inputs["frame_visual"][:, :8]), "frame_visual"),
+        (lambda inputs: inputs.update(valid_units=torch.arange(len(inputs["frame_text"])) > 0), "valid_units"),
+    ],
+)
+def test_load_refuses_an_index_built_from_other_inputs(tmp_path, change, field):
+    inputs = random_corpus(seed=11)
+    HumanWindowIndex(**inputs, window=3, backend="exact").save(tmp_path / "index")
+    change(inputs)
+    with pytest.raises(IndexMismatchError, match=field):
+        HumanWindowIndex.load(tmp_path / "index", **inputs)
+
+
+def test_load_or_build_refuses_an_index_built_with_another_backend(tmp_path):
+    inputs = random_corpus(seed=12)
+    HumanWindowIndex(**inputs, window=3, backend="exact").save(tmp_path / "index")
+    with pytest.raises(IndexMismatchError, match="backend"):
+        HumanWindowIndex.load_or_build(tmp_path / "index", **inputs, window=3, backend="faiss")
+
+
+def test_save_never_replaces_a_directory_that_is_not_an_index(tmp_path):
+    (tmp_path / "dataset").mkdir()
+    (tmp_path / "dataset" / "data.parquet").write_text("keep me")
+    with pytest.raises(FileExistsError, match="holds no saved HumanWindowIndex"):
+        HumanWindowIndex(**random_corpus(seed=13), window=3).save(tmp_path / "dataset")
+    assert (tmp_path / "dataset" / "data.parquet").read_text() == "keep me"
+
+
+def test_save_after_a_killed_save_leaves_only_the_index(tmp_path):
+    inputs = random_corpus(seed=13)
+    torn = tmp_path / ".index.tmp12345"  # what a save killed before its rename leaves
+    torn.mkdir()
+    (torn / "units_by_text.npy").write_bytes(b"torn")
+    HumanWindowIndex(**inputs, window=3).save(tmp_path / "index")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["index"]
+    assert HumanWindowIndex.load(tmp_path / "index", **inputs).num_units == len(inputs["frame_text"])
+
+
+def test_load_of_a_directory_without_an_index_says_how_to_make_one(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"index\.json.*save"):
+        HumanWindowIndex.load(tmp_path, **random_corpus(seed=13))
+
+
+# ---------------------------------------------------------------------- bad input
+def test_bad_inputs_name_the_field():
+    inputs = random_corpus(seed=14)
+    shuffled = dict(inputs, frame_episode=inputs["frame_episode"].flip(0).roll(3))
+    with pytest.raises(ValueError, match="frame_episode.*not contiguous"):
+        HumanWindowIndex(**shuffled, window=3)
+    with pytest.raises(ValueError, match=r"frame_text\[0\].*text_embeddings"):
+        HumanWindowIndex(**dict(inputs, frame_text=inputs["frame_text"] + 100), window=3)
+    index = HumanWindowIndex(**inputs, window=3)
+    text, visual, valid = random_queries(seed=15, batch=2, window=3)
+    with pytest.raises(ValueError, match="query_visual"):
+        index.search(text, visual[:, :2], valid, k=1)
+    with pytest.raises(ValueError, match="k must be"):
+        index.search(text, visual, valid, k=index.num_units + 1)
