@@ -57,11 +57,11 @@ from .text_index import RETRIEVAL_EXTRA, ExactTexts, FaissTexts, try_import_fais
 logger = logging.getLogger(__name__)
 
 BACKENDS = ("auto", "exact", "faiss")
-# From benchmarks/results/retrieval.md (2 CPU cores): up to 250k texts the exact matmul is at
-# most ~2x slower than faiss for batches of 8 and as fast or faster for batches of 64, and it
-# keeps the 10-20% of the top-2 windows that faiss at the default nprobe misses; at 500k faiss is
-# 1.6-2x faster for batches of 64 and 4-6x for batches of 8. Exact cost grows with U, faiss's
-# with about sqrt(U).
+# From benchmarks/results/retrieval.md (2 shared CPU cores; timings vary ~2x between runs there):
+# below this many texts the exact matmul costs at most ~8 ms per query at batch 64 (~17 ms at 8),
+# 1-2x what faiss at the default nprobe costs, and keeps the 10-20% of the top-2 windows that
+# faiss misses; at 500k faiss is 2-3x faster, and the exact cost keeps growing with U while
+# faiss's grows with about sqrt(U).
 FAISS_MIN_TEXTS = 500_000
 FORMAT_VERSION = 1
 META_FILE = "index.json"
@@ -113,8 +113,8 @@ class HumanWindowIndex:
             frames outside it still serve as the earlier steps of other windows. Default: all.
         nlist: faiss inverted lists (default about sqrt(U), see ``text_index.default_nlist``).
         nprobe: faiss lists probed per query (widened automatically for queries whose probed
-            lists hold fewer than ``shortlist`` units). 64 kept 0.85-0.89 of the exact top-2
-            windows on the benchmark's corpus at 100k and 500k texts (16: ~0.7, 128: 0.92-0.97);
+            lists hold fewer than ``shortlist`` units). 64 kept 0.80-0.89 of the exact top-2
+            windows on the benchmark's corpus at 100k-500k texts (16: ~0.7, 128: 0.92-0.97);
             measure it on the real corpus with :func:`measure_recall` against an exact index.
         progress: show a progress bar while the faiss index is built.
     """
