@@ -145,6 +145,12 @@ def _unit(v) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+# The thenar web's ellipsoid: centre and in-plane axes (from the thumb's base toward the index).
+_WEB_CENTRE = (-0.030, 0.050, -0.008)
+_WEB_Y = tuple(_unit((-0.35, 1.0, -0.15)))
+_WEB_X = tuple(_unit(np.cross(_WEB_Y, (0.0, 0.0, 1.0))))
+
+
 def _fmt(v) -> str:
     return " ".join(f"{x:.5f}" for x in v)
 
@@ -354,6 +360,12 @@ def hand_xml(
             f'  <geom type="capsule" size="{_METACARPAL_RADIUS}" fromto="{point(start)} '
             f'{point(_FINGERS[name].base)}" {skin}/>'
             for name, start in _METACARPAL_STARTS.items()
+        ),
+        # The thenar web: the flesh between the thumb's metacarpal and the index finger, which
+        # closes the hand's outline there.
+        (
+            f'  <geom type="ellipsoid" size="0.012 0.032 0.010" pos="{point(_WEB_CENTRE)}" '
+            f'xyaxes="{point(_WEB_X)} {point(_WEB_Y)}" {skin}/>'
         ),
         f'  <site name="{prefix}kp00" pos="0 0 0" {_SITE}/>',
     ]

@@ -87,7 +87,7 @@ FURNITURE_COLOURS = (
     (0.25, 0.40, 0.62),
     (0.30, 0.50, 0.40),
 )
-# (MuJoCo builtin texture, colour 1, colour 2): plain, tablecloth checks, speckled stone.
+# (MuJoCo builtin texture, colour 1, colour 2): plain, tablecloth checks, a gradient.
 TABLE_LOOKS = (
     ("flat", (0.45, 0.50, 0.58), (0.45, 0.50, 0.58)),
     ("checker", (0.86, 0.86, 0.88), (0.55, 0.60, 0.70)),
@@ -196,7 +196,6 @@ class Appearance:
     table_builtin: str
     table_rgb1: tuple
     table_rgb2: tuple
-    table_speckle: float
     wall_rgb: tuple
     light_dir: tuple
     light_diffuse: float
@@ -573,8 +572,8 @@ def _build_drawer(rng, s, n, start_open):
 
 
 def _build_door(rng, s, n, start_open):
-    w, d, h = 0.22, 0.18, 0.22
-    base = np.array([s * 0.03 + _jitter(rng, 0.03), 0.19 + _jitter(rng, 0.03), 0.0])
+    w, d, h = 0.19, 0.16, 0.20
+    base = np.array([s * 0.03 + _jitter(rng, 0.03), 0.23 + _jitter(rng, 0.03), 0.0])
     door_colour = _pick(rng, FURNITURE_COLOURS)
     assets = [
         _material("cabinet", _pick(rng, FURNITURE_COLOURS), specular=0.15),
@@ -600,7 +599,7 @@ def _build_door(rng, s, n, start_open):
             f'pos="{_f(s * w / 2, 0, h / 2)}" material="door"/>{handle}</body></body>'
         )
     ]
-    angle = 1.1
+    angle = 0.9
     common = {
         "part": "door",
         "joint": "door",
@@ -608,7 +607,7 @@ def _build_door(rng, s, n, start_open):
         "contact": (handle_x, -0.03, h / 2),
         "approach": (0.0, -0.07, 0.02),
         "pitch": 0.1,
-        "roll": 1.0,
+        "roll": 0.7,
         "heading_gain": 0.2,
         "duration_s": 1.5,
     }
@@ -850,7 +849,7 @@ def _build_window(rng, s, n, start_open):
         "contact": (handle_x, -0.03, half_h),
         "approach": (0.0, -0.07, 0.02),
         "pitch": 0.1,
-        "roll": 0.9,
+        "roll": 0.7,
         "heading_gain": 0.2,
         "duration_s": 1.3,
     }
@@ -959,15 +958,16 @@ def draw_video_spec(
         table_builtin=table[0],
         table_rgb1=table[1],
         table_rgb2=table[2],
-        table_speckle=float(rng.choice([0.0, 0.02, 0.05])),
         wall_rgb=_pick(rng, WALL_COLOURS),
         light_dir=tuple(light / np.linalg.norm(light)),
-        light_diffuse=float(rng.uniform(0.45, 0.85)),
-        ambient=float(rng.uniform(0.25, 0.45)),
-        headlight=float(rng.uniform(0.15, 0.35)),
+        # Total light ~0.9 of full scale: brighter washes skin out, which MediaPipe detects
+        # markedly less often (measured on still frames: 60 -> 74 of 252 hands detected).
+        light_diffuse=float(rng.uniform(0.35, 0.6)),
+        ambient=float(rng.uniform(0.2, 0.35)),
+        headlight=float(rng.uniform(0.1, 0.2)),
         skin_rgb=_pick(rng, SKIN_TONES),
         sleeve_rgb=_pick(rng, SLEEVE_COLOURS),
-        fovy_deg=float(rng.uniform(50.0, 56.0)),
+        fovy_deg=float(rng.uniform(56.0, 64.0)),
         head_pos=tuple(HEAD + rng.uniform(-0.025, 0.025, size=3)),
     )
     builder, start_open = _TASK_BUILDERS[task]
@@ -1019,11 +1019,6 @@ def draw_video_spec(
 def scene_xml(spec: VideoSpec, width: int, height: int) -> str:
     """The MJCF of a video's scene: table, wall, light, head camera, objects and both hands."""
     a = spec.appearance
-    speckle = (
-        f' mark="random" random="{a.table_speckle}" markrgb="{_f(np.array(a.table_rgb1) * 0.8)}"'
-        if a.table_speckle
-        else ""
-    )
     hand_assets, hand_bodies = zip(
         *(
             hand_xml(side, f"{side[0].upper()}_", a.skin_rgb, a.sleeve_rgb)
@@ -1041,7 +1036,7 @@ def scene_xml(spec: VideoSpec, width: int, height: int) -> str:
     <map znear="0.02"/>
   </visual>
   <asset>
-    <texture name="table" type="2d" builtin="{a.table_builtin}" rgb1="{_f(a.table_rgb1)}" rgb2="{_f(a.table_rgb2)}" width="256" height="256"{speckle}/>
+    <texture name="table" type="2d" builtin="{a.table_builtin}" rgb1="{_f(a.table_rgb1)}" rgb2="{_f(a.table_rgb2)}" width="256" height="256"/>
     <material name="table" texture="table" texrepeat="10 8" specular="0.1" shininess="0.1"/>
     <material name="wall" rgba="{_f(a.wall_rgb)} 1" specular="0"/>
     {spec.scene_assets}
