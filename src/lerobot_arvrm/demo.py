@@ -1,97 +1,150 @@
-"""The embedded offline demo (``make demo`` / ``arvrm-demo``): collect, train, evaluate.
+"""The main job (``make demo`` / ``arvrm-demo``): the whole AR-VRM method on embedded, offline data.
 
-1. ``arvrm-collect-metaworld`` writes a small LeRobotDataset from Meta-World's scripted experts.
-2. ``lerobot-train --policy.type=arvrm`` trains the CPU-sized configuration on it.
-3. ``lerobot-eval`` runs the checkpoint in the same Meta-World task (rendered at the training
-   resolution, shadows off) and writes eval_info.json and videos.
+1. ``arvrm-make-human-corpus`` renders egocentric human-hand videos in MuJoCo, in Ego4D's layout.
+2. ``arvrm-convert-human`` turns them into a human LeRobotDataset (MediaPipe hand keypoints, 3 fps).
+3. ``arvrm-collect-metaworld`` records Meta-World scripted-expert demonstrations.
+4. ``lerobot-train --policy.stage=pretrain``: stage 1, next-keypoint pretraining on the human data.
+5. ``lerobot-train --policy.stage=finetune``: stage 2 from the stage-1 weights, retrieving the top-J
+   human windows of every robot sample and training L_state + beta * L_AR.
+6. ``lerobot-eval`` runs the stage-2 checkpoint in the same Meta-World tasks (no human data needed).
+7. A report: ``<out>/report/REPORT.md`` with the success table, the loss curves, the learned
+   analogical map and a robot sample's retrieved human clips (``arvrm-pictures``).
 
-Each step is one of the package's or LeRobot's own commands, printed before it runs, so the demo
-doubles as a recipe. Everything is offline: the encoders' weights come from PyPI wheels.
-Rerunning after an interruption picks up where it stopped: collection resumes from its journal,
-training resumes from its last checkpoint, evaluation reruns.
+Every step is a console command, printed before it runs, so the demo doubles as a recipe; all of
+it is offline (the encoders come from PyPI wheels). Rerunning after an interruption picks up where
+it stopped: data commands resume from their journals, training from its last checkpoint.
 """
+
+from __future__ import annotations
 
 import argparse
 import json
 import os
-import shlex
-import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_CONFIG = REPO_ROOT / "configs" / "policy" / "arvrm_small_cpu.json"
+from .pipeline import SMALL_CPU_CONFIG, bin_path, evaluate, parse_train_log, plot_losses, run, success_table, train
+
+HUMAN_REPO_ID = "local/arvrm_demo_human"
+ROBOT_REPO_ID = "local/arvrm_demo"
 
 
-def _run(cmd: list[str]) -> None:
-    print("\n$ " + shlex.join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
+def make_human_dataset(out: Path, variants: int, workers: int) -> Path:
+    """Steps 1-2: the generated corpus and its converted LeRobotDataset; returns the dataset root."""
+    corpus, human = out / "human_corpus", out / "human"
+    run([bin_path("arvrm-make-human-corpus"), "--root", str(corpus), "--variants-per-task", str(variants),
+         "--workers", str(workers)])  # fmt: skip
+    run([bin_path("arvrm-convert-human"), "--ego4d-root", str(corpus), "--output", str(human), "--repo-id",
+         HUMAN_REPO_ID, "--workers", str(workers)])  # fmt: skip
+    return human
 
 
-def _bin(name: str) -> str:
-    return str(Path(sys.executable).parent / name)
+def collect_robot_dataset(out: Path, tasks: str, episodes: int, resolution: int) -> Path:
+    robot = out / "robot"
+    run([bin_path("arvrm-collect-metaworld"), "--tasks", tasks, "--episodes-per-task", str(episodes),
+         "--resolution", str(resolution), "--root", str(robot), "--repo-id", ROBOT_REPO_ID])  # fmt: skip
+    return robot
 
 
-def _trained_steps(train_dir: Path) -> int:
-    step_file = train_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
-    return json.loads(step_file.read_text())["step"] if step_file.exists() else 0
+def pretrain(out: Path, human: Path, steps: int, batch_size: int, config: Path) -> Path:
+    """Step 4; returns the stage-1 checkpoint."""
+    return train(
+        out / "stage1", steps,
+        ["--policy.stage=pretrain", f"--dataset.repo_id={HUMAN_REPO_ID}", f"--dataset.root={human}",
+         f"--batch_size={batch_size}"],
+        config,
+    )  # fmt: skip
+
+
+def finetune(out: Path, name: str, robot: Path, human: Path, steps: int, batch_size: int, config: Path, flags: list[str]) -> Path:
+    """Step 5 (and the ablations' variants of it); returns the checkpoint."""
+    return train(
+        out / name, steps,
+        ["--policy.stage=finetune", f"--dataset.repo_id={ROBOT_REPO_ID}", f"--dataset.root={robot}",
+         f"--policy.human_root={human}", f"--policy.human_repo_id={HUMAN_REPO_ID}", f"--batch_size={batch_size}",
+         *flags],
+        config,
+    )  # fmt: skip
+
+
+def write_report(out: Path, results: dict[str, dict], checkpoint: Path, robot: Path, timings: dict[str, float]) -> Path:
+    report = out / "report"
+    report.mkdir(parents=True, exist_ok=True)
+    curves = {"stage 1 (human keypoints)": parse_train_log(out / "stage1.log"), "stage 2 (AR)": parse_train_log(out / "stage2.log")}
+    plot_losses(curves, report / "loss_curves.png", ("l_kpt", "l_state", "l_ar", "loss"))
+    run([bin_path("arvrm-pictures"), "--checkpoint", str(checkpoint), "--output", str(report),
+         "--robot-repo-id", ROBOT_REPO_ID, "--robot-root", str(robot)])  # fmt: skip
+    alpha = next((r["alpha"] for r in reversed(curves["stage 2 (AR)"]) if "alpha" in r), None)
+    lines = [
+        "# AR-VRM demo report",
+        "",
+        "Success of the stage-2 checkpoint in `lerobot-eval` (`arvrm_metaworld`, eval seeds from 1000):",
+        "",
+        success_table(results),
+        "",
+        "![loss curves](loss_curves.png)",
+        "",
+        f"Learned analogical map (alpha at the end of training: {alpha}):" if alpha is not None else "Learned analogical map:",
+        "",
+        "![analogical map](analogical_map.png)",
+        "",
+        "Human windows retrieved for a robot sample:",
+        "",
+        "![retrieval](retrieval.png)",
+        "",
+        "Wall time per step (minutes): " + ", ".join(f"{k} {v / 60:.1f}" for k, v in timings.items()),
+        "",
+    ]
+    path = report / "REPORT.md"
+    path.write_text("\n".join(lines))
+    (report / "eval_info.json").write_text(json.dumps(results, indent=2))
+    return path
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="reach-v3", help="Meta-World task(s), as arvrm-collect-metaworld takes them")
-    parser.add_argument("--episodes", type=int, default=20, help="expert demonstrations per task")
+    parser.add_argument("--tasks", default="reach-v3,button-press-topdown-v3,drawer-open-v3", help="Meta-World tasks")
+    parser.add_argument("--episodes", type=int, default=5, help="expert demonstrations per task (few-shot)")
     parser.add_argument("--resolution", type=int, default=128, help="camera resolution of data and eval")
-    parser.add_argument("--steps", type=int, default=600, help="training steps")
+    parser.add_argument("--variants", type=int, default=3, help="human-corpus videos per task")
+    parser.add_argument("--pretrain-steps", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=400, help="stage-2 training steps")
     parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--eval-episodes", type=int, default=3)
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="lerobot-train --config_path JSON")
-    parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="where data, checkpoints and eval go")
+    parser.add_argument("--eval-episodes", type=int, default=3, help="per task")
+    parser.add_argument("--workers", type=int, default=2, help="processes for the human-data commands")
+    parser.add_argument("--config", type=Path, default=SMALL_CPU_CONFIG, help="lerobot-train --config_path JSON")
+    parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="where data, checkpoints and report go")
     args = parser.parse_args(argv)
     if not args.config.is_file():
         parser.error(f"--config {args.config} not found; pass the path of configs/policy/arvrm_small_cpu.json")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
     out = args.out.resolve()
-    data, train, evaluation = out / "data", out / "train", out / "eval"
-    started = time.time()
+    timings: dict[str, float] = {}
 
-    _run([
-        _bin("arvrm-collect-metaworld"), "--tasks", args.task, "--episodes-per-task", str(args.episodes),
-        "--resolution", str(args.resolution), "--root", str(data), "--repo-id", "local/arvrm_demo",
-    ])
+    def timed(name, fn, *a):
+        start = time.time()
+        result = fn(*a)
+        timings[name] = time.time() - start
+        return result
 
-    done = _trained_steps(train)
-    if done == 0:
-        shutil.rmtree(train, ignore_errors=True)  # a run killed before its first checkpoint
-        _run([
-            _bin("lerobot-train"), f"--config_path={args.config}", "--dataset.repo_id=local/arvrm_demo",
-            f"--dataset.root={data}", f"--output_dir={train}", f"--steps={args.steps}",
-            f"--batch_size={args.batch_size}", f"--save_freq={max(1, args.steps // 4)}", "--policy.device=cpu", "--policy.human_branch=none",
-        ])
-    elif done < args.steps:
-        last = train / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-        _run([_bin("lerobot-train"), f"--config_path={last}", "--resume=true", f"--steps={args.steps}"])
-    else:
-        print(f"\ntraining already finished ({done} steps) in {train}")
-    checkpoint = train / "checkpoints" / "last" / "pretrained_model"
-
-    shutil.rmtree(evaluation, ignore_errors=True)
-    _run([
-        _bin("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={args.task}",
-        f"--env.observation_height={args.resolution}", f"--env.observation_width={args.resolution}",
-        f"--eval.n_episodes={args.eval_episodes}", "--eval.batch_size=1", "--policy.device=cpu",
-        f"--output_dir={evaluation}",
-    ])
-    overall = json.loads((evaluation / "eval_info.json").read_text())["overall"]
+    human = timed("human data", make_human_dataset, out, args.variants, args.workers)
+    robot = timed("robot data", collect_robot_dataset, out, args.tasks, args.episodes, args.resolution)
+    stage1 = timed("stage 1", pretrain, out, human, args.pretrain_steps, args.batch_size, args.config)
+    stage2 = timed(
+        "stage 2", finetune, out, "stage2", robot, human, args.steps, args.batch_size, args.config,
+        [f"--policy.stage1_checkpoint={stage1}", "--policy.human_branch=ar"],
+    )  # fmt: skip
+    results = {"AR-VRM (stage 1 + retrieval + AR)": timed(
+        "eval", evaluate, stage2, out / "eval", args.tasks, args.eval_episodes, args.resolution, 1000, True
+    )}  # fmt: skip
+    report = write_report(out, results, stage2, robot, timings)
+    overall = results["AR-VRM (stage 1 + retrieval + AR)"]["overall"]
     print(
-        f"\nAR-VRM demo finished in {(time.time() - started) / 60:.1f} min\n"
-        f"  dataset:     {data}\n"
-        f"  checkpoint:  {checkpoint.resolve()}\n"
-        f"  eval report: {evaluation / 'eval_info.json'}  (success {overall['pc_success']:.1f}% over "
-        f"{overall['n_episodes']} episodes; videos in {evaluation / 'videos'})"
+        f"\nAR-VRM demo finished in {sum(timings.values()) / 60:.1f} min\n"
+        f"  checkpoint: {stage2}\n"
+        f"  success:    {overall['pc_success']:.1f}% over {overall['n_episodes']} episodes\n"
+        f"  report:     {report}"
     )
 
 
