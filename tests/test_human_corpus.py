@@ -14,8 +14,8 @@ import pytest
 pytest.importorskip("mujoco")
 av = pytest.importorskip("av")
 
-from lerobot_arvrm.human import clean_narration, read_ego4d
-from lerobot_arvrm.human.corpus import (
+from lerobot_arvrm.human import clean_narration, read_ego4d  # noqa: E402
+from lerobot_arvrm.human.corpus import (  # noqa: E402
     CorpusConfig,
     CorpusError,
     VideoRenderer,
@@ -23,8 +23,8 @@ from lerobot_arvrm.human.corpus import (
     is_dropped_narration,
     make_corpus,
 )
-from lerobot_arvrm.human.corpus import generate as generate_module
-from lerobot_arvrm.human.keypoints import LEFT, RIGHT
+from lerobot_arvrm.human.corpus import generate as generate_module  # noqa: E402
+from lerobot_arvrm.human.keypoints import LEFT, RIGHT  # noqa: E402
 
 # push and reach with 3 actions each: narration 1 of push and 2 of reach are written as ones the
 # reader drops (one "#unsure", one "#O"), the other four are kept.
@@ -50,9 +50,16 @@ def _config(root, **overrides) -> CorpusConfig:
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):
+    """The tiny corpus, made by the command line."""
     root = tmp_path_factory.mktemp("corpus") / "ego4d"
-    result = make_corpus(_config(root))
-    return root, result
+    cfg = _config(root)
+    argv = [
+        "--root", str(root), "--tasks", cfg.tasks, "--variants-per-task", "1",
+        "--actions-per-video", "3", "--resolution", cfg.resolution, "--fps", "10",
+        "--seed", str(SEED), "--workers", "1", "--no-progress",
+    ]  # fmt: skip
+    assert generate_module.main(argv) == 0
+    return root
 
 
 def _specs():
@@ -68,9 +75,9 @@ def _decode(path) -> np.ndarray:
 
 
 def test_read_ego4d_gets_one_clip_per_kept_narration(corpus):
-    root, result = corpus
+    root = corpus
     specs = _specs()
-    assert result.videos == 2 and len(result.rendered) == 2
+    assert sorted(p.stem for p in (root / "v2" / "full_scale").iterdir()) == sorted(specs)
     clips, report = read_ego4d(root)
 
     # the generator's drop markers are exactly what the reader drops
@@ -93,7 +100,7 @@ def test_read_ego4d_gets_one_clip_per_kept_narration(corpus):
 
 
 def test_ground_truth_lies_on_the_rendered_hand(corpus):
-    root, _ = corpus
+    root = corpus
     specs = _specs()
     rng = np.random.default_rng(0)
     on_skin, background = [], []
@@ -170,7 +177,7 @@ class Kill(Exception):
 
 
 def test_killed_run_resumes_without_duplicates(tmp_path, corpus, monkeypatch):
-    reference_root, _ = corpus
+    reference_root = corpus
     root = tmp_path / "ego4d"
     real_render = generate_module.render_video
     calls = []

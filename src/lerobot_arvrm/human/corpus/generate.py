@@ -188,23 +188,21 @@ def render_video(spec: VideoSpec, width: int, height: int, fps: float, root: Pat
     renderer = VideoRenderer(spec, width, height)
     buffer = io.BytesIO()
     container, stream = _encoder(buffer, width, height, fps)
-    truths, render_s, encode_s = [], 0.0, 0.0
+    truths, encode_s = [], 0.0
+    start = time.perf_counter()
     try:
-        for i in range(renderer.num_frames(fps)):
+        for frame, truth in renderer.frames(fps):
+            truths.append(truth)
             t0 = time.perf_counter()
-            renderer.pose(i / fps)
-            frame = renderer.render()
-            truths.append(renderer.truth())
-            t1 = time.perf_counter()
             for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
                 container.mux(packet)
-            encode_s += time.perf_counter() - t1
-            render_s += t1 - t0
+            encode_s += time.perf_counter() - t0
         for packet in stream.encode():
             container.mux(packet)
         container.close()
     finally:
         renderer.close()
+    render_s = time.perf_counter() - start - encode_s
     atomic_write_npz(
         root / GROUND_TRUTH_DIR / f"{spec.video_uid}.npz",
         {
@@ -231,12 +229,8 @@ def _is_finished(root: Path, spec: VideoSpec) -> bool:
 # metadata
 
 
-def _num_frames(spec: VideoSpec, fps: float) -> int:
-    return int(np.floor(spec.duration_s * fps)) + 1  # VideoRenderer.num_frames
-
-
 def _narrations(spec: VideoSpec, fps: float) -> dict:
-    duration = _num_frames(spec, fps) / fps
+    duration = spec.num_frames(fps) / fps
     passes = {}
     for pass_name, entries in spec.narrations.items():
         passes[pass_name] = {
@@ -263,7 +257,7 @@ def _narrations(spec: VideoSpec, fps: float) -> dict:
 
 
 def _metadata(spec: VideoSpec, width: int, height: int, fps: float) -> dict:
-    frames = _num_frames(spec, fps)
+    frames = spec.num_frames(fps)
     return {
         "video_uid": spec.video_uid,
         "duration_sec": round(frames / fps, 4),
@@ -321,12 +315,11 @@ def _check_root(root: Path, fingerprint: dict, overwrite: bool) -> None:
             path.unlink()
 
 
-def _remove_temp_files(root: Path) -> int:
-    """Temp files of writes a kill interrupted (``.<name>.tmp<pid>``); returns how many."""
-    stale = [p for d in (VIDEOS_DIR, GROUND_TRUTH_DIR) for p in (root / d).glob(".*.tmp*")]
-    for path in stale:
-        path.unlink()
-    return len(stale)
+def _remove_temp_files(root: Path) -> None:
+    """Delete the temp files (``.<name>.tmp<pid>``) of writes that a kill interrupted."""
+    for directory in (VIDEOS_DIR, GROUND_TRUTH_DIR):
+        for path in (root / directory).glob(".*.tmp*"):
+            path.unlink()
 
 
 def _tqdm(enabled: bool, **kwargs):
@@ -380,7 +373,7 @@ def make_corpus(cfg: CorpusConfig) -> CorpusResult:
         result = CorpusResult(
             root=root,
             videos=len(specs),
-            frames=sum(_num_frames(s, fps) for s in specs),
+            frames=sum(s.num_frames(fps) for s in specs),
             rendered=rendered,
             wall_s=time.perf_counter() - start,
         )
@@ -401,7 +394,7 @@ def make_corpus(cfg: CorpusConfig) -> CorpusResult:
 
 
 def _render_all(todo, width, height, fps, root, workers, progress) -> list[VideoStats]:
-    bar = _tqdm(progress, total=sum(_num_frames(s, fps) for s in todo), desc="rendering", unit="fr")
+    bar = _tqdm(progress, total=sum(s.num_frames(fps) for s in todo), desc="rendering", unit="fr")
     done: list[VideoStats] = []
     try:
         if workers == 1 or len(todo) <= 1:

@@ -152,12 +152,11 @@ class VideoRenderer:
         self._sites = np.array(
             [[self.model.site(n).id for n in keypoint_site_names(_PREFIX[side])] for side in HANDS]
         )  # (2, 21)
-        self._motion = np.random.default_rng(spec.motion_seed)
+        # Small smooth motions (head, gaze, hands at rest): per axis, two sines of random
+        # frequency and phase.
+        motion = np.random.default_rng(spec.motion_seed)
         self._wobble = {
-            name: (
-                self._motion.uniform(0.15, 0.6, size=(3, 2)),
-                self._motion.uniform(0, 2 * np.pi, size=(3, 2)),
-            )
+            name: (motion.uniform(0.15, 0.6, size=(3, 2)), motion.uniform(0, 2 * np.pi, (3, 2)))
             for name in ("head", "look", "acting", "idle")
         }
         self._grip_points = self._measure_grip_points()
@@ -365,12 +364,9 @@ class VideoRenderer:
         self._renderer.update_scene(self.data, camera=self._camera)
         return self._renderer.render()
 
-    def num_frames(self, fps: float) -> int:
-        return math.floor(self.spec.duration_s * fps) + 1
-
     def frames(self, fps: float) -> Iterator[tuple[np.ndarray, FrameTruth]]:
-        """``(frame, truth)`` for frames ``i / fps``, ``i = 0 .. num_frames(fps) - 1``."""
-        for i in range(self.num_frames(fps)):
+        """``(frame, truth)`` for frames ``i / fps``, ``i < spec.num_frames(fps)``."""
+        for i in range(self.spec.num_frames(fps)):
             self.pose(i / fps)
             yield self.render(), self.truth()
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -271,7 +271,7 @@ class VideoSpec:
         actions: the actions, in order.
         timeline: per action ``(t_start, t_contact, t_release, t_end)`` in seconds.
         narration_times: per action, the narration's timestamp (seconds).
-        narrations: per pass (``narration_pass_1``, ``_2``), per action, the raw text.
+        narrations: per pass (``narration_pass_1``, ``_2``), per action ``(timestamp, raw text)``.
         duration_s: video length.
         motion_seed: seed of the head jitter and idle motion.
     """
@@ -289,13 +289,17 @@ class VideoSpec:
     actions: tuple[Action, ...]
     timeline: tuple[tuple[float, float, float, float], ...]
     narration_times: tuple[float, ...]
-    narrations: dict = field(default_factory=dict)
-    duration_s: float = 0.0
-    motion_seed: int = 0
+    narrations: dict[str, list[tuple[float, str]]]
+    duration_s: float
+    motion_seed: int
 
     @property
     def side_sign(self) -> int:
         return 1 if self.acting == "right" else -1
+
+    def num_frames(self, fps: float) -> int:
+        """Frames at ``i / fps`` for ``i = 0, 1, ...`` while within ``duration_s``."""
+        return math.floor(self.duration_s * fps) + 1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1031,7 +1035,10 @@ def scene_xml(spec: VideoSpec, width: int, height: int) -> str:
   <option><flag contact="disable" gravity="disable"/></option>
   <visual>
     <global offwidth="{width}" offheight="{height}"/>
-    <quality shadowsize="0" offsamples="0"/>
+    <!-- Speed on a CPU renderer (llvmpipe): no shadows, no multisampling (4x costs ~6x), and
+         16 x 8 facets per capsule (the default 28 x 16 doubles the time; edges of a finger a
+         few pixels wide look the same) -->
+    <quality shadowsize="0" offsamples="0" numslices="16" numstacks="8"/>
     <headlight ambient="{_f([a.ambient] * 3)}" diffuse="{_f([a.headlight] * 3)}" specular="0.05 0.05 0.05"/>
     <map znear="0.02"/>
   </visual>
