@@ -94,9 +94,15 @@ def time_retrieval(policy, batches, args) -> tuple[float, float]:
     human = LeRobotDataset(args.human_repo_id, root=args.human_root)
     camera = human.meta.camera_keys[0]
     retrieval, without_store = 0.0, 0.0
+    source = policy.human_source()
     for batch in batches:
+        # The robot features come from the forward pass in training; only the lookup is timed.
+        with torch.no_grad():
+            step_valid = policy._step_valid(batch)
+            cls, _ = policy._encode_frames(policy._camera_frames(batch, has_time=True)[:, :, :1], step_valid)
+            lang = policy._language(batch)
         start = time.perf_counter()
-        windows = policy.retrieve_human_windows(batch)
+        windows = source.retrieve(lang, cls[:, :, 0], step_valid)
         retrieval += time.perf_counter() - start
         start = time.perf_counter()
         t = windows.step_valid.shape[-1]
@@ -148,7 +154,8 @@ def main() -> None:
         "|---|---:|---:|",
         *(f"| {b} | {rows[b]['samples_per_s']:.2f} | {rows[b]['samples_per_s'] / off:.2f}x |" for b in ("none", "replay", "ar")),
         "",
-        f"Retrieval alone (search + gather from the feature store): {rows['retrieval_s_per_batch'] * 1000:.1f} ms per batch.",
+        f"Retrieval alone (search + gather from the feature store, given the robot window's features): "
+        f"{rows['retrieval_s_per_batch'] * 1000:.1f} ms per batch.",
         f"The same windows without the store (decode the human frames + frozen image encoder): "
         f"{rows['decode_encode_s_per_batch'] * 1000:.0f} ms per batch.",
         "",
