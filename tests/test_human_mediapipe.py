@@ -22,8 +22,8 @@ from lerobot_arvrm.human.mediapipe_estimator import INSTALL_HINT  # noqa: E402
 
 SIZE, FPS = 256, 15.0
 # Measured on these two clips (benchmarks/bench_hand_keypoints.py measures the whole corpus):
-# MediaPipe finds the hand in 98% (right) and 91% (left) of the frames, labels 98% / 91% of its
-# detections with the right hand and has a median joint error of ~4 px (1.6% of the side). The
+# MediaPipe finds the hand in 95% (right) and 98% (left) of the frames, labels 100% / 98% of its
+# detections with the right hand and has a median joint error of ~5 px (2% of the side). The
 # bounds leave a wide margin: they catch a broken projection, swapped coordinates or hands, or
 # an estimator that stopped tracking, not small drifts.
 MIN_DETECTION_RATE = 0.6
@@ -32,8 +32,8 @@ MAX_MEDIAN_ERROR_PX = 12.0
 
 
 def _clip(acting: str):
-    """The first action of a push (~3.5 s) with only the ``acting`` hand in view."""
-    spec = draw_video_spec("push", 1, 0, acting=acting, idle_hand="away", start_away=False)
+    """The first action of a reach (~3 s) with only the ``acting`` hand in view."""
+    spec = draw_video_spec("reach", 1, 0, acting=acting, idle_hand="away", start_away=False)
     renderer = VideoRenderer(spec, SIZE, SIZE)
     t0, _, _, t_end = spec.timeline[0]
     frames, present, pixels = [], [], []

@@ -10,7 +10,8 @@ where ``(x_c, y_c, z_c)`` is a site in the camera frame (MuJoCo cameras look alo
 ``d`` its depth. ``(u, v)`` are continuous pixel coordinates (pixel ``(i, j)`` covers
 ``[j, j+1) x [i, i+1)``), which is also what MediaPipe's normalised landmarks times ``W``, ``H``
 mean. A hand is *present* (in view) when at least :data:`MIN_JOINTS_IN_VIEW` of its 21 keypoints
-project inside the frame in front of the camera.
+project inside the frame in front of the camera. Frames are softened like a camera's
+(:data:`LENS_BLUR`); the blur moves no keypoint.
 """
 
 from __future__ import annotations
@@ -51,10 +52,15 @@ from .scenes import (
     scene_xml,
 )
 
-__all__ = ["MIN_JOINTS_IN_VIEW", "FrameTruth", "VideoRenderer"]
+__all__ = ["LENS_BLUR", "MIN_JOINTS_IN_VIEW", "FrameTruth", "VideoRenderer"]
 
 #: A hand with at least this many of its 21 keypoints inside the frame is present (in view).
 MIN_JOINTS_IN_VIEW = 11
+#: Gaussian blur of every frame, sigma as a fraction of the frame's side (1 px at 256): a CPU
+#: renderer draws aliased, razor-sharp edges (no multisampling, which costs ~6x), camera images
+#: are soft. Measured on the corpus at 3 fps: MediaPipe detects 59% of the hands unblurred, 72%
+#: with this blur, at a median error 0.3 px higher.
+LENS_BLUR = 1.0 / 256
 
 _PREFIX = {"left": "L_", "right": "R_"}
 
@@ -358,11 +364,14 @@ class VideoRenderer:
         )
 
     def render(self) -> np.ndarray:
-        """uint8 ``(H, W, 3)`` RGB of the posed frame from the head camera."""
+        """uint8 ``(H, W, 3)`` RGB of the posed frame from the head camera, lens-softened."""
+        import cv2  # a LeRobot dependency; 5x faster than PIL's blur here
+
         if self._renderer is None:
             self._renderer = self._mj.Renderer(self.model, self.height, self.width)
         self._renderer.update_scene(self.data, camera=self._camera)
-        return self._renderer.render()
+        sigma = LENS_BLUR * max(self.width, self.height)
+        return cv2.GaussianBlur(self._renderer.render(), (0, 0), sigmaX=sigma)
 
     def frames(self, fps: float) -> Iterator[tuple[np.ndarray, FrameTruth]]:
         """``(frame, truth)`` for frames ``i / fps``, ``i < spec.num_frames(fps)``."""
