@@ -53,8 +53,11 @@ def test_lerobot_eval_on_lerobots_own_metaworld_env(checkpoint, tmp_path):
             "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=metaworld", "--env.task=reach-v3",
             "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / 'refused'}",
         )
+    # One 500-step episode at 480x480 with shadows: about 2 min on a quiet 2-core CPU, and past
+    # the default 600 s when the machine is shared (measured 685 s for this test).
     run_cli(
         "lerobot-eval", f"--policy.path={checkpoint}", "--policy.resize_mismatched_images=true", "--env.type=metaworld",
         "--env.task=reach-v3", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
+        timeout=1800,
     )
     eval_info(out)
