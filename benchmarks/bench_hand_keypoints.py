@@ -226,9 +226,11 @@ def _markdown(report: dict) -> str:
         "",
         (
             f"Machine: {report['machine']['cpu']}, {report['machine']['cores_used']} core(s) used "
-            f"(affinity {report['machine']['affinity']}), load average at start "
-            f"{report['machine']['load_average']}; mediapipe {report['versions']['mediapipe']}, "
-            "default confidences 0.5, VIDEO mode, a fresh tracker per clip."
+            f"(affinity {report['machine']['affinity']}, niceness "
+            f"{report['machine']['niceness']}), load average at start "
+            f"{report['machine']['load_average']} (a shared machine: slower than an idle core); "
+            f"mediapipe {report['versions']['mediapipe']}, default confidences 0.5, VIDEO mode, "
+            "a fresh tracker per clip."
         ),
         "",
         (
@@ -322,6 +324,8 @@ def main() -> None:
     from lerobot_arvrm.human import MediaPipeHandEstimator, read_ego4d
     from lerobot_arvrm.human.corpus import CorpusConfig, make_corpus
 
+    # The machine may be shared: its load says how far the timings are from an idle core's.
+    load_at_start = [round(x, 2) for x in os.getloadavg()]
     report = {}
     if not (args.corpus / "ego4d.json").is_file():
         cfg = CorpusConfig(root=args.corpus, seed=args.seed, workers=args.workers)
@@ -375,8 +379,10 @@ def main() -> None:
         projection.append(row)
 
     restricted = len(affinity) < os.cpu_count()
+    niceness = os.nice(0)
     command = " ".join(
         (["taskset", "-c", ",".join(map(str, affinity))] if restricted else [])
+        + (["nice", "-n", str(niceness)] if niceness else [])
         + [
             ".venv/bin/python",
             "benchmarks/bench_hand_keypoints.py",
@@ -389,7 +395,8 @@ def main() -> None:
             "cpu": _cpu_name(),
             "affinity": affinity,
             "cores_used": len(affinity),
-            "load_average": [round(x, 2) for x in os.getloadavg()],
+            "load_average": load_at_start,
+            "niceness": niceness,
         },
         versions={pkg: version(pkg) for pkg in ("mediapipe", "mujoco", "av")},
         corpus={

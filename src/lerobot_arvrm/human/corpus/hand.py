@@ -1,7 +1,8 @@
-"""A procedural human hand for MuJoCo: capsule phalanges, ellipsoid palm, forearm, 21 keypoint sites.
+"""A procedural human hand for MuJoCo: capsule phalanges, ellipsoid palm, arm, 21 keypoint sites.
 
 MediaPipe's hand landmarker detects this hand (a robot hand such as the Shadow Hand it does not, see
-``OFFLINE-ASSETS.md``), so rendered videos of it can be scored against exact ground truth.
+``OFFLINE-ASSETS.md``; rates on the corpus: ``benchmarks/results/hand_keypoints.md``), so rendered
+videos of it can be scored against exact ground truth.
 
 Hand frame (a right hand; the left hand is its mirror image in ``x``)::
 
@@ -11,9 +12,10 @@ Hand frame (a right hand; the left hand is its mirror image in ``x``)::
     +x      toward the little finger (right hand), toward the thumb (left hand)
 
 Proportions are an adult hand's: 19 cm wrist to middle fingertip, 8.5 cm palm width, phalanx
-lengths and radii from anthropometric tables (rounded). Each finger has 4 hinges (MCP flexion
-and spread, PIP, DIP) and the thumb 4 (CMC flexion and opposition, MCP, IP): 20 joints, whose
-angles :data:`POSES` gives for a few grips. Keypoint sites ``<prefix>kp00`` ... ``<prefix>kp20``
+lengths and radii from anthropometric tables (rounded); metacarpal capsules give the back of
+the hand its knuckles, an ellipsoid fills the thumb's web, the fingertips have nails. Each finger
+has 4 hinges (MCP flexion and spread, PIP, DIP) and the thumb 4 (CMC flexion and palmar
+abduction, MCP, IP): 20 joints, whose angles :data:`POSES` gives for a few grips. Keypoint sites ``<prefix>kp00`` ... ``<prefix>kp20``
 sit at the joint centres in MediaPipe order (:data:`~lerobot_arvrm.human.keypoints.JOINT_NAMES`),
 the fingertip sites just inside the tip of the distal capsule.
 
