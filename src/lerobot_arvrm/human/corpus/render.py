@@ -58,8 +58,9 @@ __all__ = ["LENS_BLUR", "MIN_JOINTS_IN_VIEW", "FrameTruth", "VideoRenderer"]
 MIN_JOINTS_IN_VIEW = 11
 #: Gaussian blur of every frame, sigma as a fraction of the frame's side (1 px at 256): a CPU
 #: renderer draws aliased, razor-sharp edges (no multisampling, which costs ~6x), camera images
-#: are soft. Measured on the corpus at 3 fps: MediaPipe detects 59% of the hands unblurred, 72%
-#: with this blur, at a median error 0.3 px higher.
+#: are soft. Measured with benchmarks/bench_hand_keypoints.py on the default corpus rendered
+#: without and with it: MediaPipe detects 58% -> 68% of the hands at 3 fps, 69% -> 80% at 30 fps;
+#: median joint error (3 fps) 5.4 -> 5.6 px.
 LENS_BLUR = 1.0 / 256
 
 _PREFIX = {"left": "L_", "right": "R_"}
