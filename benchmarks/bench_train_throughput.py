@@ -97,12 +97,9 @@ def time_retrieval(policy, batches, args) -> tuple[float, float]:
     source = policy.human_source()
     for batch in batches:
         # The robot features come from the forward pass in training; only the lookup is timed.
-        with torch.no_grad():
-            step_valid = policy._step_valid(batch)
-            cls, _ = policy._encode_frames(policy._camera_frames(batch, has_time=True)[:, :, :1], step_valid)
-            lang = policy._language(batch)
+        query = policy.retrieval_query(batch)
         start = time.perf_counter()
-        windows = source.retrieve(lang, cls[:, :, 0], step_valid)
+        windows = source.retrieve(*query)
         retrieval += time.perf_counter() - start
         start = time.perf_counter()
         t = windows.step_valid.shape[-1]

@@ -319,12 +319,19 @@ class ARVRMPolicy(PreTrainedPolicy):
         return table[inverse].view(n, t, -1)
 
     @torch.no_grad()
-    def retrieve_human_windows(self, batch: dict) -> HumanWindows:
-        """The top-J human windows of each robot window of ``batch`` (language + camera 0, notes A8)."""
+    def retrieval_query(self, batch: dict) -> tuple[Tensor, Tensor, Tensor]:
+        """What retrieval compares for each robot window of ``batch`` (notes A8): the language
+        embedding (B, D_text), camera 0's frozen global feature per step (B, T, D_img) and the
+        valid-step mask (B, T)."""
         step_valid = self._step_valid(batch)
         frames = self._camera_frames(batch, has_time=True)[:, :, :1]
         cls, _ = self._encode_frames(frames, step_valid)
-        return self.human_source().retrieve(self._language(batch), cls[:, :, 0], step_valid)
+        return self._language(batch), cls[:, :, 0], step_valid
+
+    @torch.no_grad()
+    def retrieve_human_windows(self, batch: dict) -> HumanWindows:
+        """The top-J human windows of each robot window of ``batch`` (language + camera 0, notes A8)."""
+        return self.human_source().retrieve(*self.retrieval_query(batch))
 
     def human_source(self):
         """The retrieval over ``config.human_root`` (built or loaded on first use)."""

@@ -88,12 +88,10 @@ def draw_retrieval(policy, robot_dataset, sample: int, human_dataset, path: Path
 
     item = robot_dataset[sample]
     batch = {k: (v[None] if torch.is_tensor(v) else [v] if isinstance(v, str) else v) for k, v in item.items()}
-    step_valid = policy._step_valid(batch)
+    lang, cls, step_valid = policy.retrieval_query(batch)
     frames = policy._camera_frames(batch, has_time=True)[:, :, :1]
-    cls, _ = policy._encode_frames(frames, step_valid)
     source = policy.human_source()
-    lang = policy._language(batch)
-    found = source.index.search(lang.float(), cls[:, :, 0].float(), step_valid, k=source.num_retrieved)
+    found = source.index.search(lang.float(), cls.float(), step_valid, k=source.num_retrieved)
     window = policy.config.history_length
     shown = _steps_shown(window)
     rows = 1 + source.num_retrieved
