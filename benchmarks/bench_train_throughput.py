@@ -5,6 +5,10 @@ Rows (same robot batches, same model size, one process):
 * ``off``: ``human_branch=none`` (GR-1-style robot training): the reference.
 * ``replay`` / ``ar``: the policy retrieves the top-J human windows of every robot sample inside
   ``forward`` (as in lerobot-train) from the feature store and runs them through the transformer.
+* ``ar, windows attached``: the same AR training on batches whose windows were retrieved
+  beforehand (what ``RetrievalCollate`` gives a DataLoader, whose workers would overlap it with
+  the step): the method's extra compute without the lookup, so ``ar`` minus this row is what
+  retrieval inside the step costs;
 * the retrieval alone (search + gathering the windows from the store), per batch;
 * the reference for the store: producing the same windows without it, by decoding the human
   frames from the LeRobotDataset and running the frozen image encoder on them, per batch.
@@ -32,6 +36,7 @@ import torch  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 CONFIG = Path(__file__).parents[1] / "configs" / "policy" / "arvrm_small_cpu.json"
+ATTACHED = "ar, windows attached"
 
 
 def make_policy(branch: str, meta, args):
@@ -136,9 +141,13 @@ def main() -> None:
             batches = robot_batches(policy, args)
         seconds = time_training(policy, batches)
         rows[branch] = {"seconds": seconds, "samples_per_s": args.batch_size * len(batches) / seconds}
+        print(branch, rows[branch], flush=True)
         if branch == "ar":
             rows["retrieval_s_per_batch"], rows["decode_encode_s_per_batch"] = time_retrieval(policy, batches, args)
-        print(branch, rows[branch], flush=True)
+            attached = [{**b, **policy.retrieve_human_windows(b).to_batch()} for b in batches]
+            seconds = time_training(make_policy(branch, meta, args), attached)
+            rows[ATTACHED] = {"seconds": seconds, "samples_per_s": args.batch_size * len(batches) / seconds}
+            print(ATTACHED, rows[ATTACHED], flush=True)
 
     off = rows["none"]["samples_per_s"]
     lines = [
@@ -149,7 +158,7 @@ def main() -> None:
         "",
         "| human_branch | samples/s | vs off |",
         "|---|---:|---:|",
-        *(f"| {b} | {rows[b]['samples_per_s']:.2f} | {rows[b]['samples_per_s'] / off:.2f}x |" for b in ("none", "replay", "ar")),
+        *(f"| {b} | {rows[b]['samples_per_s']:.2f} | {rows[b]['samples_per_s'] / off:.2f}x |" for b in ("none", "replay", "ar", ATTACHED)),
         "",
         f"Retrieval alone (search + gather from the feature store, given the robot window's features): "
         f"{rows['retrieval_s_per_batch'] * 1000:.1f} ms per batch.",

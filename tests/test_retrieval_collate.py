@@ -52,6 +52,19 @@ def test_retrieval_returns_the_clip_with_the_same_task_and_frames(policy):
     assert (policy.human_source().store.directory / "index_auto" / "index.json").is_file()
 
 
+def test_a_shortlist_holding_the_whole_corpus_is_flagged(policy, caplog):
+    # 18 human windows against the default shortlist of 1000: language would hardly count.
+    with caplog.at_level("WARNING", logger="lerobot_arvrm.retrieval.source"):
+        policy.human_source()
+    assert "covers all" in caplog.text and "--policy.retrieval_shortlist" in caplog.text
+    caplog.clear()
+    policy.config.retrieval_shortlist = 4
+    policy._human_source = None
+    with caplog.at_level("WARNING", logger="lerobot_arvrm.retrieval.source"):
+        policy.human_source()
+    assert "covers all" not in caplog.text
+
+
 def test_padded_robot_steps_do_not_count(policy):
     t = policy.config.history_length
     batch = coloured_window(policy, HUMAN_COLOURS[1], HUMAN_TASKS[1])

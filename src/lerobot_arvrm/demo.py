@@ -27,6 +27,10 @@ from .pipeline import SMALL_CPU_CONFIG, bin_path, evaluate, parse_train_log, plo
 
 HUMAN_REPO_ID = "local/arvrm_demo_human"
 ROBOT_REPO_ID = "local/arvrm_demo"
+# The language shortlist of retrieval, as a share of the human windows. The paper's ~1k of Ego4D's
+# 800k clips is 0.1%; the config default of 1000 windows would hold all of this small corpus and
+# leave the choice to the visual sum alone. A tenth keeps the few best-matching instructions.
+SHORTLIST_SHARE = 0.1
 
 
 def make_human_dataset(out: Path, variants: int, workers: int) -> Path:
@@ -58,11 +62,12 @@ def pretrain(out: Path, human: Path, steps: int, batch_size: int, config: Path) 
 
 def finetune(out: Path, name: str, robot: Path, human: Path, steps: int, batch_size: int, config: Path, flags: list[str]) -> Path:
     """Step 5 (and the ablations' variants of it); returns the checkpoint."""
+    human_frames = json.loads((human / "meta" / "info.json").read_text())["total_frames"]
     return train(
         out / name, steps,
         ["--policy.stage=finetune", f"--dataset.repo_id={ROBOT_REPO_ID}", f"--dataset.root={robot}",
          f"--policy.human_root={human}", f"--policy.human_repo_id={HUMAN_REPO_ID}", f"--batch_size={batch_size}",
-         *flags],
+         f"--policy.retrieval_shortlist={max(1, round(SHORTLIST_SHARE * human_frames))}", *flags],
         config,
     )  # fmt: skip
 

@@ -15,6 +15,9 @@ corpus generator) share one recipe; this module holds its generic parts:
    one ``rename`` (:func:`publish_dir`), so the output either does not exist or is complete.
    :func:`existing_output_info` tells whether an existing output was made with the same
    fingerprint (nothing to do), or must be refused.
+
+:func:`run_resumable` puts the three together: a job supplies only the locked work itself, how
+to read its result back from a finished output, and how to print it.
 """
 
 from __future__ import annotations
@@ -24,9 +27,10 @@ import fcntl
 import json
 import os
 import shutil
+import time
 from collections.abc import Callable, Hashable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -42,7 +46,10 @@ __all__ = [
     "publish_dir",
     "quiet_dataset_writing",
     "quiet_video_encoders",
+    "run_resumable",
 ]
+
+Result = TypeVar("Result")
 
 
 def fsync_dir(path: Path) -> None:
@@ -229,6 +236,47 @@ def locked_work_dir(
                         shutil.rmtree(child) if child.is_dir() else child.unlink()
         atomic_write_json(config_path, fingerprint)
         yield work  # the lock is released when the file closes
+
+
+def run_resumable(
+    root: Path,
+    work: Path,
+    fingerprint: dict,
+    *,
+    info_name: str,
+    overwrite: bool,
+    tool: str,
+    what: str,
+    error: type[Exception],
+    run: Callable[[Path], Result],
+    result_from_info: Callable[[dict], Result],
+    print_summary: Callable[[Result, float], None],
+) -> Result:
+    """Run (or resume, or skip) the job of ``fingerprint`` that writes ``root`` via ``work``.
+
+    A complete output of the same fingerprint is left as it is (its result is read back with
+    ``result_from_info(root/meta/<info_name>)``, and a work directory left by a kill right after
+    the final rename is removed). Otherwise ``run(work)`` does the job while holding the work
+    directory's lock (:func:`locked_work_dir`), and the work directory is removed once it returns.
+    Either way ``print_summary(result, seconds)`` reports it; ``tool`` and ``what`` name the
+    command and the job in messages, ``error`` is the exception raised on a refused output.
+    """
+    t_start = time.perf_counter()
+    info = existing_output_info(
+        root, info_name, fingerprint, overwrite=overwrite, tool=tool, error=error
+    )
+    if info is not None:
+        if work.exists():
+            shutil.rmtree(work)
+        print(f"{root} is already a complete {what} with these arguments; nothing to do.")
+        result = result_from_info(info)
+        print_summary(result, 0.0)
+        return result
+    with locked_work_dir(work, fingerprint, overwrite=overwrite, what=what, error=error):
+        result = run(work)
+        shutil.rmtree(work, ignore_errors=True)
+    print_summary(result, time.perf_counter() - t_start)
+    return result
 
 
 def publish_dir(build: Path, root: Path) -> None:

@@ -84,11 +84,10 @@ from ..resumable import (
     Journal,
     atomic_write_json,
     atomic_write_npz,
-    existing_output_info,
-    locked_work_dir,
     publish_dir,
     quiet_dataset_writing,
     quiet_video_encoders,
+    run_resumable,
 )
 
 FORMAT_VERSION = 1
@@ -315,7 +314,6 @@ def collect(
     """
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
-    t_start = time.perf_counter()
     if cfg.episodes_per_task < 1:
         raise CollectError("--episodes-per-task must be >= 1")
     if cfg.resolution < 8:
@@ -332,27 +330,22 @@ def collect(
     max_attempts = math.ceil(cfg.max_attempts_factor * cfg.episodes_per_task)
     root = Path(cfg.root) if cfg.root is not None else Path(HF_LEROBOT_HOME) / cfg.repo_id
     root = root.expanduser().absolute()
-    work = root.parent / f".{root.name}.collect-work"
     fp = _fingerprint(cfg, tasks)
-
-    # ---- an existing output -------------------------------------------------------------
-    old = existing_output_info(
-        root, INFO_FILE, fp, overwrite=cfg.overwrite, tool="arvrm-collect-metaworld", error=CollectError
+    return run_resumable(
+        root,
+        root.parent / f".{root.name}.collect-work",
+        fp,
+        info_name=INFO_FILE,
+        overwrite=cfg.overwrite,
+        tool="arvrm-collect-metaworld",
+        what="collection",
+        error=CollectError,
+        run=lambda work: _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event),
+        result_from_info=lambda info: _result_from_info(
+            root, cfg.repo_id, info, already_complete=True
+        ),
+        print_summary=_print_summary,
     )
-    if old is not None:
-        if work.exists():
-            shutil.rmtree(work)  # leftover of a run killed right after its final rename
-        print(f"{root} is already a complete collection with these arguments; nothing to do.")
-        res = _result_from_info(root, cfg.repo_id, old, already_complete=True)
-        _print_summary(res, 0.0)
-        return res
-
-    with locked_work_dir(work, fp, overwrite=cfg.overwrite, what="collection", error=CollectError):
-        result = _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event)
-        shutil.rmtree(work, ignore_errors=True)
-    elapsed = time.perf_counter() - t_start
-    _print_summary(result, elapsed)
-    return result
 
 
 def _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event) -> CollectResult:

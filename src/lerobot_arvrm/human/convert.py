@@ -82,11 +82,10 @@ from ..resumable import (
     Journal,
     atomic_write_json,
     atomic_write_npz,
-    existing_output_info,
-    locked_work_dir,
     publish_dir,
     quiet_dataset_writing,
     quiet_video_encoders,
+    run_resumable,
 )
 from .clips import (
     BOUNDARY_MODES,
@@ -165,7 +164,8 @@ class ConvertConfig:
     min_presence_confidence: float = 0.5
     min_tracking_confidence: float = 0.5
     mirrored: bool = False
-    """The videos are mirrored (selfie view), as MediaPipe's handedness labels assume."""
+    """The videos are mirrored (selfie view): swap MediaPipe's handedness labels so that ``left``
+    stays the person's left hand. Egocentric video is not mirrored (the default)."""
     fps: int = 3
     resolution: int = 224
     min_detection_rate: float = 0.5
@@ -609,7 +609,6 @@ def convert(
     """
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
-    t_start = time.perf_counter()
     _check_config(cfg)
     clips, reader_report = _read_clips(cfg)
     if cfg.max_clips is not None:
@@ -618,25 +617,22 @@ def convert(
         raise ConvertError(f"No clips to convert; the reader {reader_report}")
     root = Path(cfg.output) if cfg.output is not None else Path(HF_LEROBOT_HOME) / cfg.repo_id
     root = root.expanduser().absolute()
-    work = root.parent / f".{root.name}.convert-work"
     fp = _fingerprint(cfg)
-
-    info = existing_output_info(
-        root, INFO_FILE, fp, overwrite=cfg.overwrite, tool="arvrm-convert-human", error=ConvertError
+    return run_resumable(
+        root,
+        root.parent / f".{root.name}.convert-work",
+        fp,
+        info_name=INFO_FILE,
+        overwrite=cfg.overwrite,
+        tool="arvrm-convert-human",
+        what="conversion",
+        error=ConvertError,
+        run=lambda work: _convert_locked(cfg, clips, reader_report, root, work, fp, on_event),
+        result_from_info=lambda info: _result_from_info(
+            root, cfg.repo_id, info, already_complete=True
+        ),
+        print_summary=_print_summary,
     )
-    if info is not None:
-        if work.exists():
-            shutil.rmtree(work)  # leftover of a run killed right after its final rename
-        print(f"{root} is already a complete conversion with these arguments; nothing to do.")
-        result = _result_from_info(root, cfg.repo_id, info, already_complete=True)
-        _print_summary(result, 0.0)
-        return result
-
-    with locked_work_dir(work, fp, overwrite=cfg.overwrite, what="conversion", error=ConvertError):
-        result = _convert_locked(cfg, clips, reader_report, root, work, fp, on_event)
-        shutil.rmtree(work, ignore_errors=True)
-    _print_summary(result, time.perf_counter() - t_start)
-    return result
 
 
 def _clip_key(entry: dict) -> str:

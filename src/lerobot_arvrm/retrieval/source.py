@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import torch
@@ -10,6 +11,8 @@ from torch import Tensor
 from .search import HumanWindowIndex
 from .store import HumanFeatureStore
 from .windows import HumanWindows
+
+logger = logging.getLogger(__name__)
 
 
 class HumanClipSource:
@@ -50,6 +53,16 @@ class HumanClipSource:
             # A window is retrieved for the hand motion it ends with: its last frame needs a hand.
             valid_units=torch.from_numpy(store.present.any(-1).copy()),
         )
+        if index.shortlist >= index.num_units and not config.retrieval_vis_sum_normalize:
+            # The paper's ~1k shortlist is ~0.1% of Ego4D; one that holds every window leaves the
+            # choice to the visual sum (up to T times the language cosine), whatever the instruction.
+            logger.warning(
+                "retrieval_shortlist=%d covers all %d human windows of %s, so the language term "
+                "barely counts (the visual sum spans up to %d): pass a smaller "
+                "--policy.retrieval_shortlist (e.g. %d) or --policy.retrieval_vis_sum_normalize=true.",
+                index.shortlist, index.num_units, config.human_root or repo_id, config.history_length,
+                max(config.num_retrieved, index.num_units // 10),
+            )  # fmt: skip
         return cls(store, index, config.num_retrieved, config.history_length)
 
     @torch.no_grad()
