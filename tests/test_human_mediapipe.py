@@ -93,6 +93,16 @@ def test_no_hand_no_detection(estimator):
     assert not result.present.any() and not result.keypoints.any()
 
 
+def test_a_clip_leaves_no_litert_chatter_on_stderr(estimator, capfd):
+    # every clip builds a fresh landmarker; its runtime's INFO lines used to flood conversion logs
+    estimator.estimate(np.full((3, 96, 96, 3), 128, np.uint8), 30.0)
+    assert "LiteRT" not in capfd.readouterr().err
+    import sys
+
+    print("still there", file=sys.stderr)  # and stderr works again afterwards
+    assert "still there" in capfd.readouterr().err
+
+
 def test_rejects_frames_that_are_not_uint8_rgb(estimator):
     with pytest.raises(ValueError, match=r"uint8 \(T, H, W, 3\).*clip c1"):
         estimator.estimate(np.zeros((2, 8, 8, 3), np.float32), 30.0, clip_id="c1")

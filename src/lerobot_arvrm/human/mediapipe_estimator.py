@@ -24,7 +24,11 @@ Importing this module imports neither mediapipe nor the model; constructing the 
 
 from __future__ import annotations
 
+import contextlib
 import importlib.resources
+import os
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +57,29 @@ def default_model_path() -> Path:
             f"({INSTALL_HINT}) or pass model_path="
         )
     return Path(str(path))
+
+
+@contextlib.contextmanager
+def _native_chatter_silenced() -> Iterator[None]:
+    """Native stderr (fd 2) to /dev/null for the block.
+
+    Creating and closing a HandLandmarker makes MediaPipe's LiteRT runtime log about ten INFO
+    lines ("Creating LiteRT environment", "XNNPACK CPU accelerator registered", ...), so a fresh
+    landmarker per clip flooded conversion logs (840 lines for the demo's 84 clips); neither
+    mediapipe's Python API nor an environment variable turns them off. Only creation and closing
+    are silenced: a failure there still raises MediaPipe's Python exception with its message,
+    and the warnings of detection itself stay visible.
+    """
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
 
 
 class MediaPipeHandEstimator(KeypointEstimator):
@@ -131,7 +158,9 @@ class MediaPipeHandEstimator(KeypointEstimator):
         confidence = np.zeros((t, NUM_HANDS), np.float32)
         options = self._vision.HandLandmarkerOptions(**self._options)
         timestamp_ms = -1
-        with self._vision.HandLandmarker.create_from_options(options) as landmarker:
+        with _native_chatter_silenced():
+            landmarker = self._vision.HandLandmarker.create_from_options(options)
+        try:
             for i, frame in enumerate(frames):
                 image = self._mp.Image(
                     image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(frame)
@@ -155,4 +184,7 @@ class MediaPipeHandEstimator(KeypointEstimator):
                     keypoints[i, hand, :, 2] = (z - z[WRIST]) / DEPTH_SCALE_M
                     present[i, hand] = True
                     confidence[i, hand] = score
+        finally:
+            with _native_chatter_silenced():
+                landmarker.close()
         return HandKeypoints(keypoints=keypoints, present=present, confidence=confidence)
