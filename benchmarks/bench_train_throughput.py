@@ -14,7 +14,8 @@ Rows (same robot batches, same model size, one process):
   frames from the LeRobotDataset and running the frozen image encoder on them, per batch.
 
 Each row first runs its batches once (filling the frame-feature caches, as an epoch of training
-does), then times a second pass. Forward + backward + AdamW step; samples/s = batch x steps / s.
+does), then times REPEATS more passes and keeps the fastest. Forward + backward + AdamW step;
+samples/s = batch x steps / s.
 
     .venv/bin/python benchmarks/bench_train_throughput.py --robot-root outputs/demo/robot \\
         --human-root outputs/demo/human
@@ -37,6 +38,9 @@ import torch  # noqa: E402
 RESULTS = Path(__file__).parent / "results"
 CONFIG = Path(__file__).parents[1] / "configs" / "policy" / "arvrm_small_cpu.json"
 ATTACHED = "ar, windows attached"
+# Timed passes per row, of which the fastest counts: on a small shared CPU one pass varies by
+# +-20%, more than the retrieval's share of a step.
+REPEATS = 3
 
 
 def make_policy(branch: str, meta, args):
@@ -48,7 +52,7 @@ def make_policy(branch: str, meta, args):
     fields = json.loads(CONFIG.read_text())["policy"]
     fields.pop("type")
     fields.update(human_branch=branch, human_root=str(args.human_root), human_repo_id=args.human_repo_id,
-                  num_retrieved=args.num_retrieved)  # fmt: skip
+                  num_retrieved=args.num_retrieved, retrieval_shortlist=args.retrieval_shortlist)  # fmt: skip
     config = PreTrainedConfig.get_choice_class("arvrm")(**fields)
     features = dataset_to_policy_features(meta.features)
     config.output_features = {k: v for k, v in features.items() if k == "action"}
@@ -87,9 +91,12 @@ def time_training(policy, batches) -> float:
             optimizer.step()
 
     one_pass()  # warm-up: fills the frame-feature caches, builds the store / index
-    start = time.perf_counter()
-    one_pass()
-    return time.perf_counter() - start
+    passes = []
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        one_pass()
+        passes.append(time.perf_counter() - start)
+    return min(passes)
 
 
 def time_retrieval(policy, batches, args) -> tuple[float, float]:
@@ -126,10 +133,15 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--num-retrieved", type=int, default=2)
+    parser.add_argument("--retrieval-shortlist", type=int, help="default: the demo's (a tenth of the human frames)")
     args = parser.parse_args()
     for root in (args.robot_root, args.human_root):
         if not (root / "meta" / "info.json").is_file():
             raise SystemExit(f"{root}: no LeRobotDataset; run `make demo` first (it writes both datasets)")
+    if args.retrieval_shortlist is None:
+        from lerobot_arvrm.demo import retrieval_shortlist
+
+        args.retrieval_shortlist = retrieval_shortlist(args.human_root)
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     meta = LeRobotDatasetMetadata(args.robot_repo_id, root=args.robot_root)
@@ -154,7 +166,8 @@ def main() -> None:
         f"# Stage-2 training throughput, retrieval on vs off ({torch.get_num_threads()} threads, CPU)",
         "",
         f"`{' '.join(['benchmarks/bench_train_throughput.py', *sys.argv[1:]])}`; batch {args.batch_size}, "
-        f"{len(batches)} timed steps after a warm-up pass, J = {args.num_retrieved}, configs/policy/arvrm_small_cpu.json.",
+        f"{len(batches)} steps per pass, fastest of {REPEATS} timed passes after a warm-up pass, J = {args.num_retrieved}, shortlist {args.retrieval_shortlist}, "
+        "configs/policy/arvrm_small_cpu.json.",
         "",
         "| human_branch | samples/s | vs off |",
         "|---|---:|---:|",

@@ -60,14 +60,19 @@ def pretrain(out: Path, human: Path, steps: int, batch_size: int, config: Path) 
     )  # fmt: skip
 
 
+def retrieval_shortlist(human: Path) -> int:
+    """Stage 2's ``retrieval_shortlist`` for the human dataset at ``human``: SHORTLIST_SHARE of its frames."""
+    frames = json.loads((human / "meta" / "info.json").read_text())["total_frames"]
+    return max(1, round(SHORTLIST_SHARE * frames))
+
+
 def finetune(out: Path, name: str, robot: Path, human: Path, steps: int, batch_size: int, config: Path, flags: list[str]) -> Path:
     """Step 5 (and the ablations' variants of it); returns the checkpoint."""
-    human_frames = json.loads((human / "meta" / "info.json").read_text())["total_frames"]
     return train(
         out / name, steps,
         ["--policy.stage=finetune", f"--dataset.repo_id={ROBOT_REPO_ID}", f"--dataset.root={robot}",
          f"--policy.human_root={human}", f"--policy.human_repo_id={HUMAN_REPO_ID}", f"--batch_size={batch_size}",
-         f"--policy.retrieval_shortlist={max(1, round(SHORTLIST_SHARE * human_frames))}", *flags],
+         f"--policy.retrieval_shortlist={retrieval_shortlist(human)}", *flags],
         config,
     )  # fmt: skip
 
