@@ -18,6 +18,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_arvrm.human.convert import ConvertConfig, ConvertError, convert, main
 from lerobot_arvrm.human.video import sample_timestamps
+from lerobot_arvrm.resumable import quiet_video_encoders
 
 REPO = "local/human_test"
 RES = 64  # the 64 x 48 test videos are squeezed to 64 x 64: columns keep their positions
@@ -103,10 +104,13 @@ def test_dataset_contract(corpus, reference):
     assert (info["fps"], info["resolution"]) == (3, RES)
 
 
-def test_video_storage(corpus, tmp_path):
+def test_video_storage(corpus, tmp_path, capfd):
     root = tmp_path / "video"
+    quiet_video_encoders()  # as the CLI does
     result = convert(_cfg(corpus, root, video=True, resolution=32, max_clips=2))
     assert result.num_episodes == 2
+    # no per-episode muxer chatter, although LeRobot hands logging back to libav's callback
+    assert "Starting second pass" not in capfd.readouterr().err
     ds = LeRobotDataset(REPO, root=root)
     assert ds.meta.video_keys == ["observation.images.ego"]
     assert ds[0]["observation.images.ego"].shape == (3, 32, 32)

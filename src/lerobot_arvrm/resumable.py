@@ -314,4 +314,8 @@ def quiet_video_encoders() -> None:
     with contextlib.suppress(Exception):
         import av
 
-        av.logging.set_level(av.logging.ERROR)  # "[mp4] Starting second pass ..." per episode
+        # "[mp4 @ ...] Starting second pass ..." per episode. LeRobot's video helpers call
+        # av.logging.restore_default_callback(), which hands logging back to libav's own callback,
+        # so libav's level has to be lowered too (PyAV's set_level alone is undone by that).
+        av.logging.set_level(av.logging.ERROR)
+        av.logging.set_libav_level(av.logging.ERROR)
