@@ -99,6 +99,10 @@ def time_training(policy, batches) -> float:
     return min(passes)
 
 
+def throughput(seconds: float, batches: list[dict], args) -> dict:
+    return {"seconds": seconds, "samples_per_s": args.batch_size * len(batches) / seconds}
+
+
 def time_retrieval(policy, batches, args) -> tuple[float, float]:
     """Seconds per batch of (search + gather from the store, decode + encode instead of the store)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -151,14 +155,12 @@ def main() -> None:
         policy = make_policy(branch, meta, args)
         if batches is None:
             batches = robot_batches(policy, args)
-        seconds = time_training(policy, batches)
-        rows[branch] = {"seconds": seconds, "samples_per_s": args.batch_size * len(batches) / seconds}
+        rows[branch] = throughput(time_training(policy, batches), batches, args)
         print(branch, rows[branch], flush=True)
         if branch == "ar":
             rows["retrieval_s_per_batch"], rows["decode_encode_s_per_batch"] = time_retrieval(policy, batches, args)
             attached = [{**b, **policy.retrieve_human_windows(b).to_batch()} for b in batches]
-            seconds = time_training(make_policy(branch, meta, args), attached)
-            rows[ATTACHED] = {"seconds": seconds, "samples_per_s": args.batch_size * len(batches) / seconds}
+            rows[ATTACHED] = throughput(time_training(make_policy(branch, meta, args), attached), batches, args)
             print(ATTACHED, rows[ATTACHED], flush=True)
 
     off = rows["none"]["samples_per_s"]

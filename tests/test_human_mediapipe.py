@@ -97,8 +97,6 @@ def test_a_clip_leaves_no_litert_chatter_on_stderr(estimator, capfd):
     # every clip builds a fresh landmarker; its runtime's INFO lines used to flood conversion logs
     estimator.estimate(np.full((3, 96, 96, 3), 128, np.uint8), 30.0)
     assert "LiteRT" not in capfd.readouterr().err
-    import sys
-
     print("still there", file=sys.stderr)  # and stderr works again afterwards
     assert "still there" in capfd.readouterr().err
 

@@ -20,9 +20,7 @@ Stage ``pretrain`` batch: one camera, ``observation.hand_keypoints`` (B, T+1, 2,
 t predicts the keypoints of step t+1.
 """
 
-import contextlib
 import contextvars
-import logging
 from collections import deque
 
 import safetensors.torch
