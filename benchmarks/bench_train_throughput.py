@@ -51,7 +51,9 @@ def make_policy(branch: str, meta, args):
 
     fields = json.loads(CONFIG.read_text())["policy"]
     fields.pop("type")
+    # Throughput only: the keypoint modules' weights do not change the cost of a step.
     fields.update(human_branch=branch, human_root=str(args.human_root), human_repo_id=args.human_repo_id,
+                  allow_untrained_keypoint_modules=True,
                   num_retrieved=args.num_retrieved, retrieval_shortlist=args.retrieval_shortlist)  # fmt: skip
     config = PreTrainedConfig.get_choice_class("arvrm")(**fields)
     features = dataset_to_policy_features(meta.features)
@@ -81,7 +83,7 @@ def robot_batches(policy, args) -> list[dict]:
 
 
 def time_training(policy, batches) -> float:
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
 
     def one_pass():
         for batch in batches:

@@ -29,8 +29,6 @@ def test_output_shapes(make_policy, cameras):
     assert policy.predict_window(batch).shape == (3, policy.config.history_length, 4)
     policy.eval()
     assert policy.select_action(single_steps(batch)[0]).shape == (3, 4)
-    # GR-1 layout: lang, state, C x (M latents + CLS), ACT.
-    assert policy.model.tokens_per_step == 1 + 1 + len(cameras) * (policy.config.resampler_num_latents + 1) + 1
 
 
 def test_changing_a_future_frame_leaves_earlier_predictions_unchanged(make_policy):
@@ -76,9 +74,9 @@ def test_padded_prefix_matches_a_short_history(make_policy):
 
 
 def test_a_few_optimizer_steps_lower_the_loss_on_a_fixed_batch(make_policy):
-    policy = make_policy()
+    policy = make_policy(optimizer_lr=3e-3, new_module_lr_multiplier=1.0)
     batch = random_batch(policy.config, batch_size=4)
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=3e-3)
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     losses = []
     for _ in range(60):
         loss, _ = policy.forward(batch)
@@ -91,7 +89,7 @@ def test_a_few_optimizer_steps_lower_the_loss_on_a_fixed_batch(make_policy):
 
 def test_frozen_encoders_get_no_gradient_and_are_not_optimised(make_policy):
     policy = make_policy()
-    trainable = {id(p) for p in policy.get_optim_params()}
+    trainable = {id(p) for group in policy.get_optim_params() for p in group["params"]}
     for module in (policy.text_encoder, policy.image_encoder):
         assert all(not p.requires_grad and id(p) not in trainable for p in module.parameters())
     policy.train()

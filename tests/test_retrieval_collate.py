@@ -25,7 +25,8 @@ def policy(tiny_vit_dir, human_root):
     torch.manual_seed(0)
     config = small_config(
         tiny_vit_dir, cameras=("observation.image",), human_branch="ar", human_root=str(human_root),
-        human_repo_id="local/human", num_retrieved=2,
+        human_repo_id="local/human", num_retrieved=2, allow_untrained_keypoint_modules=True,
+        retrieval_vis_sum_normalize=False,  # the paper's score: these tests count its visual sum
     )
     return ARVRMPolicy(config).eval()
 
@@ -72,6 +73,15 @@ def test_padded_robot_steps_do_not_count(policy):
     batch["observation.image"][:, :2] = 0.0  # and the padded frames look like nothing in the corpus
     windows = policy.retrieve_human_windows(batch)
     assert windows.scores[0, 0].item() == pytest.approx(1 + (t - 2), abs=1e-3)
+
+
+def test_the_default_score_averages_the_visual_term(policy):
+    policy.config.retrieval_vis_sum_normalize = True  # ARVRMConfig's default
+    policy._human_source = None
+    batch = coloured_window(policy, HUMAN_COLOURS[1], HUMAN_TASKS[1])
+    batch["observation.state_is_pad"][:, :2] = True
+    windows = policy.retrieve_human_windows(batch)
+    assert windows.scores[0, 0].item() == pytest.approx(1 + 1, abs=1e-3)  # language 1 + mean cosine 1
 
 
 def test_collate_attaches_j_windows_with_their_masks(policy, tmp_path):

@@ -41,9 +41,9 @@ def with_human_windows(policy: ARVRMPolicy, batch_size: int = 2, seed: int = 0) 
 
 def test_stage_one_loss_falls_on_moving_hands(tiny_vit_dir):
     torch.manual_seed(0)
-    policy = ARVRMPolicy(small_human_config(tiny_vit_dir)).train()
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir, pretrain_optimizer_lr=3e-3)).train()
     batch = random_human_batch(policy.config, batch_size=4)
-    optimizer = torch.optim.Adam(policy.get_optim_params(), lr=3e-3)
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     losses = []
     for _ in range(40):
         loss, metrics = policy.forward(batch)
@@ -85,9 +85,8 @@ def test_keypoint_query_reads_only_the_past(tiny_vit_dir):
         frames = b["observation.images.ego"][:, :t, None]
         cls, patches = policy._encode_frames(frames)
         kp, present = b["observation.hand_keypoints"][:, :t], b["observation.hand_present"][:, :t] > 0.5
-        tokens = policy.model.embed_human_observations(policy.model.encode_keypoints(kp, present), cls, patches)
-        out = policy.model.forward_human(policy._language(b), tokens, torch.ones(2, t, dtype=torch.bool))
-        return policy.model.predict_keypoints(out)[0]
+        valid = torch.ones(2, t, dtype=torch.bool)
+        return policy.model.forward_pretrain(policy._language(b), kp, present, cls, patches, valid)
 
     changed = {**batch, "observation.hand_keypoints": batch["observation.hand_keypoints"].clone()}
     changed["observation.hand_keypoints"][:, 2] += 0.3
@@ -129,11 +128,19 @@ def test_human_branch_without_a_human_dataset_is_refused(tiny_vit_dir):
         ARVRMPolicy(small_config(tiny_vit_dir, human_branch="ar"))
 
 
+@pytest.mark.parametrize("branch", ["ar", "replay"])
+def test_human_branch_without_stage_one_is_refused_unless_allowed(tiny_vit_dir, tmp_path, branch):
+    fields = dict(human_branch=branch, human_root=str(tmp_path / "human"))
+    with pytest.raises(ValueError, match="no --policy.stage1_checkpoint"):
+        ARVRMPolicy(small_config(tiny_vit_dir, **fields))
+    ARVRMPolicy(small_config(tiny_vit_dir, allow_untrained_keypoint_modules=True, **fields))
+
+
 @pytest.mark.parametrize("freeze_backbone", [False, True])
 def test_stage_two_step_changes_only_the_trainable_modules(tiny_vit_dir, stage1_dir, tmp_path, freeze_backbone):
-    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, freeze_backbone=freeze_backbone).train()
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, freeze_backbone=freeze_backbone, optimizer_lr=1e-2).train()
     before = {k: v.clone() for k, v in policy.model.state_dict().items()}
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     loss, metrics = policy.forward(with_human_windows(policy))
     loss.backward()
     optimizer.step()

@@ -1,8 +1,8 @@
 """Configuration of the AR-VRM policy (``--policy.type=arvrm``).
 
 Every architecture default is GR-1's released configuration or the AR-VRM paper's value; the
-source of each is in its comment (``../shared/design/ARVRM-NOTES.md`` sections 1.1 and 2.2 give
-the evidence). Fields that only a later training stage uses say so.
+source of each is in its comment, and ``docs/design.md`` explains each choice the paper leaves
+open. Fields that only a later training stage uses say so.
 """
 
 from dataclasses import dataclass, field
@@ -14,13 +14,14 @@ from lerobot.utils.constants import OBS_STATE
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, NUM_HANDS, NUM_JOINTS
+from .retrieval.text_index import BACKENDS as RETRIEVAL_BACKENDS
 
 STAGES = ("pretrain", "finetune")
-# What stage 2 does with human clips (notes A8-A11): nothing (GR-1-style robot training), replay
+# What stage 2 does with human clips: nothing (GR-1-style robot training), replay
 # them through the keypoint head (the paper's "+ retrieval" ablation row), or the full method.
 HUMAN_BRANCHES = ("none", "replay", "ar")
 INFERENCE_HEADS = ("state", "ar", "mean")
-RETRIEVAL_BACKENDS = ("auto", "exact", "faiss")
+AR_LOSS_STEPS = ("all", "last")
 
 @PreTrainedConfig.register_subclass("arvrm")
 @dataclass
@@ -37,6 +38,12 @@ class ARVRMConfig(PreTrainedConfig):
     # --- Temporal context -------------------------------------------------------------------
     # GR-1 `seq_len 10`: the transformer sees the last `history_length` control steps.
     history_length: int = 10
+    # Dataset frames between two steps of the robot window (1 = consecutive frames, GR-1). A
+    # window then spans (history_length - 1) * history_stride frames, at training and in the
+    # rollout. Robot windows are paired step by step with human windows sampled at 3 fps (about
+    # 3 s for 10 steps), so a stride brings a robot window at 80 fps closer to the same seconds
+    # (docs/design.md, "Time alignment").
+    history_stride: int = 1
     # One action per step, as GR-1 (no chunking); kept as a field for LeRobot's queue helpers.
     n_action_steps: int = 1
 
@@ -89,22 +96,27 @@ class ARVRMConfig(PreTrainedConfig):
     # separate gripper encoder); the rest is the arm / end-effector. 0 = no separate gripper.
     gripper_state_dims: int = 1
 
-    # --- Node-structured heads (notes A5) -----------------------------------------------------
+    # --- Node-structured heads (docs/design.md, "Node-structured heads") ----------------------
+    # Std of the heads' learned node embeddings e_i, added to the LayerNorm'ed query output (about
+    # 1 per element). 1.0 (the token's scale) makes the 21 hand-joint node features distinct from
+    # the first step; GPT-2's 0.02 left them within ~2% of one another, so m could not tell the
+    # joints apart (benchmarks/results/analogical_map.md measures both).
+    node_init_std: float = 1.0
     # S robot-component nodes of the state head (paper fig. 4: 0 grasper ... 3 root segment).
     num_robot_nodes: int = 4
     # K hand-keypoint nodes of the keypoint head (MediaPipe order, 21 joints); stage "pretrain".
     num_keypoint_nodes: int = 21
-    # Which head produces actions at inference (notes A10): "state" (the state head alone; no
+    # Which head produces actions at inference: "state" (the state head alone; no
     # human data needed at inference), "ar" (the analogical readout of the top-J human windows
     # retrieved for the live observation history, averaged over j) or "mean" (the mean of both).
     # "ar"/"mean" need the human dataset (human_root) and human_branch "ar".
     inference_head: str = "state"
 
     # --- Training stage ------------------------------------------------------------------------
-    # "pretrain" (stage 1): next hand-keypoint prediction on human clips (notes A2-A5);
+    # "pretrain" (stage 1): next hand-keypoint prediction on human clips;
     # "finetune" (stage 2): robot training.
     stage: str = "finetune"
-    # HandFormer micro-action window (notes A4): the keypoint token of step t reads the w steps
+    # HandFormer micro-action window: the keypoint token of step t reads the w steps
     # ending at t (w = 1 is the paper's literal per-frame HandFormer(k_t); 3 is the option).
     keypoint_window: int = 1
     # HandFormer's MicroactionEncoder widths of its three stages and MS-TCN blocks per stage
@@ -113,13 +125,17 @@ class ARVRMConfig(PreTrainedConfig):
     keypoint_encoder_channels: tuple[int, int, int] = (64, 128, 256)
     keypoint_encoder_blocks: int = 3
 
-    # --- Stage 2: pretrained weights, human clips, analogical reasoning (notes A8-A11) ----------
+    # --- Stage 2: pretrained weights, human clips, analogical reasoning -------------------------
     # A stage-1 checkpoint (a `pretrained_model` directory or hub id) whose shared modules
     # (language/image projections, resampler, timestep embedding, transformer) and keypoint
     # modules initialise this policy; robot-only modules (state encoder, extra cameras, state
     # head, analogical map) start fresh and the action query starts from the keypoint query.
     # None trains from scratch (the paper's "no pretraining" ablation row).
     stage1_checkpoint: str | None = None
+    # human_branch "ar"/"replay" without a stage1_checkpoint reads human windows through keypoint
+    # modules that were never trained (and, frozen by default, never will be): an error unless
+    # this is true.
+    allow_untrained_keypoint_modules: bool = False
     # "ar": L = L_state + ar_loss_weight * L_AR with retrieved human windows (the full method);
     # "replay": L = L_state + replay_loss_weight * L_kpt on the retrieved windows (ablation row
     # "+ retrieval", no analogical map); "none": L_state only (GR-1-style; no human data).
@@ -129,29 +145,43 @@ class ARVRMConfig(PreTrainedConfig):
     # <human_root>/arvrm_features/<encoder fingerprint>/ for reuse.
     human_repo_id: str | None = None
     human_root: str | None = None
-    # Number of retrieved human windows per robot sample, J (notes A8: 2 for compute; the
-    # paper's figure shows 4).
+    # Number of retrieved human windows per robot sample, J (2 for compute; the paper's figure
+    # shows 4).
     num_retrieved: int = 2
     # Retrieval's first stage keeps the human windows of the best-matching texts until at least
-    # this many are shortlisted; the second stage re-ranks them by the full score (notes A8).
+    # this many are shortlisted; the second stage re-ranks them by the full score.
     # 1000 is the paper's ~0.1% of Ego4D; for a corpus of fewer windows than this, language
     # barely counts (a warning says so) and a tenth of the windows is what the demo uses.
     retrieval_shortlist: int = 1000
     # Text search of the first stage: "exact", "faiss" (approximate; extra `retrieval`), or
     # "auto" (faiss for large corpora, exact otherwise).
     retrieval_backend: str = "auto"
-    # Divide the visual sum of the score by the number of paired steps (notes A8's flag; the
-    # paper's score sums it, so a window's vision counts up to T times its language).
-    retrieval_vis_sum_normalize: bool = False
+    # Divide the visual sum of the score by the number of paired steps. The paper's score sums
+    # it (false), so a window's vision counts up to T times its language. On the demo data the
+    # frozen visual features of robot and human frames barely relate (vision alone retrieves the
+    # robot's task at 0.01-0.05, below chance 0.10), and the mean keeps language in charge:
+    # top-2 precision 0.76 against the sum's 0.40 over the whole corpus
+    # (benchmarks/results/retrieval_precision.md).
+    retrieval_vis_sum_normalize: bool = True
     # Initial value of the learnable mixing weight alpha in f* = (1 - alpha) m f_k + alpha f_s
-    # (notes A9; unconstrained, as the paper's alpha in R).
+    # (unconstrained, as the paper's alpha in R).
     alpha_init: float = 0.5
-    # beta in L_finetune = L_state + beta * L_AR (not given by the paper; notes A9).
+    # m starts at 1/K per entry times (1 + analogy_init_noise * N(0, 1)): the noise breaks the
+    # symmetry of a uniform start, whose S rows would otherwise start equal. On the planted-map
+    # problem (benchmarks/results/analogical_map.md) 0.1 recovers m* as well as 0 does (corr 0.99);
+    # 0.5 lowers it to 0.96, and to 0.4 at an lr multiplier of 1.
+    analogy_init_noise: float = 0.1
+    # Steps of the window that L_AR pairs: "last" (the paper's L_AR on the last step only) or
+    # "all" (robot step t with human step t at every step, like L_state). A robot window of 10
+    # frames at 80 fps holds nearly one action (4.5% of the action variance lies within windows)
+    # while a human window at 3 fps holds a motion (47% of the keypoint variance), so "all" pairs
+    # a constant target with a moving hand (benchmarks/results/retrieval_precision.md).
+    ar_loss_steps: str = "last"
+    # beta in L_finetune = L_state + beta * L_AR (not given by the paper).
     ar_loss_weight: float = 1.0
     # gamma in L_state + gamma * L_kpt of human_branch "replay".
     replay_loss_weight: float = 1.0
-    # Freeze the keypoint encoder and keypoint head in stage 2 (notes A11; the paper's best
-    # row). With freeze_backbone this gives the paper's four frozen/trainable combinations.
+    # Freeze the keypoint encoder and keypoint head in stage 2 (the paper's best row). With freeze_backbone this gives the paper's four frozen/trainable combinations.
     freeze_keypoint_modules: bool = True
 
     # --- Loss ---------------------------------------------------------------------------------
@@ -178,8 +208,19 @@ class ARVRMConfig(PreTrainedConfig):
     )
 
     # --- Optimisation (AR-VRM: AdamW, lr 1e-4 pretrain / 1e-5 finetune; GR-1: cosine with
-    # linear warm-up; weight decay 0.01 is a guess, notes A12) ---------------------------------
+    # linear warm-up; weight decay 0.01 is a guess) ---------------------------------------------
+    # Peak learning rate of stage 2 (paper: 1e-5).
     optimizer_lr: float = 1e-5
+    # Peak learning rate of stage 1 (paper: 1e-4); used instead of optimizer_lr when stage is
+    # "pretrain".
+    pretrain_optimizer_lr: float = 1e-4
+    # Stage 2: the modules it adds (state encoder, further cameras' projections, action query,
+    # state head, analogical map m, alpha and the AR readout) train at this multiple of the
+    # learning rate. At the paper's 1e-5, 400 Adam steps move an entry of m by at most 0.004,
+    # a tenth of its start 1/21; the pretrained modules keep the base rate. On the planted-map
+    # problem (150 steps at lr 3e-4) x1 and x3 leave L_AR at 0.86-0.99 and 0.68-0.77 of its start,
+    # x10 recovers m* (corr 0.99, L_AR 0.005-0.008); x30 fits faster but recovers m* less well.
+    new_module_lr_multiplier: float = 10.0
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 0.01
@@ -196,6 +237,7 @@ class ARVRMConfig(PreTrainedConfig):
             ("human_branch", HUMAN_BRANCHES),
             ("inference_head", INFERENCE_HEADS),
             ("retrieval_backend", RETRIEVAL_BACKENDS),
+            ("ar_loss_steps", AR_LOSS_STEPS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
@@ -212,6 +254,15 @@ class ARVRMConfig(PreTrainedConfig):
             raise ValueError(f"`num_retrieved` must be >= 1, got {self.num_retrieved}.")
         if self.history_length < 1:
             raise ValueError(f"`history_length` must be >= 1, got {self.history_length}.")
+        if self.history_stride < 1:
+            raise ValueError(f"`history_stride` must be >= 1, got {self.history_stride}.")
+        if self.new_module_lr_multiplier <= 0:
+            raise ValueError(f"`new_module_lr_multiplier` must be > 0, got {self.new_module_lr_multiplier}.")
+        if self.node_init_std <= 0 or self.analogy_init_noise < 0:
+            raise ValueError(
+                f"`node_init_std` must be > 0 and `analogy_init_noise` >= 0, got {self.node_init_std} and "
+                f"{self.analogy_init_noise}."
+            )
         if self.n_action_steps != 1:
             raise ValueError("AR-VRM predicts one action per control step: `n_action_steps` must be 1.")
         if self.dim_model % self.n_heads != 0:
@@ -231,9 +282,14 @@ class ARVRMConfig(PreTrainedConfig):
             raise ValueError(f"`gripper_state_dims` must be >= 0, got {self.gripper_state_dims}.")
 
     # ------------------------------------------------------------------ LeRobot interface
+    @property
+    def peak_lr(self) -> float:
+        """The stage's peak learning rate (the paper's 1e-4 for stage 1, 1e-5 for stage 2)."""
+        return self.pretrain_optimizer_lr if self.stage == "pretrain" else self.optimizer_lr
+
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(
-            lr=self.optimizer_lr,
+            lr=self.peak_lr,
             betas=self.optimizer_betas,
             eps=self.optimizer_eps,
             weight_decay=self.optimizer_weight_decay,
@@ -244,8 +300,8 @@ class ARVRMConfig(PreTrainedConfig):
         return CosineDecayWithWarmupSchedulerConfig(
             num_warmup_steps=self.scheduler_warmup_steps,
             num_decay_steps=self.scheduler_decay_steps,
-            peak_lr=self.optimizer_lr,
-            decay_lr=self.optimizer_lr * self.scheduler_decay_lr_ratio,
+            peak_lr=self.peak_lr,
+            decay_lr=self.peak_lr * self.scheduler_decay_lr_ratio,
         )
 
     @property
@@ -261,14 +317,20 @@ class ARVRMConfig(PreTrainedConfig):
     @property
     def observation_delta_indices(self) -> list[int]:
         # The window ends at the current frame: t-H+1 ... t. Stage 1 also loads t+1: the query of
-        # step t is trained to predict the keypoints of the next frame (notes A2).
-        last = 1 if self.stage == "pretrain" else 0
-        return list(range(1 - self.history_length, last + 1))
+        # step t is trained to predict the keypoints of the next frame.
+        if self.stage == "pretrain":
+            return list(range(1 - self.history_length, 2))
+        return self.robot_window_offsets
+
+    @property
+    def robot_window_offsets(self) -> list[int]:
+        """Frame offsets of the robot window's steps from the current frame: -(T-1)s, ..., -s, 0."""
+        return [self.history_stride * i for i in range(1 - self.history_length, 1)]
 
     @property
     def action_delta_indices(self) -> list[int] | None:
         # One action target per step of the window (the [ACT] query of step t predicts a_t).
-        return None if self.stage == "pretrain" else list(range(1 - self.history_length, 1))
+        return None if self.stage == "pretrain" else self.robot_window_offsets
 
     @property
     def reward_delta_indices(self) -> None:

@@ -3,10 +3,12 @@
 The policy owns the frozen encoders and the batch <-> tensor plumbing; ``model.arvrm.ARVRM`` owns
 every trainable weight. Normalisation happens outside, in the processors of ``processor_arvrm``.
 
-Stage ``finetune`` batch (after LeRobot's preprocessor), B samples, window of T = history_length:
+Stage ``finetune`` batch (after LeRobot's preprocessor), B samples, window of T = history_length
+steps ``history_stride`` frames apart:
     observation.state          (B, T, S)        normalised
     observation.state_is_pad   (B, T)           True for steps before the episode start
-    <camera key>               (B, T, 3, H, W)  float in [0, 1], one entry per camera
+    <camera key>               (B, T, 3, H, W)  float in [0, 1], one entry per camera (each camera
+                                                its own size: frames are resized to the encoder's)
     action                     (B, T, A)        normalised targets, one per step
     action_is_pad              (B, T)
     task                       list[str] of length B
@@ -32,8 +34,9 @@ from torch import Tensor
 
 from .configuration_arvrm import ARVRMConfig
 from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY
+from .model import losses
 from .model.arvrm import ARVRM
-from .model.encoders import FrozenImageEncoder, FrozenTextEncoder
+from .model.encoders import FrameFeatureCache, FrozenImageEncoder, FrozenTextEncoder
 from .retrieval.windows import HumanWindows
 from .stage1 import load_stage1_weights
 
@@ -71,17 +74,11 @@ class ARVRMPolicy(PreTrainedPolicy):
         if not _LOADING_CHECKPOINT.get():
             # A fresh training run (a checkpoint brings its own weights and may be evaluated
             # where neither the stage-1 checkpoint nor the human data exist).
-            if config.uses_human_clips and not (config.human_root or config.human_repo_id):
-                raise ValueError(
-                    f"human_branch={config.human_branch!r} retrieves human clips, but no human dataset is "
-                    "given: pass --policy.human_root=<dir> (and --policy.human_repo_id=<id>) of a dataset made "
-                    "by arvrm-convert-human, or --policy.human_branch=none to train on robot data only."
-                )
+            _check_fresh_run(config)
             if config.stage1_checkpoint:
                 load_stage1_weights(self.model, config)
-        self._freeze_modules()
+        self.model.freeze(self._frozen_groups())
         self._human_source = None  # retrieval over the human dataset, opened on first use
-        self._keypoint_tokens: dict[int, Tensor] = {}  # frozen keypoint token per human frame
         self.reset()
 
     @classmethod
@@ -92,86 +89,68 @@ class ARVRMPolicy(PreTrainedPolicy):
         finally:
             _LOADING_CHECKPOINT.reset(token)
 
-    def _freeze_modules(self) -> None:
-        """Stage 2's frozen groups (notes A11): keypoint modules by default, the VLM optionally."""
+    def _frozen_groups(self) -> set[str]:
+        """Stage 2's frozen module groups: keypoint modules by default, the VLM optionally."""
         cfg = self.config
-        frozen_groups = set()
-        if cfg.stage == "finetune":
-            if cfg.freeze_keypoint_modules:
-                frozen_groups.add("keypoint")
+        if cfg.stage == "pretrain":
             if cfg.freeze_backbone:
-                frozen_groups.add("shared")
-        elif cfg.freeze_backbone:
-            raise ValueError("freeze_backbone is a stage-2 ablation; stage 'pretrain' trains the backbone.")
-        for name, param in self.model.named_parameters():
-            param.requires_grad_(self.model.parameter_group(name) not in frozen_groups)
-        self._frozen_keypoint_encoder = "keypoint" in frozen_groups and cfg.has_keypoint_modules
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        if getattr(self, "_frozen_keypoint_encoder", False):
-            # Frozen HandFormer: its BatchNorm statistics stay those of stage 1 (notes section 3).
-            self.model.keypoint_encoder.eval()
-        return self
+                raise ValueError("freeze_backbone is a stage-2 ablation; stage 'pretrain' trains the backbone.")
+            return set()
+        return {group for group, frozen in (("keypoint", cfg.freeze_keypoint_modules), ("shared", cfg.freeze_backbone)) if frozen}
 
     # ------------------------------------------------------------------ LeRobot interface
-    def get_optim_params(self) -> list[Tensor]:
-        return [p for p in self.model.parameters() if p.requires_grad]
+    def get_optim_params(self) -> list[dict]:
+        """Parameter groups: the modules stage 2 adds (``model.parameter_group`` "robot") train at
+        ``new_module_lr_multiplier`` times the stage's learning rate, the pretrained ones at it."""
+        groups: dict[bool, list[Tensor]] = {False: [], True: []}
+        for name, param in self.model.named_parameters():
+            if param.requires_grad:
+                groups[self.config.stage == "finetune" and self.model.parameter_group(name) == "robot"].append(param)
+        lr = self.config.peak_lr
+        return [
+            {"params": params, "lr": lr * self.config.new_module_lr_multiplier if new else lr}
+            for new, params in groups.items()
+            if params
+        ]
 
     def reset(self):
         """Forget the rollout history (call at every episode start)."""
         # One entry per past control step: that step's observation tokens, so a step encodes
         # only its new frames instead of re-encoding the whole window (GR-1's reference does).
-        self._history: deque[Tensor] = deque(maxlen=self.config.history_length)
+        # The window reads every history_stride-th entry, back from the newest.
+        span = (self.config.history_length - 1) * self.config.history_stride + 1
+        self._history: deque[Tensor] = deque(maxlen=span)
         # Camera 0's frozen global feature per past step: the visual query of retrieval for the
         # "ar" / "mean" inference heads.
-        self._history_cls: deque[Tensor] = deque(maxlen=self.config.history_length)
+        self._history_cls: deque[Tensor] = deque(maxlen=span)
 
     def forward(self, batch: dict, reduction: str = "mean") -> tuple[Tensor, dict]:
         """The training loss of the configured stage and its logging metrics.
 
-        Stage 1: masked MSE of the next keypoints (present hands, valid steps). Stage 2:
-        L_state (masked MSE of the actions at every valid step), plus ``ar_loss_weight * L_AR``
-        (human_branch "ar") or ``replay_loss_weight * L_kpt`` (human_branch "replay") on the
-        top-J human windows. Returns the loss (scalar, or (B,) with ``reduction="none"``).
+        Stage 1: L_kpt, the masked MSE of the next keypoints. Stage 2: L_state, plus
+        ``ar_loss_weight * L_AR`` (human_branch "ar") or ``replay_loss_weight * L_kpt`` on the
+        top-J human windows (human_branch "replay"); ``model/losses.py`` has the equations.
+        Returns the loss (scalar, or (B,) with ``reduction="none"``).
         """
         if self.config.stage == "pretrain":
             return self._pretrain_loss(batch, reduction)
-        state = self._require(batch, OBS_STATE)
-        if state.ndim != 3:
-            raise ValueError(
-                f"`{OBS_STATE}` must be (batch, time, dim) in training, got {tuple(state.shape)}; "
-                "the window comes from the policy's observation_delta_indices."
-            )
+        lang, state, cls, patches, step_valid = self._robot_inputs(batch, augment=self.training)
+        human = self._human_windows(batch, lang, cls[:, :, 0], step_valid) if self.config.uses_human_clips else None
+        pred = self.model(lang, state, cls, patches, step_valid, human)
         target = self._require(batch, ACTION)
-        step_valid = self._step_valid(batch)
-        lang = self._language(batch)
-        act_out, primary_cls = self._robot_window(batch, lang, step_valid, augment=self.training)
-        actions, state_nodes = self.model.state_nodes(act_out)
         weight = step_valid & ~batch.get(f"{ACTION}_is_pad", torch.zeros_like(step_valid))
-        if self.config.loss_last_only:
-            weight = weight & (torch.arange(weight.shape[1], device=weight.device) == weight.shape[1] - 1)
-        per_step = F.mse_loss(actions, target, reduction="none").mean(-1)  # (B, T)
-        l_state = _masked_mean(per_step, weight, reduction)
+        last_step = torch.arange(weight.shape[1], device=weight.device) == weight.shape[1] - 1
+        l_state = losses.state_loss(pred.actions, target, weight & last_step if self.config.loss_last_only else weight, reduction)
         metrics = {"l_state": l_state.mean().item()}
-        if not self.config.uses_human_clips:
-            return l_state, metrics
-
-        human = HumanWindows.from_batch(batch)
         if human is None:
-            human = self.human_source().retrieve(lang, primary_cls, step_valid)
-        kpt_out = self._human_window(human)  # (B, J, T, d)
-        if self.config.human_branch == "ar":
-            _, keypoint_nodes = self.model.predict_keypoints(kpt_out)  # (B, J, T, K, d)
-            ar_actions = self.model.analogy(keypoint_nodes, state_nodes[:, None])  # (B, J, T, A)
-            per_step = F.mse_loss(ar_actions, target[:, None].expand_as(ar_actions), reduction="none").mean(-1)
-            # The paper's sum over the J retrieved clips of a per-clip mean over paired steps.
-            aux = _masked_mean(per_step, weight[:, None] & human.step_valid, reduction, over=(2,)).sum(1 if reduction == "none" else 0)
+            return l_state, metrics
+        if pred.ar_actions is not None:
+            ar_weight = weight & last_step if self.config.ar_loss_steps == "last" else weight
+            aux = losses.analogical_loss(pred.ar_actions, target, ar_weight, human.step_valid, reduction)
             total = l_state + self.config.ar_loss_weight * aux
             metrics.update(l_ar=aux.mean().item(), alpha=self.model.analogy.alpha.item())
         else:
-            pred, _ = self.model.predict_keypoints(kpt_out)
-            aux = _keypoint_mse(pred, human.next_keypoints, human.next_present & human.step_valid[..., None], reduction)
+            aux = losses.replay_loss(pred.human_keypoints, human.next_keypoints, human.next_present, human.step_valid, reduction)
             total = l_state + self.config.replay_loss_weight * aux
             metrics["l_kpt"] = aux.mean().item()
         metrics["retrieval_score"] = human.scores.mean().item()
@@ -192,16 +171,12 @@ class ARVRMPolicy(PreTrainedPolicy):
         frames = self._camera_frames(batch, has_time=True)[:, :t]
         if self.training and self.config.random_shift_ratio > 0:
             frames = random_shift(frames, self.config.random_shift_ratio)
-        cls, patches = self._encode_frames(frames, step_valid, self._window_frame_ids(batch, t))
+        cls, patches = self._encode_frames(frames, step_valid, self._window_frame_ids(batch, t, stride=1))
         # Padded steps carry LeRobot's copy of an edge frame: mark their hands absent.
         inputs_present = present[:, :t] & step_valid[..., None]
-        tokens = self.model.embed_human_observations(
-            self.model.encode_keypoints(keypoints[:, :t], inputs_present), cls, patches
-        )
-        kpt_out = self.model.forward_human(self._language(batch), tokens, step_valid)
-        pred, _ = self.model.predict_keypoints(kpt_out)
+        pred = self.model.forward_pretrain(self._language(batch), keypoints[:, :t], inputs_present, cls, patches, step_valid)
         target_mask = present[:, 1:] & (step_valid & ~pad[:, 1:])[..., None]
-        loss = _keypoint_mse(pred, keypoints[:, 1:], target_mask, reduction)
+        loss = losses.keypoint_loss(pred, keypoints[:, 1:], target_mask, reduction)
         return loss, {"l_kpt": loss.mean().item(), "hands_per_step": target_mask.float().sum(-1).mean().item()}
 
     @torch.no_grad()
@@ -224,29 +199,33 @@ class ARVRMPolicy(PreTrainedPolicy):
             )
         self._history.append(tokens[:, 0])
         self._history_cls.append(cls[:, 0, 0])
-        window = torch.stack(list(self._history), dim=1)
+        window = torch.stack(self._window_of(self._history), dim=1)
         step_valid = torch.ones(window.shape[:2], dtype=torch.bool, device=window.device)
         lang = self._language(batch)
-        act_out = self.model(lang, window, step_valid)[:, -1]
+        actions, state_nodes = self.model.act(lang, window, step_valid)
         if self.config.inference_head == "state":
-            return self.model.predict_actions(act_out)[:, None]
-        actions, state_nodes = self.model.state_nodes(act_out)
+            return actions[:, None]
         ar_actions = self._analogical_actions(lang, state_nodes)
         return (ar_actions if self.config.inference_head == "ar" else (actions + ar_actions) / 2)[:, None]
 
+    def _window_of(self, history: deque) -> list[Tensor]:
+        """The entries of the rollout history that form the window: every ``history_stride``-th,
+        back from the newest, oldest first (what the training window's delta indices load)."""
+        return list(history)[::-1][:: self.config.history_stride][::-1]
+
     def _analogical_actions(self, lang: Tensor, state_nodes: Tensor) -> Tensor:
-        """Inference heads "ar"/"mean" (notes A10): the analogical readout of the top-J human
+        """Inference heads "ar"/"mean": the analogical readout of the top-J human
         windows retrieved for the live instruction and observation history, averaged over j.
 
         state_nodes (B, S, d) of the current step -> (B, action_dim).
         """
         t = self.config.history_length
-        history = torch.stack(list(self._history_cls), dim=1)  # (B, h, D), h <= T
+        history = torch.stack(self._window_of(self._history_cls), dim=1)  # (B, h, D), h <= T
         pad = t - history.shape[1]
         query = F.pad(history, (0, 0, pad, 0))  # padded at the start, like a training window
         valid = (torch.arange(t, device=query.device) >= pad).expand(query.shape[0], t)
         human = self.human_source().retrieve(lang, query, valid)
-        kpt_out = self._human_window(human)[:, :, -1]  # (B, J, d): the windows' last steps
+        kpt_out = self.model.human_window(human)[:, :, -1]  # (B, J, d): the windows' last steps
         _, keypoint_nodes = self.model.predict_keypoints(kpt_out)
         return self.model.analogy(keypoint_nodes, state_nodes[:, None]).mean(1)
 
@@ -262,63 +241,36 @@ class ARVRMPolicy(PreTrainedPolicy):
         The reference (uncached) computation: ``select_action`` over the same steps gives the same
         last-step actions.
         """
-        self._require(batch, OBS_STATE)
-        step_valid = self._step_valid(batch)
-        return self._predict_window(batch, step_valid, augment=False)
+        lang, state, cls, patches, step_valid = self._robot_inputs(batch, augment=False)
+        return self.model(lang, state, cls, patches, step_valid).actions
 
     # ------------------------------------------------------------------ internals
-    def _predict_window(self, batch: dict, step_valid: Tensor, augment: bool) -> Tensor:
-        act_out, _ = self._robot_window(batch, self._language(batch), step_valid, augment)
-        return self.model.predict_actions(act_out)
-
-    def _robot_window(self, batch: dict, lang: Tensor, step_valid: Tensor, augment: bool) -> tuple[Tensor, Tensor]:
-        """ACT outputs (B, T, d) of a robot window and camera 0's frozen CLS features (B, T, D_img)."""
+    def _robot_inputs(self, batch: dict, augment: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """A robot training window as the core takes it: language (B, D_text), state (B, T, S),
+        frozen camera features cls (B, T, C, D_img) and patches (B, T, C, P, D_img), and the
+        valid-step mask (B, T)."""
+        state = self._require(batch, OBS_STATE)
+        if state.ndim != 3:
+            raise ValueError(
+                f"`{OBS_STATE}` must be (batch, time, dim) in training, got {tuple(state.shape)}; "
+                "the window comes from the policy's observation_delta_indices."
+            )
+        step_valid = self._step_valid(batch)
         frames = self._camera_frames(batch, has_time=True)  # (B, T, C, 3, H, W)
         if augment and self.config.random_shift_ratio > 0:
             frames = random_shift(frames, self.config.random_shift_ratio)
-        cls, patches = self._encode_frames(frames, step_valid, self._window_frame_ids(batch, frames.shape[1]))
-        tokens = self.model.embed_observations(batch[OBS_STATE], cls, patches)
-        return self.model(lang, tokens, step_valid), cls[:, :, 0]
+        frame_ids = self._window_frame_ids(batch, frames.shape[1], self.config.history_stride)
+        cls, patches = self._encode_frames(frames, step_valid, frame_ids)
+        return self._language(batch), state, cls, patches, step_valid
 
-    def _human_window(self, human: HumanWindows) -> Tensor:
-        """KPT outputs (B, J, T, d) of the retrieved human windows."""
-        b, j, t = human.step_valid.shape
-        flat = human.flatten()
-        if self._frozen_keypoint_encoder and self.config.keypoint_window == 1:
-            keypoint_tokens = self._cached_keypoint_tokens(flat)
-        else:
-            keypoint_tokens = self.model.encode_keypoints(flat.keypoints, flat.present)
-        tokens = self.model.embed_human_observations(keypoint_tokens, flat.cls, flat.patches)
-        lang = flat.text_embedding.to(self.model.embed_lang.weight.dtype)
-        return self.model.forward_human(lang, tokens, flat.step_valid).view(b, j, t, -1)
-
-    @torch.no_grad()
-    def _cached_keypoint_tokens(self, flat: HumanWindows) -> Tensor:
-        """Keypoint tokens (N, T, d) of flattened human windows, each human frame encoded once.
-
-        Valid only for a frozen encoder (eval mode, fixed weights) with window 1: a frame's token
-        then depends on that frame alone, so it is computed the first time the frame is retrieved
-        and reused (HandFormer is the costliest part of a human window on a CPU). Padded steps
-        share the no-hand token (key -1).
-        """
-        n, t = flat.step_valid.shape
-        frame_ids = flat.frame_index[:, None] - torch.arange(t - 1, -1, -1, device=flat.frame_index.device)
-        keys = torch.where(flat.step_valid, frame_ids, -1).flatten()
-        unique, first_row, inverse = _unique_with_first_row(keys)
-        missing = [i for i, key in enumerate(unique.tolist()) if key not in self._keypoint_tokens]
-        if missing:
-            rows = first_row[missing]
-            keypoints = flat.keypoints.flatten(0, 1)[rows][:, None]
-            present = (flat.present & flat.step_valid[..., None]).flatten(0, 1)[rows][:, None]
-            computed = self.model.encode_keypoints(keypoints, present)[:, 0]
-            for i, token in zip(missing, computed, strict=True):
-                self._keypoint_tokens[int(unique[i])] = token
-        table = torch.stack([self._keypoint_tokens[key] for key in unique.tolist()])
-        return table[inverse].view(n, t, -1)
+    def _human_windows(self, batch: dict, lang: Tensor, primary_cls: Tensor, step_valid: Tensor) -> HumanWindows:
+        """The batch's attached human windows (``RetrievalCollate``), else retrieved here."""
+        human = HumanWindows.from_batch(batch)
+        return human if human is not None else self.human_source().retrieve(lang, primary_cls, step_valid)
 
     @torch.no_grad()
     def retrieval_query(self, batch: dict) -> tuple[Tensor, Tensor, Tensor]:
-        """What retrieval compares for each robot window of ``batch`` (notes A8): the language
+        """What retrieval compares for each robot window of ``batch``: the language
         embedding (B, D_text), camera 0's frozen global feature per step (B, T, D_img) and the
         valid-step mask (B, T)."""
         step_valid = self._step_valid(batch)
@@ -328,7 +280,7 @@ class ARVRMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def retrieve_human_windows(self, batch: dict) -> HumanWindows:
-        """The top-J human windows of each robot window of ``batch`` (language + camera 0, notes A8)."""
+        """The top-J human windows of each robot window of ``batch`` (language + camera 0)."""
         return self.human_source().retrieve(*self.retrieval_query(batch))
 
     def human_source(self):
@@ -339,12 +291,12 @@ class ARVRMPolicy(PreTrainedPolicy):
             self._human_source = HumanClipSource.open(self.config, self.text_encoder, self.image_encoder)
         return self._human_source
 
-    def _window_frame_ids(self, batch: dict, t: int) -> Tensor | None:
-        """(B, t) dataset index of every window step (the window ends at the sample's frame), for
-        the training feature cache; None when the cache is off."""
+    def _window_frame_ids(self, batch: dict, t: int, stride: int) -> Tensor | None:
+        """(B, t) dataset index of every window step (the window ends at the sample's frame, its
+        steps ``stride`` frames apart), for the training feature cache; None when it is off."""
         if self._feature_cache is None or not self.training or "index" not in batch:
             return None
-        return batch["index"].view(-1, 1) - torch.arange(t - 1, -1, -1, device=batch["index"].device)
+        return batch["index"].view(-1, 1) - stride * torch.arange(t - 1, -1, -1, device=batch["index"].device)
 
     @staticmethod
     def _step_valid(batch: dict) -> Tensor:
@@ -410,7 +362,11 @@ class ARVRMPolicy(PreTrainedPolicy):
         return self.text_encoder(list(tasks)).to(self.model.embed_lang.weight.dtype)
 
     def _camera_frames(self, batch: dict, has_time: bool) -> Tensor:
-        """Stack the configured cameras: (B, T, C, 3, H, W) float in [0, 1] (T = 1 without time)."""
+        """Stack the configured cameras: (B, T, C, 3, S, S) float in [0, 1] (T = 1 without time).
+
+        Each camera is checked against its own training size, then resized to the image encoder's
+        input S on its own, so cameras of different sizes (CALVIN: 200 px static, 84 px gripper)
+        stack."""
         frames = []
         for key in self.camera_keys:
             if key not in batch:
@@ -443,7 +399,7 @@ class ARVRMPolicy(PreTrainedPolicy):
                 img = F.interpolate(
                     img.flatten(0, 1), size=expected[1:], mode="bilinear", antialias=True, align_corners=False
                 ).view(b, t, *expected)
-            frames.append(img)
+            frames.append(self.image_encoder.resize(img))
         return torch.stack(frames, dim=2)
 
     @staticmethod
@@ -477,65 +433,25 @@ class ARVRMPolicy(PreTrainedPolicy):
         return model
 
 
-def _unique_with_first_row(keys: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Sorted unique values of 1-D ``keys``, the first position of each, and the inverse map."""
-    unique, inverse = torch.unique(keys, return_inverse=True)
-    positions = torch.arange(len(keys), device=keys.device)
-    first_row = torch.full((len(unique),), len(keys), dtype=torch.long, device=keys.device)
-    first_row.scatter_reduce_(0, inverse, positions, reduce="amin")
-    return unique, first_row, inverse
-
-
-def _masked_mean(values: Tensor, weight: Tensor, reduction: str, over: tuple[int, ...] | None = None) -> Tensor:
-    """Mean of ``values`` over the entries where ``weight`` is True.
-
-    ``reduction="none"`` keeps the batch axis 0; ``over`` (default: all axes but the batch axis
-    for "none", all axes otherwise) names the axes averaged, the others are kept.
-    """
-    weight = weight.to(values.dtype)
-    if over is None:
-        over = tuple(range(1, values.ndim)) if reduction == "none" else tuple(range(values.ndim))
-    elif reduction != "none":
-        over = (0, *over)
-    return (values * weight).sum(over) / weight.sum(over).clamp(min=1.0)
-
-
-def _keypoint_mse(pred: Tensor, target: Tensor, hand_mask: Tensor, reduction: str) -> Tensor:
-    """MSE over the present hands only (notes A3): pred/target (.., 2, 21, 3), hand_mask (.., 2)."""
-    per_hand = F.mse_loss(pred, target, reduction="none").mean((-2, -1))
-    return _masked_mean(per_hand, hand_mask, reduction)
-
-
-class FrameFeatureCache:
-    """Frozen image features per (dataset frame index, camera), bounded in bytes (FIFO eviction).
-
-    Training windows overlap: with history H every frame is encoded in up to H windows. The frozen
-    encoder's output for a frame never changes, so it is computed once and served from here.
-    """
-
-    def __init__(self, max_bytes: int):
-        self.max_bytes = max_bytes
-        self.bytes = 0
-        self._entries: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
-
-    def lookup(self, keys: list[tuple[int, int]], need: Tensor) -> dict[int, tuple[Tensor, Tensor]]:
-        """Rows (positions in ``keys``) whose features are cached, among the rows in ``need``."""
-        return {row: self._entries[key] for row, key in enumerate(keys) if need[row] and key in self._entries}
-
-    def store(self, keys: list[tuple[int, int]], cls: Tensor, patches: Tensor) -> None:
-        for key, cls_row, patch_row in zip(keys, cls, patches, strict=True):
-            if key in self._entries:
-                continue
-            size = (cls_row.numel() + patch_row.numel()) * cls_row.element_size()
-            while self._entries and self.bytes + size > self.max_bytes:
-                old_cls, old_patches = self._entries.pop(next(iter(self._entries)))
-                self.bytes -= (old_cls.numel() + old_patches.numel()) * old_cls.element_size()
-            if size <= self.max_bytes:
-                self._entries[key] = (cls_row.clone(), patch_row.clone())
-                self.bytes += size
-
-    def __len__(self) -> int:
-        return len(self._entries)
+def _check_fresh_run(config: ARVRMConfig) -> None:
+    """Refuse a training run whose human branch could not work, before any data is read."""
+    if not config.uses_human_clips:
+        return
+    if not (config.human_root or config.human_repo_id):
+        raise ValueError(
+            f"human_branch={config.human_branch!r} retrieves human clips, but no human dataset is "
+            "given: pass --policy.human_root=<dir> (and --policy.human_repo_id=<id>) of a dataset made "
+            "by arvrm-convert-human, or --policy.human_branch=none to train on robot data only."
+        )
+    if not config.stage1_checkpoint and not config.allow_untrained_keypoint_modules:
+        raise ValueError(
+            f"human_branch={config.human_branch!r} reads human windows through the keypoint encoder and head, "
+            "but no --policy.stage1_checkpoint is given: they would be random"
+            + (" and frozen (freeze_keypoint_modules=true)" if config.freeze_keypoint_modules else "")
+            + ". Pass the stage-1 checkpoint (outputs/<stage 1 run>/checkpoints/last/pretrained_model), "
+            "--policy.human_branch=none for the 'no pretraining' row, or "
+            "--policy.allow_untrained_keypoint_modules=true to train this way on purpose."
+        )
 
 
 def random_shift(frames: Tensor, ratio: float) -> Tensor:

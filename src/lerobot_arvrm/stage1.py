@@ -1,4 +1,4 @@
-"""Stage 1 -> stage 2: initialise a robot policy from a keypoint-pretrained checkpoint (notes A2, A11).
+"""Stage 1 -> stage 2: initialise a robot policy from a keypoint-pretrained checkpoint (docs/design.md, "Module groups").
 
 Loaded: the shared modules (language projection, patch projection and resampler, the camera-0
 projections, which the egocentric camera trained, timestep embedding, transformer) and, when

@@ -138,7 +138,7 @@ class ClipWindowRule:
     * Centred: an Ego4D timestamp marks one instant of the narrated action with no start or end,
       so, like EgoClip (EgoVLP) and LaViLa, the window is centred on it.
     * 3.5 s: sampled at the paper's 3 fps it gives 11 frames, i.e. a window of T = 10 steps plus
-      the next-step target (notes A2), in line with the paper's 8M frames / 800k clips = 10
+      the next-step target, in line with the paper's 8M frames / 800k clips = 10
       frames per clip. Ego4D narrates every few seconds, so longer windows would mostly overlap
       the neighbouring actions.
     * ``boundary``: what happens near the video's start or end. ``"clip"`` cuts the window at

@@ -3,7 +3,7 @@
 Canonical convention (everything inside the project: estimators, datasets, the policy)
 --------------------------------------------------------------------------------------
 * **Layout** ``(..., 2, 21, 3)``: hand axis first, in the order ``(left, right)`` (:data:`HANDS`),
-  then 21 joints, then 3 coordinates. This is ``k_t in R^{21x2x3}`` of the notes' A3 with the hand
+  then 21 joints, then 3 coordinates. This is ``k_t in R^{21x2x3}`` (docs/design.md, "Both hands") with the hand
   axis in front, so one hand is a contiguous ``(21, 3)`` block. "Left" and "right" are the
   person's own hands, not the image sides.
 * **Presence** ``(..., 2)`` bool per hand. An absent hand's keypoints are zero-filled (never NaN, so
@@ -11,8 +11,8 @@ Canonical convention (everything inside the project: estimators, datasets, the p
 * **Joint order**: MediaPipe / OpenPose (:data:`JOINT_NAMES`): 0 wrist; 1-4 thumb CMC, MCP, IP,
   tip; 5-8 index MCP, PIP, DIP, tip; 9-12 middle; 13-16 ring; 17-20 pinky (MCP, PIP, DIP, tip).
   The paper's figure numbers joints this way (fingertips 4, 8, 12, (16,) 20; palm 0, 1, 5, 9, 17),
-  which InterHand's native order does not match (notes section 4).
-* **Coordinates** (notes A3): ``x = u / W`` and ``y = v / H`` in ``[0, 1]``, the joint's position in
+  which InterHand's native order does not match (docs/design.md, "Keypoint conventions").
+* **Coordinates**: ``x = u / W`` and ``y = v / H`` in ``[0, 1]``, the joint's position in
   the *original* frame (so resizing frames for the dataset changes nothing); ``z`` = depth
   relative to the wrist (the root, joint 0), in units of :data:`DEPTH_SCALE_M` = 0.4 m
   (InterHand's ``bbox_3d_size`` of 400 mm), positive away from the camera.
@@ -93,7 +93,7 @@ INTERHAND_TO_MEDIAPIPE = (4, 3, 2, 1, 8, 7, 6, 5, 12, 11, 10, 9, 16, 15, 14, 13,
 FINGERTIPS = (4, 8, 12, 16, 20)
 #: The paper's palm points: wrist, thumb CMC and the index, middle and pinky MCPs.
 PALM = (0, 1, 5, 9, 17)
-#: HandFormer's root and scale joints (its Assembly101 indices 5 and 11 become these, notes A4).
+#: HandFormer's root and scale joints (its Assembly101 indices 5 and 11 become these).
 WRIST = 0
 MIDDLE_MCP = 9
 

@@ -1,9 +1,11 @@
 """The trainable core of AR-VRM: GR-1's token layout and causal transformer, AR-VRM's heads.
 
 It consumes the *frozen* encoders' outputs (see ``encoders.py``), so the same module serves
-training (whole windows) and cached step-by-step inference.
+training (whole windows) and cached step-by-step inference. ``forward`` (a robot window and its
+retrieved human windows) and ``forward_pretrain`` (a human window) return what the losses of
+``losses.py`` need; the policy computes them.
 
-Per step the sequence holds (GR-1 order, notes 1.5 and A2; one camera group per camera)::
+Per step the sequence holds (GR-1 order; one camera group per camera)::
 
     robot: [lang | STATE | cam_0 patch x M | cam_0 CLS | ... | cam_{C-1} CLS | ACT query]
     human: [lang | KPT   | cam_0 patch x M | cam_0 CLS | KPT query]
@@ -13,7 +15,7 @@ token is repeated at every step; no token ever attends to a query (``backbone.at
 The query output of step t predicts the next step: the action a_t = s_{t+1} - s_t through the
 state head (robot), or the keypoints k_{t+1} through the keypoint head (human).
 
-Modules and who owns them (notes A2, A11):
+Modules and who owns them (docs/design.md, "Module groups"):
 
 * shared ("VLM"): language projection, patch projection + resampler, camera-0 projections,
   timestep embedding, transformer. Stage 1 trains them; stage 2 starts from them.
@@ -23,6 +25,8 @@ Modules and who owns them (notes A2, A11):
   map (stage 2). Human frames stand in for camera 0 (the first of ``ARVRMConfig.camera_keys``).
 """
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -30,7 +34,8 @@ from ..configuration_arvrm import ARVRMConfig
 from .analogy import AnalogicalMap
 from .backbone import CausalTransformer, attention_mask
 from .heads import KeypointHead, StateHead
-from .keypoint_encoder import HandKeypointEncoder
+from ..retrieval.windows import HumanWindows
+from .keypoint_encoder import HandKeypointEncoder, KeypointTokenCache
 from .resampler import PerceiverResampler
 
 # Parameter-name prefixes of each module group (used for freezing and stage-1 -> stage-2 loading).
@@ -44,6 +49,26 @@ SHARED_PREFIXES = (
     "transformer.",
 )
 KEYPOINT_PREFIXES = ("keypoint_encoder.", "keypoint_query", "heads.keypoint.")
+GROUPS = ("shared", "keypoint", "robot")
+
+
+@dataclass
+class RobotPrediction:
+    """What ``ARVRM.forward`` predicts for a robot window (B samples, T steps, J human windows).
+
+    Attributes:
+        actions: (B, T, A) normalised actions of the state head.
+        state_nodes: (B, T, S, d) the state head's robot-component node features f_s.
+        ar_actions: (B, J, T, A) the analogical readout Linear(f*_j) of each human window
+            (human_branch "ar"), else None.
+        human_keypoints: (B, J, T, 2, 21, 3) the keypoint head's next-keypoint prediction on each
+            human window (human_branch "replay"), else None.
+    """
+
+    actions: torch.Tensor
+    state_nodes: torch.Tensor
+    ar_actions: torch.Tensor | None = None
+    human_keypoints: torch.Tensor | None = None
 
 
 class ARVRM(nn.Module):
@@ -95,7 +120,10 @@ class ARVRM(nn.Module):
                 blocks_per_stage=config.keypoint_encoder_blocks,
             )
             self.keypoint_query = nn.Parameter(torch.randn(1, d) * 0.02)
-            self.heads["keypoint"] = KeypointHead(d, config.num_keypoint_nodes)
+            self.heads["keypoint"] = KeypointHead(d, config.num_keypoint_nodes, config.node_init_std)
+        # Keypoint tokens per human frame, while the keypoint encoder is frozen (see ``freeze``).
+        self.keypoint_token_cache: KeypointTokenCache | None = None
+        self.frozen_groups: frozenset[str] = frozenset()
 
         # --- robot-only modules
         if config.stage == "finetune":
@@ -106,16 +134,71 @@ class ARVRM(nn.Module):
             self.embed_gripper_state = nn.Linear(self.gripper_dims, d) if self.gripper_dims else None
             self.embed_state = nn.Linear(2 * d if self.gripper_dims else d, d)
             self.action_query = nn.Parameter(torch.randn(1, d) * 0.02)
-            self.heads["state"] = StateHead(d, config.num_robot_nodes, action_dim)
+            self.heads["state"] = StateHead(d, config.num_robot_nodes, action_dim, config.node_init_std)
             if config.human_branch == "ar":
                 self.analogy = AnalogicalMap(
-                    d, config.num_robot_nodes, config.num_keypoint_nodes, action_dim, config.alpha_init
-                )
+                    d, config.num_robot_nodes, config.num_keypoint_nodes, action_dim, config.alpha_init,
+                    config.analogy_init_noise,
+                )  # fmt: skip
 
-    @property
-    def tokens_per_step(self) -> int:
-        """Tokens of one robot step: lang, state, C camera groups, ACT."""
-        return 2 + self.num_cameras * self.camera_tokens + 1
+    # ------------------------------------------------------------------ the two stages
+    def forward(
+        self,
+        lang: torch.Tensor,
+        state: torch.Tensor,
+        cls: torch.Tensor,
+        patches: torch.Tensor,
+        step_valid: torch.Tensor,
+        human: HumanWindows | None = None,
+    ) -> RobotPrediction:
+        """Stage 2 on a robot window and, with ``human``, its retrieved human windows.
+
+        Args:
+            lang: (B, D_text) frozen language embedding.
+            state: (B, T, state_dim) normalised robot state.
+            cls: (B, T, C, D_img), patches: (B, T, C, P, D_img): frozen camera features.
+            step_valid: (B, T) bool, False at padded steps.
+            human: the top-J human windows of each sample (``HumanWindows``, B x J), or None.
+        """
+        act_out = self.run(lang, self.embed_observations(state, cls, patches), step_valid, self.action_query)
+        actions, state_nodes = self.heads["state"](act_out)
+        if human is None:
+            return RobotPrediction(actions, state_nodes)
+        human_keypoints, keypoint_nodes = self.predict_keypoints(self.human_window(human))  # (B, J, T, ...)
+        if self.config.human_branch == "ar":
+            return RobotPrediction(actions, state_nodes, ar_actions=self.analogy(keypoint_nodes, state_nodes[:, None]))
+        return RobotPrediction(actions, state_nodes, human_keypoints=human_keypoints)
+
+    def forward_pretrain(
+        self,
+        lang: torch.Tensor,
+        keypoints: torch.Tensor,
+        present: torch.Tensor,
+        cls: torch.Tensor,
+        patches: torch.Tensor,
+        step_valid: torch.Tensor,
+    ) -> torch.Tensor:
+        """Stage 1 on a human window: the next step's keypoints (B, T, 2, 21, 3).
+
+        Args:
+            keypoints: (B, T, 2, 21, 3), present: (B, T, 2) bool: the inputs k_1..k_T.
+            cls: (B, T, 1, D_img), patches: (B, T, 1, P, D_img): the egocentric camera.
+            lang, step_valid: as ``forward``.
+        """
+        tokens = self.embed_human_observations(self.encode_keypoints(keypoints, present), cls, patches)
+        return self.predict_keypoints(self.run(lang, tokens, step_valid, self.keypoint_query))[0]
+
+    def human_window(self, human: HumanWindows) -> torch.Tensor:
+        """KPT query outputs (B, J, T, d) of retrieved human windows."""
+        b, j, t = human.step_valid.shape
+        flat = human.flatten()
+        if self.keypoint_token_cache is not None:
+            keypoint_tokens = self.keypoint_token_cache.tokens(self.keypoint_encoder, flat)
+        else:
+            keypoint_tokens = self.encode_keypoints(flat.keypoints, flat.present)
+        tokens = self.embed_human_observations(keypoint_tokens, flat.cls, flat.patches)
+        lang = flat.text_embedding.to(self.embed_lang.weight.dtype)
+        return self.run(lang, tokens, flat.step_valid, self.keypoint_query).view(b, j, t, -1)
 
     # ------------------------------------------------------------------ observation tokens
     def embed_cameras(self, cls: torch.Tensor, patches: torch.Tensor) -> torch.Tensor:
@@ -160,7 +243,7 @@ class ARVRM(nn.Module):
     def embed_human_observations(
         self, keypoint_tokens: torch.Tensor, cls: torch.Tensor, patches: torch.Tensor
     ) -> torch.Tensor:
-        """Human observation tokens: the keypoint token takes the state slot (notes A2).
+        """Human observation tokens: the keypoint token takes the state slot.
 
         Args:
             keypoint_tokens: (B, T, d) from ``encode_keypoints``.
@@ -200,23 +283,14 @@ class ARVRM(nn.Module):
         out = self.transformer(tokens, allowed).view(b, t, tokens_per_step, d)
         return out[:, :, -1]
 
-    def forward(self, lang: torch.Tensor, obs_tokens: torch.Tensor, step_valid: torch.Tensor) -> torch.Tensor:
-        """Robot window -> (B, T, d) ACT query outputs (see ``run``)."""
-        return self.run(lang, obs_tokens, step_valid, self.action_query)
+    def act(self, lang: torch.Tensor, obs_tokens: torch.Tensor, step_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rollout step: the ACT query of the window's last step -> actions (B, A), f_s (B, S, d).
 
-    def forward_human(self, lang: torch.Tensor, obs_tokens: torch.Tensor, step_valid: torch.Tensor) -> torch.Tensor:
-        """Human window -> (B, T, d) KPT query outputs (see ``run``)."""
-        return self.run(lang, obs_tokens, step_valid, self.keypoint_query)
+        ``obs_tokens`` (B, T, n_obs, d) are the cached ``embed_observations`` of the history.
+        """
+        return self.heads["state"](self.run(lang, obs_tokens, step_valid, self.action_query)[:, -1])
 
     # ------------------------------------------------------------------ heads
-    def predict_actions(self, act_out: torch.Tensor) -> torch.Tensor:
-        """(B, T, d) ACT outputs -> (B, T, action_dim) normalised actions (state head)."""
-        return self.heads["state"](act_out)[0]
-
-    def state_nodes(self, act_out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(.., d) -> actions (.., action_dim), robot-component node features f_s (.., S, d)."""
-        return self.heads["state"](act_out)
-
     def predict_keypoints(self, kpt_out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(.., d) KPT outputs -> next keypoints (.., 2, 21, 3), hand-joint node features f_k (.., K, d)."""
         return self.heads["keypoint"].keypoints(kpt_out)
@@ -229,3 +303,26 @@ class ARVRM(nn.Module):
         if name.startswith(SHARED_PREFIXES):
             return "shared"
         return "robot"
+
+    def freeze(self, groups: set[str]) -> None:
+        """Stop training the parameters of ``groups`` (a subset of ``GROUPS``).
+
+        A frozen keypoint encoder stays in eval mode (its BatchNorm statistics are stage 1's), and
+        with a one-frame HandFormer window its token of a human frame never changes: it is then
+        computed once per frame and served from a bounded cache.
+        """
+        unknown = set(groups) - set(GROUPS)
+        if unknown:
+            raise ValueError(f"unknown module groups {sorted(unknown)}; the groups are {GROUPS}")
+        self.frozen_groups = frozenset(groups)
+        for name, param in self.named_parameters():
+            param.requires_grad_(self.parameter_group(name) not in self.frozen_groups)
+        frozen_encoder = "keypoint" in self.frozen_groups and hasattr(self, "keypoint_encoder")
+        self.keypoint_token_cache = KeypointTokenCache() if frozen_encoder and self.config.keypoint_window == 1 else None
+        self.train(self.training)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if "keypoint" in self.frozen_groups and hasattr(self, "keypoint_encoder"):
+            self.keypoint_encoder.eval()
+        return self

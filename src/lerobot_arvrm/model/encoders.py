@@ -174,14 +174,21 @@ class FrozenImageEncoder(nn.Module):
     def train(self, mode: bool = True):
         return super().train(False)
 
+    def resize(self, images: torch.Tensor) -> torch.Tensor:
+        """(..., 3, H, W) in [0, 1] at any size -> (..., 3, S, S) at the encoder's input size S."""
+        if images.shape[-2:] == (self.image_size, self.image_size):
+            return images
+        lead = images.shape[:-3]
+        resized = F.interpolate(
+            images.reshape(-1, *images.shape[-3:]), size=(self.image_size, self.image_size), mode="bicubic",
+            align_corners=False,
+        ).clamp_(0.0, 1.0)  # fmt: skip
+        return resized.view(*lead, *resized.shape[-3:])
+
     @torch.no_grad()
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, 3, H, W) in [0, 1] -> cls (N, D), patches (N, P, D)."""
-        if images.shape[-2:] != (self.image_size, self.image_size):
-            images = F.interpolate(
-                images, size=(self.image_size, self.image_size), mode="bicubic", align_corners=False
-            ).clamp_(0.0, 1.0)
-        x = (images - self.mean) / self.std
+        x = (self.resize(images) - self.mean) / self.std
         if self.kind == "efficientnet":
             fmap = self.backbone.forward_features(x)  # (N, D, h, w)
             patches = fmap.flatten(2).transpose(1, 2)
@@ -211,3 +218,35 @@ def _load_vit(spec: str):
         f"image_encoder {spec!r} is a {config.model_type!r} model; supported are ViT-MAE ('vit_mae'), "
         f"ViT ('vit') and {OFFLINE_IMAGE!r}."
     )
+
+
+class FrameFeatureCache:
+    """Frozen image features per (dataset frame index, camera), bounded in bytes (FIFO eviction).
+
+    Training windows overlap: with history H every frame is encoded in up to H windows. The frozen
+    encoder's output for a frame never changes, so it is computed once and served from here.
+    """
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self._entries: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def lookup(self, keys: list[tuple[int, int]], need: torch.Tensor) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+        """Rows (positions in ``keys``) whose features are cached, among the rows in ``need``."""
+        return {row: self._entries[key] for row, key in enumerate(keys) if need[row] and key in self._entries}
+
+    def store(self, keys: list[tuple[int, int]], cls: torch.Tensor, patches: torch.Tensor) -> None:
+        for key, cls_row, patch_row in zip(keys, cls, patches, strict=True):
+            if key in self._entries:
+                continue
+            size = (cls_row.numel() + patch_row.numel()) * cls_row.element_size()
+            while self._entries and self.bytes + size > self.max_bytes:
+                old_cls, old_patches = self._entries.pop(next(iter(self._entries)))
+                self.bytes -= (old_cls.numel() + old_patches.numel()) * old_cls.element_size()
+            if size <= self.max_bytes:
+                self._entries[key] = (cls_row.clone(), patch_row.clone())
+                self.bytes += size
+
+    def __len__(self) -> int:
+        return len(self._entries)

@@ -1,7 +1,7 @@
 """HandFormer's micro-action encoder as AR-VRM's causal hand-keypoint tokenizer: z_k = MLP(HandFormer(k_t)).
 
 Re-implements HandFormer's ``MicroactionEncoder`` with its global wrist token (Shamil et al., ECCV
-2024; notes section 3) as the one-token-per-step encoder of the notes' A4:
+2024) as a one-token-per-step encoder (docs/design.md, "HandFormer for one frame"):
 
 * Each step t is encoded from the window of ``w`` frames ending at t (default 1; 3 is the other
   option), so the token at t depends on steps t-w+1 .. t only. The wrist token is computed from the
@@ -11,7 +11,7 @@ Re-implements HandFormer's ``MicroactionEncoder`` with its global wrist token (S
   the 21 joints plus the wrist node; mean over time and joints -> 256-d.
 * Hands present at t are averaged; the 256-d result goes through ``MLP(256 -> d -> d)``.
 
-Choices the notes leave open:
+Choices HandFormer's paper and AR-VRM's leave open:
 
 * **Window start and gaps.** A window frame that lies before the first step, or in which the hand
   is absent, holds the next later frame of the window where the hand is present (the window ends at
@@ -37,8 +37,10 @@ Choices the notes leave open:
 * Convolutions before a BatchNorm have no bias (the BatchNorm's shift makes it redundant), and the
   trajectory attention applies one LayerNorm after attention and none after its FFN, as
   HandFormer's forward does (its second LayerNorm is built but never called). Parameter names do
-  not follow HandFormer's: its Assembly101 weights are not available offline (notes A4).
+  not follow HandFormer's: its Assembly101 weights are not available offline.
 """
+
+from collections import OrderedDict
 
 import torch
 import torch.nn.functional as F
@@ -379,3 +381,56 @@ class HandKeypointEncoder(nn.Module):
         summed = features.new_zeros(b, t, features.shape[-1]).index_put((bi, ti), features, accumulate=True)
         mean = summed / present.sum(dim=-1, keepdim=True).clamp(min=1)
         return self.mlp(torch.where(any_hand[..., None], mean, no_hand))
+
+
+class KeypointTokenCache:
+    """Keypoint tokens of a *frozen* one-frame encoder per human frame, least recently used out.
+
+    With a window of one frame and fixed weights in eval mode, a frame's token depends on that
+    frame alone, so it is computed the first time the frame is retrieved and reused: HandFormer is
+    the costliest part of a human window on a CPU. Bounded by ``max_bytes`` (256 MiB holds about
+    170k tokens at d = 384).
+    """
+
+    def __init__(self, max_bytes: int = 256 * 2**20):
+        self.max_bytes = max_bytes
+        self._tokens: OrderedDict[int, torch.Tensor] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._tokens)
+
+    @torch.no_grad()
+    def tokens(self, encoder: "HandKeypointEncoder", windows) -> torch.Tensor:
+        """Tokens (N, T, d) of flattened human windows (``HumanWindows.flatten()``: keypoints
+        (N, T, 2, 21, 3), present (N, T, 2), step_valid (N, T), frame_index (N,) of the last step).
+
+        Padded steps share the no-hand token (key -1).
+        """
+        n, t = windows.step_valid.shape
+        frame_ids = windows.frame_index[:, None] - torch.arange(t - 1, -1, -1, device=windows.frame_index.device)
+        keys = torch.where(windows.step_valid, frame_ids, -1).flatten()
+        unique, inverse = torch.unique(keys, return_inverse=True)
+        first_row = torch.full((len(unique),), len(keys), dtype=torch.long, device=keys.device)
+        first_row.scatter_reduce_(0, inverse, torch.arange(len(keys), device=keys.device), reduce="amin")
+        unique_keys = unique.tolist()
+        missing = [i for i, key in enumerate(unique_keys) if key not in self._tokens]
+        found = {}
+        if missing:
+            rows = first_row[missing]
+            keypoints = windows.keypoints.flatten(0, 1)[rows][:, None]
+            present = (windows.present & windows.step_valid[..., None]).flatten(0, 1)[rows][:, None]
+            computed = encoder(keypoints, present)[:, 0]
+            found = {unique_keys[i]: token for i, token in zip(missing, computed, strict=True)}
+        table = []
+        for key in unique_keys:
+            token = found.get(key)
+            if token is None:
+                token = self._tokens[key]
+                self._tokens.move_to_end(key)
+            table.append(token)
+        for key, token in found.items():
+            self._tokens[key] = token
+        per_token = table[0].numel() * table[0].element_size()
+        while len(self._tokens) * per_token > self.max_bytes:
+            self._tokens.popitem(last=False)
+        return torch.stack(table)[inverse].view(n, t, -1)

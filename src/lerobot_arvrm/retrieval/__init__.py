@@ -1,4 +1,4 @@
-"""Retrieval of human windows for AR-VRM's stage 2 (ARVRM-NOTES A8).
+"""Retrieval of human windows for AR-VRM's stage 2 (docs/design.md, "Retrieval").
 
 * :mod:`.store`: :class:`HumanFeatureStore`, every frame of a human dataset encoded once by the
   frozen encoders and kept next to the dataset (memory-mapped).

@@ -7,7 +7,7 @@ For a plain ``torch.utils.data.DataLoader`` over a robot ``LeRobotDataset`` (wit
     batch = next(iter(loader))   # robot keys + observation.human.* (see retrieval.windows)
     loss, _ = policy.forward(preprocessor(batch))
 
-``lerobot-train`` has no collate hook (LeRobot notes, section 5), so there the policy does the
+``lerobot-train`` has no collate hook, so there the policy does the
 same retrieval itself inside ``forward`` on the collated batch, from the camera-0 features that
 its forward computes anyway. Both paths score the same language and frame features, so they pick
 the same windows (unless random-shift augmentation is on: forward then scores the shifted frames).

@@ -1,6 +1,6 @@
 """Top-J human windows for robot samples, by AR-VRM's similarity over frozen features.
 
-The paper scores a human window H for a robot sample R as (ARVRM-NOTES A8)::
+The paper scores a human window H for a robot sample R as (docs/design.md, "Retrieval")::
 
     sim(R, H) = cos(z_l^R, z_l^H) + sum_t cos(z_{o_t}^R, z_{o_t}^H)
 
@@ -29,7 +29,7 @@ Ties break deterministically: texts of equal language score by ascending text id
 score by ascending frame index. (With faiss, which of several equal texts it proposes at the edge
 of its k is faiss's choice; equal embeddings share an IVF list, which keeps the lower id.)
 
-``vis_sum_normalize`` divides the visual sum by the number of paired steps (A8's flag): without
+``vis_sum_normalize`` divides the visual sum by the number of paired steps (the policy's default): without
 it the visual part spans [-T, T] against [-1, 1] for language, which is the paper's formula.
 """
 
@@ -52,11 +52,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..resumable import atomic_write_json, fingerprint_diff, publish_dir
-from .text_index import RETRIEVAL_EXTRA, ExactTexts, FaissTexts, try_import_faiss
+from .text_index import BACKENDS, RETRIEVAL_EXTRA, ExactTexts, FaissTexts, try_import_faiss
 
 logger = logging.getLogger(__name__)
 
-BACKENDS = ("auto", "exact", "faiss")
 # From benchmarks/results/retrieval.md (2 shared CPU cores; timings vary ~2x between runs there):
 # below this many texts the exact matmul costs at most ~8 ms per query at batch 64 (~17 ms at 8),
 # 1-2x what faiss at the default nprobe costs, and keeps the 10-20% of the top-2 windows that

@@ -16,7 +16,7 @@ logger = logging.getLogger(__name__)
 
 
 class HumanClipSource:
-    """Retrieves the top-J human windows for robot windows (notes A8) and gathers them."""
+    """Retrieves the top-J human windows for robot windows and gathers them."""
 
     def __init__(self, store: HumanFeatureStore, index: HumanWindowIndex, num_retrieved: int, window: int):
         self.store, self.index = store, index

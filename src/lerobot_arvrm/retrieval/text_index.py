@@ -32,6 +32,8 @@ import torch
 from torch import Tensor
 
 RETRIEVAL_EXTRA = "pip install 'lerobot_policy_arvrm[retrieval]'"
+# The text search of retrieval's first stage: "auto" picks one by corpus size (``search.resolve_backend``).
+BACKENDS = ("auto", "exact", "faiss")
 FAISS_FILE = "texts.faiss"
 # faiss's k-means asks for at least 39 points per list; 40 keeps it quiet and training short.
 TRAIN_POINTS_PER_LIST = 40

@@ -1,0 +1,205 @@
+"""Does retrieval find human clips of the robot's task? Precision of the top-J windows, by score.
+
+The generated human corpus (``arvrm-make-human-corpus``) knows the task of every video, so each
+retrieved human window has a task label; a robot window's task is its Meta-World task. Precision
+is the share of the top-J windows (J = 2, the default ``num_retrieved``) whose video task is the
+robot sample's task; ``any`` is the share of robot samples with at least one such window.
+
+Every robot window (T = 10 steps ``stride`` frames apart, ending at every frame of the robot
+dataset) is scored against every retrievable human window (its last frame has a hand; windows
+are aligned at their ends and the visual term runs over the steps valid in both), exactly, with
+the frozen features of the feature store. Scores compared (language = cosine of the instruction
+embeddings; c_t = per-step visual cosine over the n paired steps):
+
+* ``paper``: language + sum_t c_t (the paper's formula), over the language shortlist of S windows;
+* ``mean``: language + mean_t c_t;
+* ``language``: language alone; ``visual sum`` / ``visual mean``: vision alone;
+* each with the shortlist of the whole corpus and of a tenth of it (what the demo passes).
+
+A second table measures how much a window's steps differ in time, robot against human: the share
+of the variance of the robot actions (and of the human keypoints) that lies *within* windows
+rather than between them. A share near 0 means the T steps of a window are nearly the same, so
+pairing robot step t with human step t matches a constant robot target with a moving hand.
+
+    .venv/bin/python benchmarks/bench_retrieval_precision.py --human-root outputs/demo/human \\
+        --corpus outputs/demo/human_corpus --robot-root outputs/demo/robot
+
+Writes ``benchmarks/results/retrieval_precision.{md,json}``.
+"""
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def encoders():
+    from lerobot_arvrm.configuration_arvrm import ARVRMConfig
+    from lerobot_arvrm.model.encoders import FrozenImageEncoder, FrozenTextEncoder
+    from lerobot_arvrm.pipeline import SMALL_CPU_CONFIG
+
+    fields = json.loads(SMALL_CPU_CONFIG.read_text())["policy"]
+    cfg = ARVRMConfig(**{k: v for k, v in fields.items() if k != "type"})
+    return cfg, FrozenTextEncoder(cfg.text_encoder), FrozenImageEncoder(cfg.image_encoder, cfg.image_encoder_size)
+
+
+def human_side(human_root: Path, corpus: Path, repo_id: str, cfg, text_encoder, image_encoder):
+    from lerobot_arvrm.retrieval.store import HumanFeatureStore
+
+    store = HumanFeatureStore.build_or_load(
+        repo_id, human_root, text_encoder, image_encoder, image_encoder_spec=cfg.image_encoder,
+        text_encoder_spec=cfg.text_encoder,
+    )  # fmt: skip
+    sidecar = json.loads((human_root / "meta" / "arvrm_human.json").read_text())
+    video_task = {v["video_uid"]: v["arvrm_corpus"]["task"] for v in json.loads((corpus / "ego4d.json").read_text())["videos"]}
+    episode_task = {e["episode_index"]: video_task[Path(e["video"]).stem] for e in sidecar["episodes"]}
+    return store, np.array([episode_task[int(e)] for e in store.episode[:, 0]])
+
+
+def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
+    """Per robot frame: camera-0 CLS (N, D), episode index, task name, instruction embedding."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    dataset = LeRobotDataset(repo_id, root=robot_root)
+    camera = dataset.meta.camera_keys[0]
+    cls, episode, task_text = [], [], []
+    for lo in tqdm(range(0, len(dataset), 64), desc="robot frames"):
+        items = [dataset[i] for i in range(lo, min(len(dataset), lo + 64))]
+        cls.append(image_encoder(torch.stack([it[camera] for it in items]).float())[0])
+        episode += [int(it["episode_index"]) for it in items]
+        task_text += [it["task"] for it in items]
+    # arvrm-collect-metaworld names each episode's Meta-World task in its sidecar.
+    sidecar = json.loads((robot_root / "meta" / "arvrm_collect.json").read_text())
+    env_task = {int(e["episode_index"]): e["task"].removesuffix("-v3") for e in sidecar["episodes"]}
+    texts = sorted(set(task_text))
+    lang = F.normalize(text_encoder(texts).float(), dim=-1)
+    lang_of = {t: lang[i] for i, t in enumerate(texts)}
+    return (
+        F.normalize(torch.cat(cls), dim=-1),
+        np.array(episode),
+        np.array([env_task[e] for e in episode]),
+        torch.stack([lang_of[t] for t in task_text]),
+    )
+
+
+def within_window_share(values: np.ndarray, episode: np.ndarray, t: int, stride: int) -> float:
+    """Share of the variance of per-frame ``values`` (N, F) that lies within the windows."""
+    steps, valid = window_steps(episode, np.arange(len(values)), t, stride)
+    windows = values[steps]  # (N, T, F)
+    w = valid[..., None].astype(np.float64)
+    mean = (windows * w).sum(1, keepdims=True) / w.sum(1, keepdims=True)
+    within = (((windows - mean) ** 2) * w).sum() / w.sum()
+    return float(within / values.var(0).sum())
+
+
+def window_steps(episode: np.ndarray, last: np.ndarray, t: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices (W, T) of windows ending at ``last`` with steps ``stride`` apart, and validity."""
+    steps = last[:, None] - stride * np.arange(t - 1, -1, -1)[None]
+    first = np.searchsorted(episode, episode[last], side="left")
+    valid = steps >= first[:, None]
+    return np.where(valid, steps, last[:, None]), valid
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--human-root", type=Path, required=True)
+    parser.add_argument("--human-repo-id", default="local/arvrm_demo_human")
+    parser.add_argument("--corpus", type=Path, required=True, help="the arvrm-make-human-corpus root (task labels)")
+    parser.add_argument("--robot-root", type=Path, required=True)
+    parser.add_argument("--robot-repo-id", default="local/arvrm_demo")
+    parser.add_argument("--strides", default="1,4,8", help="robot history strides to compare")
+    parser.add_argument("--top", type=int, default=2, help="J")
+    args = parser.parse_args()
+    torch.set_grad_enabled(False)
+    cfg, text_encoder, image_encoder = encoders()
+    t = cfg.history_length
+    store, human_task = human_side(args.human_root, args.corpus, args.human_repo_id, cfg, text_encoder, image_encoder)
+    robot_cls, robot_episode, robot_task, robot_lang = robot_side(args.robot_root, args.robot_repo_id, text_encoder, image_encoder)
+
+    human_cls = F.normalize(torch.from_numpy(np.asarray(store.cls, dtype=np.float32)), dim=-1)
+    human_episode = np.asarray(store.episode[:, 0])
+    units = np.flatnonzero(np.asarray(store.present).any(-1))  # retrievable: the last frame has a hand
+    h_steps, h_valid = window_steps(human_episode, units, t, 1)
+    h_lang = torch.from_numpy(store.text_embeddings[store.text_id[units]]).float()
+    unit_task = human_task[units]
+    shortlists = {"whole corpus": len(units), "a tenth": max(args.top, len(units) // 10)}
+
+    results = {"command": "python " + " ".join(sys.argv), "human_windows": len(units), "robot_windows": len(robot_cls),
+               "top": args.top, "rows": []}  # fmt: skip
+    chance = float(np.mean([np.mean(unit_task == task) for task in robot_task]))
+    results["chance"] = chance
+    for stride in [int(s) for s in args.strides.split(",")]:
+        r_steps, r_valid = window_steps(robot_episode, np.arange(len(robot_cls)), t, stride)
+        language = robot_lang @ h_lang.T  # (R, U)
+        # c[r, u, s]: cosine of robot step s and human step s (aligned at the ends)
+        per_step = torch.einsum("rsd,usd->rus", robot_cls[torch.from_numpy(r_steps)], human_cls[torch.from_numpy(h_steps)])
+        paired = torch.from_numpy(r_valid)[:, None] & torch.from_numpy(h_valid)[None]
+        visual_sum = (per_step * paired).sum(-1)
+        visual_mean = visual_sum / paired.sum(-1).clamp(min=1)
+        scores = {
+            "paper (language + visual sum)": language + visual_sum,
+            "language + visual mean": language + visual_mean,
+            "language only": language,
+            "visual sum only": visual_sum,
+            "visual mean only": visual_mean,
+        }
+        lang_rank = language.argsort(dim=1, descending=True, stable=True)
+        for shortlist_name, shortlist in shortlists.items():
+            allowed = torch.zeros_like(language, dtype=torch.bool).scatter_(1, lang_rank[:, :shortlist], True)
+            for name, score in scores.items():
+                if name.startswith("visual") and shortlist_name != "whole corpus":
+                    continue  # a language shortlist is not vision alone
+                top = score.masked_fill(~allowed, -torch.inf).topk(args.top, dim=1).indices.numpy()
+                hit = unit_task[top] == robot_task[:, None]
+                per_task = {task: float(hit[robot_task == task].mean()) for task in sorted(set(robot_task))}
+                row = {"stride": stride, "score": name, "shortlist": f"{shortlist_name} ({shortlist})",
+                       "precision": float(hit.mean()), "any": float(hit.any(1).mean()), "per_task": per_task}  # fmt: skip
+                results["rows"].append(row)
+                print(row, flush=True)
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    actions = np.stack(LeRobotDataset(args.robot_repo_id, root=args.robot_root).hf_dataset["action"]).astype(np.float64)
+    keypoints = np.asarray(store.keypoints, dtype=np.float64).reshape(len(store.keypoints), -1)
+    results["within_window_variance"] = {
+        **{f"robot actions, stride {s}": within_window_share(actions, robot_episode, t, int(s)) for s in args.strides.split(",")},
+        "human keypoints (3 fps)": within_window_share(keypoints, human_episode, t, 1),
+    }
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "retrieval_precision.json").write_text(json.dumps(results, indent=2))
+    tasks = sorted(set(robot_task))
+    lines = [
+        "# Retrieval precision on the demo data",
+        "",
+        f"Command: `{results['command']}`",
+        "",
+        f"{len(robot_cls)} robot windows (every frame of the robot dataset), {len(units)} retrievable human windows; "
+        f"precision = share of the top-{args.top} windows from a video of the robot sample's task (chance {chance:.3f}); "
+        "any = share of robot windows with at least one.",
+        "",
+        "| robot stride | score | shortlist | precision | any | " + " | ".join(tasks) + " |",
+        "|---:|---|---|---:|---:|" + "---:|" * len(tasks),
+    ]
+    for r in results["rows"]:
+        lines.append(
+            f"| {r['stride']} | {r['score']} | {r['shortlist']} | {r['precision']:.3f} | {r['any']:.3f} | "
+            + " | ".join(f"{r['per_task'][k]:.3f}" for k in tasks) + " |"
+        )
+    lines += ["", f"Share of the variance within windows of T = {t} steps:", "", "| series | within-window share |", "|---|---:|"]
+    lines += [f"| {k} | {v:.3f} |" for k, v in results["within_window_variance"].items()]
+    (RESULTS / "retrieval_precision.md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
