@@ -15,6 +15,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 
 from lerobot_arvrm import ARVRMConfig, ARVRMPolicy  # noqa: E402
+from lerobot_arvrm.human.keypoints import KEYPOINT_FEATURE_SHAPE, keypoints_to_feature  # noqa: E402
 
 IMAGE_SIZE = 32
 
@@ -106,7 +107,7 @@ def small_human_config(image_encoder: str, **overrides) -> ARVRMConfig:
     config = small_config(image_encoder, cameras=(HUMAN_CAMERA,), **{"stage": "pretrain", **overrides})
     config.input_features = {
         HUMAN_CAMERA: PolicyFeature(FeatureType.VISUAL, (3, IMAGE_SIZE, IMAGE_SIZE)),
-        "observation.hand_keypoints": PolicyFeature(FeatureType.STATE, (2, 21, 3)),
+        "observation.hand_keypoints": PolicyFeature(FeatureType.STATE, KEYPOINT_FEATURE_SHAPE),
         "observation.hand_present": PolicyFeature(FeatureType.STATE, (2,)),
     }
     config.output_features = {}
@@ -131,14 +132,14 @@ def moving_hands(batch_size: int, steps: int, seed: int = 0) -> tuple[torch.Tens
 
 
 def random_human_batch(config: ARVRMConfig, batch_size: int = 2, seed: int = 0) -> dict:
-    """A stage-1 training batch: T+1 steps of frames, keypoints and presence."""
+    """A stage-1 training batch: T+1 steps of frames, keypoints (stored flat) and presence."""
     g = torch.Generator().manual_seed(seed)
     steps = config.history_length + 1
     keypoints, present = moving_hands(batch_size, steps, seed)
     pad = torch.zeros(batch_size, steps, dtype=torch.bool)
     return {
         HUMAN_CAMERA: torch.rand(batch_size, steps, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g),
-        "observation.hand_keypoints": keypoints,
+        "observation.hand_keypoints": keypoints_to_feature(keypoints),
         "observation.hand_present": present.float(),
         "observation.hand_keypoints_is_pad": pad,
         "observation.hand_present_is_pad": pad.clone(),

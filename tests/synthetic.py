@@ -60,11 +60,10 @@ def make_human_dataset(root: Path, episodes: int = 3, frames: int = 6, image_siz
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    features = {
-        "observation.images.ego": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
-        "observation.hand_keypoints": {"dtype": "float32", "shape": (2, 21, 3), "names": ["hand", "joint", "xyz"]},
-        "observation.hand_present": {"dtype": "float32", "shape": (2,), "names": ["left", "right"]},
-    }
+    from lerobot_arvrm.human.convert import dataset_features
+    from lerobot_arvrm.human.keypoints import keypoints_to_feature
+
+    features = dataset_features(image_size, video=False)
     dataset = LeRobotDataset.create(repo_id="local/human", fps=fps, features=features, root=root, use_videos=False, robot_type="human")
     for ep in range(episodes):
         for t in range(frames):
@@ -76,7 +75,7 @@ def make_human_dataset(root: Path, episodes: int = 3, frames: int = 6, image_siz
                 keypoints[0, :, 0] = 0.8
             dataset.add_frame({
                 "observation.images.ego": np.full((image_size, image_size, 3), HUMAN_COLOURS[ep], dtype=np.uint8),
-                "observation.hand_keypoints": keypoints,
+                "observation.hand_keypoints": keypoints_to_feature(keypoints),
                 "observation.hand_present": np.array([float(left), 1.0], dtype=np.float32),
                 "task": HUMAN_TASKS[ep % len(HUMAN_TASKS)],
             })

@@ -17,6 +17,7 @@ from human_synthetic import (
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_arvrm.human.convert import ConvertConfig, ConvertError, convert, main
+from lerobot_arvrm.human.keypoints import keypoints_from_feature
 from lerobot_arvrm.human.video import sample_timestamps
 from lerobot_arvrm.resumable import quiet_video_encoders
 
@@ -66,10 +67,12 @@ def test_dataset_contract(corpus, reference):
     assert ds.meta.fps == 3 and ds.meta.robot_type == "human" and ds.num_episodes == 3
     features = ds.meta.features
     assert features["observation.images.ego"]["shape"] == (RES, RES, 3)
-    assert features["observation.hand_keypoints"]["shape"] == (2, 21, 3)
-    assert features["observation.hand_keypoints"]["names"] == ["hand", "joint", "xyz"]
+    assert features["observation.hand_keypoints"]["shape"] == (126,)  # flat: lerobot-edit-dataset handles it
+    names = features["observation.hand_keypoints"]["names"]
+    assert names[:4] == ["left_wrist_x", "left_wrist_y", "left_wrist_z", "left_thumb_cmc_x"]
+    assert names[63] == "right_wrist_x" and names[-1] == "right_pinky_tip_z" and len(set(names)) == 126
     assert features["observation.hand_present"]["names"] == ["left", "right"]
-    assert np.asarray(ds.meta.stats["observation.hand_keypoints"]["mean"]).shape == (3,)
+    assert np.asarray(ds.meta.stats["observation.hand_keypoints"]["mean"]).shape == (126,)
 
     info = json.loads((root / "meta" / "arvrm_human.json").read_text())
     assert [e["clip_id"] for e in info["episodes"]] == CONVERTED  # the manifest's order
@@ -77,7 +80,7 @@ def test_dataset_contract(corpus, reference):
         keypoints, present = corpus["keypoints"][clip]
         assert episode["length"] == len(frames) == len(keypoints)
         assert {f["task"] for f in frames} == {TASKS[clip]}
-        stored = torch.stack([f["observation.hand_keypoints"] for f in frames]).numpy()
+        stored = keypoints_from_feature(torch.stack([f["observation.hand_keypoints"] for f in frames]).numpy())
         mask = torch.stack([f["observation.hand_present"] for f in frames]).numpy()
         assert stored.dtype == np.float32 and mask.dtype == np.float32
         np.testing.assert_array_equal(mask, present.astype(np.float32))
@@ -206,7 +209,7 @@ def test_ego4d_layout(tmp_path):
     keypoints, present = ego["keypoints"]["vid_b_p1_00000"]
     last = ds[len(ds) - 1]
     np.testing.assert_array_equal(
-        last["observation.hand_keypoints"][present[-1]], keypoints[-1][present[-1]]
+        keypoints_from_feature(last["observation.hand_keypoints"])[present[-1]], keypoints[-1][present[-1]]
     )
 
 

@@ -8,11 +8,14 @@ from lerobot_arvrm.human.keypoints import (
     INTERHAND_JOINT_NAMES,
     INTERHAND_TO_MEDIAPIPE,
     JOINT_NAMES,
+    KEYPOINT_NAMES,
     MEDIAPIPE_TO_INTERHAND,
     PALM,
     canonical_to_interhand42,
     interhand42_to_canonical,
     interhand_to_mediapipe,
+    keypoints_from_feature,
+    keypoints_to_feature,
     mediapipe_to_interhand,
     pixels_to_canonical,
 )
@@ -52,6 +55,21 @@ def test_tables_map_joint_names_onto_each_other():
         "middle_finger_mcp",
         "pinky_mcp",
     ]
+
+
+def test_stored_layout_is_flat_hand_major_and_named():
+    import torch
+
+    canonical = np.random.default_rng(0).normal(size=(4, 5, 2, 21, 3)).astype(np.float32)
+    stored = keypoints_to_feature(canonical)
+    assert stored.shape == (4, 5, 126)
+    assert stored[1, 2, KEYPOINT_NAMES.index("right_index_finger_tip_y")] == canonical[1, 2, 1, 8, 1]
+    assert np.array_equal(keypoints_from_feature(stored), canonical)
+    tensor = torch.from_numpy(stored)
+    keypoints_from_feature(tensor)[0, 0, 0, 0, 0] = 7.0  # a view: batch edits reach the batch
+    assert tensor[0, 0, 0] == 7.0
+    with pytest.raises(ValueError, match="older arvrm-convert-human: convert it again with --overwrite"):
+        keypoints_from_feature(canonical)
 
 
 def test_array_round_trips():

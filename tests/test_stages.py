@@ -11,8 +11,10 @@ from conftest import (
     small_config,
     small_human_config,
 )
+from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_arvrm import ARVRMPolicy
+from lerobot_arvrm.human.keypoints import keypoints_from_feature
 
 
 @pytest.fixture
@@ -62,7 +64,7 @@ def test_stage_one_loss_counts_only_present_hands_of_valid_next_steps(tiny_vit_d
     base = policy.forward(batch)[0]
 
     absent = {**batch, "observation.hand_keypoints": batch["observation.hand_keypoints"].clone()}
-    absent["observation.hand_keypoints"][0, 1:, 0] += 5.0  # sample 0's left hand is absent throughout
+    keypoints_from_feature(absent["observation.hand_keypoints"])[0, 1:, 0] += 5.0  # sample 0's left hand is absent throughout
     torch.testing.assert_close(policy.forward(absent)[0], base)
 
     padded = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in batch.items()}
@@ -71,7 +73,7 @@ def test_stage_one_loss_counts_only_present_hands_of_valid_next_steps(tiny_vit_d
     torch.testing.assert_close(policy.forward(padded)[0], policy.forward({**batch, "observation.hand_keypoints_is_pad": padded["observation.hand_keypoints_is_pad"]})[0])
 
     present = {**batch, "observation.hand_keypoints": batch["observation.hand_keypoints"].clone()}
-    present["observation.hand_keypoints"][0, -1, 1] += 5.0  # a present hand's target
+    keypoints_from_feature(present["observation.hand_keypoints"])[0, -1, 1] += 5.0  # a present hand's target
     assert policy.forward(present)[0] > base
 
 
@@ -84,7 +86,7 @@ def test_keypoint_query_reads_only_the_past(tiny_vit_dir):
     def predictions(b):
         frames = b["observation.images.ego"][:, :t, None]
         cls, patches = policy._encode_frames(frames)
-        kp, present = b["observation.hand_keypoints"][:, :t], b["observation.hand_present"][:, :t] > 0.5
+        kp, present = keypoints_from_feature(b["observation.hand_keypoints"][:, :t]), b["observation.hand_present"][:, :t] > 0.5
         tokens = policy.model.embed_human_observations(policy.model.encode_keypoints(kp, present), cls, patches)
         out = policy.model.forward_human(policy._language(b), tokens, torch.ones(2, t, dtype=torch.bool))
         return policy.model.predict_keypoints(out)[0]
@@ -191,3 +193,10 @@ def test_cached_frozen_keypoint_tokens_equal_the_encoder(tiny_vit_dir, stage1_di
     first = cached.forward(batch)[0]
     torch.testing.assert_close(cached.forward(batch)[0], first)  # served from the cache
     torch.testing.assert_close(direct.forward(batch)[0], first)
+
+
+def test_stage_one_refuses_the_old_keypoint_layout(tiny_vit_dir):
+    config = small_human_config(tiny_vit_dir)
+    config.input_features["observation.hand_keypoints"] = PolicyFeature(FeatureType.STATE, (2, 21, 3))
+    with pytest.raises(ValueError, match=r"must have shape \(126,\), got \(2, 21, 3\).*arvrm-convert-human"):
+        ARVRMPolicy(config)

@@ -13,7 +13,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import OBS_STATE
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
-from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, NUM_HANDS, NUM_JOINTS
+from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, KEYPOINT_FEATURE_SHAPE, NUM_HANDS
 
 STAGES = ("pretrain", "finetune")
 # What stage 2 does with human clips (notes A8-A11): nothing (GR-1-style robot training), replay
@@ -294,7 +294,7 @@ class ARVRMConfig(PreTrainedConfig):
 
     def _validate_human_features(self) -> None:
         fix = "Make the human dataset with `arvrm-convert-human` (or `arvrm-make-human-corpus` + it)."
-        expected = {HAND_KEYPOINTS_KEY: (NUM_HANDS, NUM_JOINTS, 3), HAND_PRESENT_KEY: (NUM_HANDS,)}
+        expected = {HAND_KEYPOINTS_KEY: KEYPOINT_FEATURE_SHAPE, HAND_PRESENT_KEY: (NUM_HANDS,)}
         for key, shape in expected.items():
             feature = self.input_features.get(key)
             if feature is None:

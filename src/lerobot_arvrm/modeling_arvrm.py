@@ -15,7 +15,8 @@ Stage ``finetune`` batch (after LeRobot's preprocessor), B samples, window of T 
                                them itself (``human_branch`` "replay"/"ar"), as in lerobot-train.
 At inference (``select_action``) the same keys come without the T axis, one control step a call.
 
-Stage ``pretrain`` batch: one camera, ``observation.hand_keypoints`` (B, T+1, 2, 21, 3),
+Stage ``pretrain`` batch: one camera, ``observation.hand_keypoints`` (B, T+1, 126) (the stored
+layout, reshaped to (B, T+1, 2, 21, 3) by ``human.keypoints.keypoints_from_feature``),
 ``observation.hand_present`` (B, T+1, 2), their ``_is_pad`` masks and ``task``: the query of step
 t predicts the keypoints of step t+1.
 """
@@ -31,7 +32,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
 from .configuration_arvrm import ARVRMConfig
-from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY
+from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, keypoints_from_feature
 from .model.arvrm import ARVRM
 from .model.encoders import FrozenImageEncoder, FrozenTextEncoder
 from .retrieval.windows import HumanWindows
@@ -178,11 +179,10 @@ class ARVRMPolicy(PreTrainedPolicy):
         return total, metrics
 
     def _pretrain_loss(self, batch: dict, reduction: str) -> tuple[Tensor, dict]:
-        keypoints = self._require(batch, HAND_KEYPOINTS_KEY)
+        stored = self._require(batch, HAND_KEYPOINTS_KEY)
+        keypoints = keypoints_from_feature(stored)
         if keypoints.ndim != 5:
-            raise ValueError(
-                f"`{HAND_KEYPOINTS_KEY}` must be (batch, time, 2, 21, 3) in training, got {tuple(keypoints.shape)}."
-            )
+            raise ValueError(f"`{HAND_KEYPOINTS_KEY}` must be (batch, time, 126) in training, got {tuple(stored.shape)}.")
         present = self._require(batch, HAND_PRESENT_KEY) > 0.5  # (B, T+1, 2)
         pad = batch.get(f"{HAND_KEYPOINTS_KEY}_is_pad")
         if pad is None:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .human.keypoints import FINGERTIPS, JOINT_NAMES, PALM
+from .human.keypoints import FINGERTIPS, HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, JOINT_NAMES, PALM, keypoints_from_feature
 
 FRAMES_SHOWN = 5  # window steps drawn per row (evenly spaced, the last step always)
 
@@ -116,7 +116,7 @@ def draw_retrieval(policy, robot_dataset, sample: int, human_dataset, path: Path
             human = human_dataset[index]
             image = _image_of(human)
             ax.imshow(image)
-            draw_hands(ax, human["observation.hand_keypoints"].numpy(), human["observation.hand_present"].numpy(), image.shape[1], image.shape[0])
+            draw_hands(ax, keypoints_from_feature(human[HAND_KEYPOINTS_KEY].numpy()), human[HAND_PRESENT_KEY].numpy(), image.shape[1], image.shape[0])
             ax.set_xlim(0, image.shape[1])
             ax.set_ylim(image.shape[0], 0)
         labels.append(

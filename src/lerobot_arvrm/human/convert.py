@@ -10,9 +10,12 @@ dataset key                     dtype / shape               content
 ``observation.images.ego``      video or image (S, S, 3)    the whole frame resized to S x S
                                                             (``--resolution``), no crop, so the
                                                             keypoints' frame fractions hold on it
-``observation.hand_keypoints``  float32 (2, 21, 3)          hands (left, right), MediaPipe joint
-                                names hand, joint, xyz      order, A3 coordinates of the original
-                                                            frame (``keypoints``); 0 when absent
+``observation.hand_keypoints``  float32 (126,)              hands (left, right) x MediaPipe joints
+                                names left_wrist_x, ...     x (x, y, z), flattened (1-D, so that
+                                                            ``lerobot-edit-dataset`` handles it;
+                                                            ``keypoints.keypoints_from_feature``
+                                                            gives (2, 21, 3)), A3 coordinates of
+                                                            the original frame; 0 when absent
 ``observation.hand_present``    float32 (2,)                1.0 where the hand was found
                                 names left, right
 task                            string                      the clip's task string (``text``)
@@ -96,7 +99,15 @@ from .clips import (
     read_manifest,
 )
 from .estimators import JOINT_ORDERS, KeypointEstimator, PrecomputedKeypoints
-from .keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, HANDS, NUM_HANDS, NUM_JOINTS
+from .keypoints import (
+    HAND_KEYPOINTS_KEY,
+    HAND_PRESENT_KEY,
+    HANDS,
+    KEYPOINT_FEATURE_SHAPE,
+    KEYPOINT_NAMES,
+    NUM_HANDS,
+    keypoints_to_feature,
+)
 from .video import VideoReadError, read_frames_at, resize_frames, sample_timestamps
 
 __all__ = [
@@ -113,7 +124,7 @@ __all__ = [
     "make_estimator",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: flat (126,) keypoints; an output of version 1 is refused, naming it
 ROBOT_TYPE = "human"
 IMAGE_KEY = "observation.images.ego"
 INFO_FILE = "arvrm_human.json"  # written to <output>/meta/
@@ -217,8 +228,8 @@ def dataset_features(resolution: int, video: bool) -> dict[str, dict]:
         },
         HAND_KEYPOINTS_KEY: {
             "dtype": "float32",
-            "shape": (NUM_HANDS, NUM_JOINTS, 3),
-            "names": ["hand", "joint", "xyz"],
+            "shape": KEYPOINT_FEATURE_SHAPE,
+            "names": list(KEYPOINT_NAMES),
         },
         HAND_PRESENT_KEY: {"dtype": "float32", "shape": (NUM_HANDS,), "names": list(HANDS)},
     }
@@ -807,7 +818,7 @@ def _write_dataset(cfg, kept, entries, clips_dir: Path, build: Path, on_event) -
                 dataset.add_frame(
                     {
                         IMAGE_KEY: staged["images"][t],
-                        HAND_KEYPOINTS_KEY: staged["keypoints"][t],
+                        HAND_KEYPOINTS_KEY: keypoints_to_feature(staged["keypoints"][t]),
                         HAND_PRESENT_KEY: present[t],
                         "task": clip.text,
                     }

@@ -6,6 +6,11 @@ Canonical convention (everything inside the project: estimators, datasets, the p
   then 21 joints, then 3 coordinates. This is ``k_t in R^{21x2x3}`` of the notes' A3 with the hand
   axis in front, so one hand is a contiguous ``(21, 3)`` block. "Left" and "right" are the
   person's own hands, not the image sides.
+* **Stored layout** (datasets, batches): ``(..., 126)``, the same values flattened hand-major
+  (``KEYPOINT_NAMES``: ``left_wrist_x``, ``left_wrist_y``, ...). LeRobot's dataset tools
+  (``lerobot-edit-dataset``) fail on features of two or more dimensions (a bug in ``datasets``),
+  so a dataset stores one flat float feature; :func:`keypoints_from_feature` is the one place that
+  turns it back into ``(..., 2, 21, 3)``, :func:`keypoints_to_feature` the writers' inverse.
 * **Presence** ``(..., 2)`` bool per hand. An absent hand's keypoints are zero-filled (never NaN, so
   nothing propagates through a masked loss); the mask, not the values, says the hand is missing.
 * **Joint order**: MediaPipe / OpenPose (:data:`JOINT_NAMES`): 0 wrist; 1-4 thumb CMC, MCP, IP,
@@ -36,6 +41,9 @@ __all__ = [
     "INTERHAND_JOINT_NAMES",
     "INTERHAND_TO_MEDIAPIPE",
     "JOINT_NAMES",
+    "KEYPOINTS_SHAPE",
+    "KEYPOINT_FEATURE_SHAPE",
+    "KEYPOINT_NAMES",
     "LEFT",
     "MEDIAPIPE_TO_INTERHAND",
     "MIDDLE_MCP",
@@ -47,14 +55,16 @@ __all__ = [
     "canonical_to_interhand42",
     "interhand42_to_canonical",
     "interhand_to_mediapipe",
+    "keypoints_from_feature",
+    "keypoints_to_feature",
     "mediapipe_to_interhand",
     "pixels_to_canonical",
 ]
 
 NUM_HANDS = 2
 NUM_JOINTS = 21
-#: LeRobotDataset keys of a human dataset (``arvrm-convert-human``): float32 ``(2, 21, 3)``
-#: canonical keypoints and float32 ``(2,)`` presence (1.0 = present), per frame.
+#: LeRobotDataset keys of a human dataset (``arvrm-convert-human``): float32 ``(126,)``
+#: canonical keypoints (the stored layout) and float32 ``(2,)`` presence (1.0 = present), per frame.
 HAND_KEYPOINTS_KEY = "observation.hand_keypoints"
 HAND_PRESENT_KEY = "observation.hand_present"
 HANDS = ("left", "right")
@@ -70,6 +80,11 @@ JOINT_NAMES = (
     "ring_finger_mcp", "ring_finger_pip", "ring_finger_dip", "ring_finger_tip",
     "pinky_mcp", "pinky_pip", "pinky_dip", "pinky_tip",
 )  # fmt: skip
+
+KEYPOINTS_SHAPE = (NUM_HANDS, NUM_JOINTS, 3)
+KEYPOINT_FEATURE_SHAPE = (NUM_HANDS * NUM_JOINTS * 3,)
+#: The ``names`` of the stored feature, one per value, in storage order.
+KEYPOINT_NAMES = tuple(f"{hand}_{joint}_{axis}" for hand in HANDS for joint in JOINT_NAMES for axis in "xyz")
 
 #: InterHand2.6M per-hand joint names (``skeleton.txt``; 1 = base ... 4 = tip), index = joint id.
 INTERHAND_JOINT_NAMES = (
@@ -160,3 +175,24 @@ def pixels_to_canonical(
     z = (depth_m - depth_m[..., WRIST : WRIST + 1]) / DEPTH_SCALE_M
     out = np.stack([uv_px[..., 0] / width, uv_px[..., 1] / height, z], axis=-1)
     return out.astype(np.float32)
+
+
+def keypoints_from_feature(x):
+    """Stored ``(..., 126)`` -> canonical ``(..., 2, 21, 3)``: a view of a NumPy array or tensor.
+
+    Everything that reads ``observation.hand_keypoints`` from a dataset or batch calls this.
+    """
+    if tuple(x.shape[-1:]) != KEYPOINT_FEATURE_SHAPE:
+        raise ValueError(
+            f"`{HAND_KEYPOINTS_KEY}` must be stored flat, (..., {KEYPOINT_FEATURE_SHAPE[0]}), got shape "
+            f"{tuple(x.shape)}. A dataset with (..., 2, 21, 3) keypoints was written by an older "
+            "arvrm-convert-human: convert it again with --overwrite."
+        )
+    return x.reshape(*x.shape[:-1], *KEYPOINTS_SHAPE)
+
+
+def keypoints_to_feature(x):
+    """Canonical ``(..., 2, 21, 3)`` -> the stored ``(..., 126)`` (NumPy array or tensor)."""
+    if tuple(x.shape[-3:]) != KEYPOINTS_SHAPE:
+        raise ValueError(f"keypoints_to_feature: expected shape (..., 2, 21, 3), got {tuple(x.shape)}")
+    return x.reshape(*x.shape[:-3], *KEYPOINT_FEATURE_SHAPE)

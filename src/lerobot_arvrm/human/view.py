@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .convert import IMAGE_KEY
-from .keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, HANDS
+from .keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, HANDS, keypoints_from_feature
 
 __all__ = ["HAND_BONES", "draw_hands", "main", "view_episode"]
 
@@ -92,7 +92,7 @@ def _load_episode(root: Path, repo_id: str, episode: int) -> tuple[list[dict], s
         frames.append(
             {
                 "image": image,
-                "keypoints": item[HAND_KEYPOINTS_KEY].numpy(),
+                "keypoints": keypoints_from_feature(item[HAND_KEYPOINTS_KEY].numpy()),
                 "present": item[HAND_PRESENT_KEY].numpy(),
             }
         )

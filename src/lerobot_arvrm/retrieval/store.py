@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY
+from ..human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, keypoints_from_feature
 from ..resumable import atomic_write_json, atomic_write_npz, fsync_dir
 from .windows import HumanWindows
 
@@ -209,7 +209,7 @@ def _encode_chunk(dataset, camera: str, rows: range, image_encoder, batch_size: 
         cls, patches = image_encoder(images)
         out["cls"].append(cls.half().numpy())
         out["patches"].append(patches.half().numpy())
-        out["keypoints"].append(torch.stack([it[HAND_KEYPOINTS_KEY] for it in items]).float().numpy())
+        out["keypoints"].append(keypoints_from_feature(torch.stack([it[HAND_KEYPOINTS_KEY] for it in items])).float().numpy())
         out["present"].append(torch.stack([it[HAND_PRESENT_KEY] for it in items]).numpy() > 0.5)
         out["episode_index"].append(np.array([int(it["episode_index"]) for it in items], dtype=np.int64))
         out["text_id"].append(np.array([int(it["task_index"]) for it in items], dtype=np.int64))
