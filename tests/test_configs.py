@@ -1,14 +1,14 @@
-"""The JSON configs under configs/ parse as LeRobot configs and carry the documented values."""
+"""The shipped JSON configs (lerobot_arvrm/configs/) parse as LeRobot configs and carry the documented values."""
 
 import json
-from pathlib import Path
 
 import draccus
 import pytest
 
 from lerobot_arvrm import ARVRMConfig
+from lerobot_arvrm.config_files import config_path
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = config_path("arvrm_paper").parents[1]
 
 
 @pytest.mark.parametrize("path", sorted((CONFIGS / "policy").glob("*.json")), ids=lambda p: p.name)

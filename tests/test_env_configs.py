@@ -1,15 +1,15 @@
-"""configs/env/*.json parse as lerobot-eval and lerobot-train configs and select the documented tasks."""
+"""The shipped env configs (lerobot_arvrm/configs/env/*.json) parse as lerobot-eval and lerobot-train configs and select the documented tasks."""
 
 import json
 import sys
-from pathlib import Path
 
 import draccus
 import pytest
 
+from lerobot_arvrm.config_files import config_path
 from lerobot_arvrm.envs.metaworld_env import ArvrmMetaworldEnvConfig
 
-ENV_CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "env"
+ENV_CONFIGS = config_path("metaworld_mt10").parent
 PATHS = sorted(ENV_CONFIGS.glob("*.json"))
 HELDOUT = ["door-close-v3", "button-press-v3", "reach-wall-v3", "push-wall-v3", "pick-place-wall-v3"]
 

@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"), help="where data, checkpoints and report go")
     args = parser.parse_args(argv)
     if not args.config.is_file():
-        parser.error(f"--config {args.config} not found; pass the path of configs/policy/arvrm_small_cpu.json")
+        parser.error(f"--config {args.config} not found; pass a lerobot-train config file (`arvrm-config --list` shows the shipped ones)")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
     out = args.out.resolve()

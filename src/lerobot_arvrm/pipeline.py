@@ -16,8 +16,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-SMALL_CPU_CONFIG = REPO_ROOT / "configs" / "policy" / "arvrm_small_cpu.json"
+from .config_files import config_path
+
+SMALL_CPU_CONFIG = config_path("arvrm_small_cpu")
 _LOG_LINE = re.compile(r"step:(\S+) .*?loss:(\S+)(.*)")
 _METRIC = re.compile(r"(\w+):(-?[\d.]+(?:e-?\d+)?)")
 

@@ -11,28 +11,35 @@
 * :mod:`.corpus` (``arvrm-make-human-corpus``, import it explicitly): an offline Ego4D-layout
   corpus of rendered egocentric hand videos with exact keypoints (MuJoCo).
 
-Importing the package loads Python and NumPy only: video decoders, pose estimators and plotting
-are imported by the functions that use them.
+Importing the package loads nothing but itself: the policy imports :mod:`.keypoints` (plain
+constants) on every LeRobot CLI start, so the readers, video decoding and estimators listed above, the
+data tooling, are imported on first access to their names.
 """
 
-from .clips import ClipWindowRule, HumanClip, SkipReport, read_ego4d, read_manifest
-from .estimators import HandKeypoints, KeypointEstimator, PrecomputedKeypoints
-from .mediapipe_estimator import MediaPipeHandEstimator
-from .narration import CleanedNarration, clean_narration, lemmatize_verb
-from .video import sample_timestamps
+import importlib
 
-__all__ = [
-    "CleanedNarration",
-    "ClipWindowRule",
-    "HandKeypoints",
-    "HumanClip",
-    "KeypointEstimator",
-    "MediaPipeHandEstimator",
-    "PrecomputedKeypoints",
-    "SkipReport",
-    "clean_narration",
-    "lemmatize_verb",
-    "read_ego4d",
-    "read_manifest",
-    "sample_timestamps",
-]
+# name -> the submodule that defines it
+_EXPORTS = {
+    "CleanedNarration": "narration",
+    "ClipWindowRule": "clips",
+    "HandKeypoints": "estimators",
+    "HumanClip": "clips",
+    "KeypointEstimator": "estimators",
+    "MediaPipeHandEstimator": "mediapipe_estimator",
+    "PrecomputedKeypoints": "estimators",
+    "SkipReport": "clips",
+    "clean_narration": "narration",
+    "lemmatize_verb": "narration",
+    "read_ego4d": "clips",
+    "read_manifest": "clips",
+    "sample_timestamps": "video",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
