@@ -61,3 +61,20 @@ def test_lerobot_eval_on_lerobots_own_metaworld_env(checkpoint, tmp_path):
         timeout=1800,
     )
     eval_info(out)
+
+
+def test_lerobot_eval_records_the_episodes_as_a_dataset(checkpoint, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tmp_path / "recorded"
+    run_cli(
+        "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", "--env.task=reach-v3",
+        "--env.observation_height=32", "--env.observation_width=32", "--eval.n_episodes=1", "--eval.batch_size=1",
+        "--eval.recording=true", "--policy.device=cpu", f"--output_dir={out}",
+    )  # fmt: skip
+    eval_info(out)
+    recording = LeRobotDataset("eval_recording", root=out / "recordings" / "reach-v3_0")
+    assert recording.num_episodes == 1
+    item = recording[0]
+    assert item["pixels"].shape == (3, 32, 32) and item["agent_pos"].shape == (4,)
+    assert item["task"] == "Reach a goal position"

@@ -39,7 +39,7 @@ def test_parses_as_lerobot_eval_config(path, monkeypatch):
         if key != "type":
             assert getattr(cfg.env, key) == value, key
     assert cfg.eval.n_episodes == raw["eval"]["n_episodes"]
-    assert cfg.env.features["pixels/top"].shape == (128, 128, 3)  # the collector's default resolution
+    assert cfg.env.features["pixels"].shape == (128, 128, 3)  # the collector's default resolution
     # command-line flags still override the file
     overrides = ["--eval.n_episodes=1", "--env.task=push-v3"]
     cfg = draccus.parse(EvalPipelineConfig, config_path=str(path), args=overrides)

@@ -50,14 +50,14 @@ def test_registered_and_parsed_from_cli():
     ).env
     assert isinstance(cfg, ArvrmMetaworldEnvConfig) and cfg.type == "arvrm_metaworld"
     assert cfg.task == "push-v3" and cfg.fps == 80 and cfg.shadows is False
-    assert cfg.features["pixels/top"].shape == (96, 128, 3)
+    assert cfg.features["pixels"].shape == (96, 128, 3)
     feats = env_to_policy_features(cfg)
     assert feats["observation.image"].shape == (3, 96, 128)
     assert feats["observation.image"].type is FeatureType.VISUAL
     assert feats["observation.state"].shape == (4,)
     assert feats["action"].shape == (4,)
     pixels_only = ArvrmMetaworldEnvConfig(obs_type="pixels")
-    assert set(pixels_only.features) == {"action", "top"}
+    assert set(pixels_only.features) == {"action", "pixels"}
     with pytest.raises(ValueError):
         ArvrmMetaworldEnvConfig(obs_type="state")
 
@@ -109,6 +109,33 @@ def test_observations_match_lerobot_format():
         assert "is_success" in info
     finally:
         vec.close()
+
+
+def test_eval_recording_frames_fill_every_recorded_feature(tmp_path):
+    """What `lerobot-eval --eval.recording=true` does with the env (its own helpers, step by step)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.scripts.lerobot_eval import _build_raw_frame, _env_features_to_dataset_features
+
+    cfg = ArvrmMetaworldEnvConfig(task="reach-v3", observation_height=32, observation_width=32)
+    dataset = LeRobotDataset.create(
+        repo_id="local/recording", fps=cfg.fps, features=_env_features_to_dataset_features(cfg.features),
+        root=tmp_path / "recording", use_videos=True,  # as lerobot-eval
+    )  # fmt: skip
+    vec = make_env(cfg, n_envs=1)["reach-v3"][0]
+    try:
+        obs, _ = vec.reset(seed=[3])
+        task = list(vec.call("task_description"))[0]
+        for _ in range(3):
+            action = np.zeros((1, 4), dtype=np.float32)
+            frame = _build_raw_frame(obs, 0, action[0], 0.0, False, False, task, dataset.features)
+            dataset.add_frame(frame)  # raises when a feature has no value in the frame
+            obs, *_ = vec.step(action)
+    finally:
+        vec.close()
+    dataset.save_episode()
+    dataset.finalize()
+    item = LeRobotDataset("local/recording", root=tmp_path / "recording")[0]
+    assert item["pixels"].shape == (3, 32, 32) and item["agent_pos"].shape == (4,) and item["task"] == task
 
 
 def test_same_images_as_lerobot_at_480_with_shadows():

@@ -17,7 +17,12 @@ from lerobot.envs.metaworld import TASK_DESCRIPTIONS  # noqa: E402
 
 from lerobot_arvrm.envs.metaworld_env import ArvrmMetaworldEnvConfig  # noqa: E402
 from lerobot_arvrm.envs.metaworld_sim import make_gym_env  # noqa: E402
-from lerobot_arvrm.envs.paraphrases import PARAPHRASES, paraphrase_for_seed, paraphrases_of  # noqa: E402
+from lerobot_arvrm.envs.paraphrases import (  # noqa: E402
+    PARAPHRASES,
+    paraphrase_for_seed,
+    paraphrases_of,
+    training_instruction,
+)
 
 
 def normalize(text: str) -> str:
@@ -25,7 +30,7 @@ def normalize(text: str) -> str:
     return " ".join(re.sub(r"[^\w\s]", " ", text.casefold()).split())
 
 
-TRAINING = {normalize(t) for t in TASK_DESCRIPTIONS.values()}
+TRAINING = {normalize(t) for t in TASK_DESCRIPTIONS.values()} | {normalize(training_instruction(t)) for t in TASK_DESCRIPTIONS}
 SEEDS = range(0, 5000, 7)
 
 
@@ -83,7 +88,7 @@ def test_env_never_shows_a_training_instruction_for_any_task():
     for task in TASK_DESCRIPTIONS:
         # constructing does not build the MuJoCo scene (LeRobot defers that to the first reset)
         assert make_gym_env(task, instruction_set="paraphrase").task_description in PARAPHRASES[task], task
-        assert make_gym_env(task).task_description == TASK_DESCRIPTIONS[task]  # train mode: LeRobot's
+        assert make_gym_env(task).task_description == training_instruction(task)  # train mode
 
 
 def test_reset_seed_sets_the_paraphrase_and_episodes_keep_it():
@@ -143,3 +148,21 @@ def test_collector_writes_training_instructions_even_from_a_paraphrasing_env(tmp
     assert built and built[0].task_description in PARAPHRASES["reach-v3"]  # the env did paraphrase
     ds = LeRobotDataset("local/metaworld", root=root)
     assert list(ds.meta.tasks.index) == [TASK_DESCRIPTIONS["reach-v3"]]
+
+
+def test_every_task_has_its_own_training_instruction():
+    """LeRobot gives push-v3 and push-back-v3 one text; the training set tells every task apart."""
+    assert len({normalize(training_instruction(t)) for t in TASK_DESCRIPTIONS}) == len(TASK_DESCRIPTIONS)
+    push, back = (make_gym_env(t).task_description for t in ("push-v3", "push-back-v3"))
+    assert push == TASK_DESCRIPTIONS["push-v3"] and back != push
+    assert training_instruction("metaworld-push-back-v3") == back
+
+
+def test_collected_push_back_data_carries_the_envs_instruction(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_arvrm.envs.metaworld_collect import CollectConfig, collect
+
+    root = tmp_path / "push_back"
+    collect(CollectConfig(tasks="push-back-v3", episodes_per_task=1, resolution=32, root=root, repo_id="local/pb", video=False, progress=False))
+    assert LeRobotDataset("local/pb", root=root)[0]["task"] == make_gym_env("push-back-v3").task_description

@@ -15,8 +15,8 @@ dataset key           dtype / shape              content
 ``next.reward``       float32 (1,)               Meta-World reward after the action
 ``next.success``      bool (1,)                  ``info["is_success"]`` after the action
 ``next.done``         bool (1,)                  True on the last frame of the episode
-task                  string                     the env's ``task_description`` (LeRobot's
-                                                 ``TASK_DESCRIPTIONS``)
+task                  string                     the env's ``task_description``
+                                                 (``paraphrases.training_instruction``)
 ===================== ========================== ==============================================
 
 (the ``next.*`` keys follow LeRobot's ``lerobot-eval --eval.recording`` format; policies ignore
@@ -349,12 +349,13 @@ def collect(
 
 
 def _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event) -> CollectResult:
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS, TASK_NAME_TO_ID, TASK_POLICY_MAPPING
+    from lerobot.envs.metaworld import TASK_NAME_TO_ID, TASK_POLICY_MAPPING
 
     from .metaworld_sim import make_gym_env
+    from .paraphrases import training_instruction
 
     journal = Journal(work / "journal.jsonl", key=_attempt_key)
-    stats = {t: TaskStats(task=t, description=TASK_DESCRIPTIONS[t]) for t in tasks}
+    stats = {t: TaskStats(task=t, description=training_instruction(t)) for t in tasks}
     kept: dict[str, list[dict]] = {t: [] for t in tasks}
     n = cfg.episodes_per_task
     attempts_run = attempts_resumed = 0

@@ -8,14 +8,20 @@ This is LeRobot 0.6.1's own Meta-World environment (``lerobot.envs.metaworld.Met
 * shadows are switched off by default (``shadows=False``), which is ~3-4x faster on a CPU (Mesa
   llvmpipe) renderer.
 
-and one evaluation option, off by default: ``instruction_set=paraphrase`` replaces each task's
+one change of naming: the camera's feature is ``pixels``, the observation's own key, where LeRobot
+says ``pixels/top`` (or ``top``). ``lerobot-eval --eval.recording=true`` names the recorded
+dataset's features after these keys, which must not contain ``/``, and finds a camera's frames
+under ``pixels``; with LeRobot's name it stops ("Feature names should not contain '/'").
+
+And one evaluation option, off by default: ``instruction_set=paraphrase`` replaces each task's
 instruction (``task_description``) by held-out paraphrases (``lerobot_arvrm.envs.paraphrases``) for
 the "unseen instruction" evaluation.
 
 Everything else is inherited unchanged from LeRobot: the ``corner2`` camera and its position patch,
 the 180-degree image flip, observation keys (``pixels`` HWC uint8 and ``agent_pos`` (4,) float64,
 mapped by ``features_map`` to ``observation.image`` / ``observation.state``), the
-``task_description`` text (``lerobot.envs.metaworld.TASK_DESCRIPTIONS``, unless
+``task_description`` text (``lerobot.envs.metaworld.TASK_DESCRIPTIONS``, except for the one task
+whose text LeRobot shares with another, ``paraphrases.TRAINING_OVERRIDES``, and unless
 ``instruction_set=paraphrase``), ``info["is_success"]``,
 termination on success, 500-step episodes (``_max_episode_steps``), seeded object positions
 (``reset(seed=...)``), the ``Box(-1, 1, (4,), float32)`` action space and the vector-env layout
@@ -39,6 +45,7 @@ from typing import Any
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, MetaworldEnv, _make_vec_env_cls
+from lerobot.utils.constants import OBS_IMAGE
 
 from .paraphrases import INSTRUCTION_SETS
 
@@ -131,13 +138,14 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
     * ``camera_name``: Meta-World camera, ``corner2`` as in LeRobot (its position patch and the
       image flip only apply to ``corner2``, as in LeRobot).
     * ``shadows``: render shadows (LeRobot: on). Off by default: ~3-4x faster CPU rendering.
-    * ``instruction_set``: ``train`` (default) gives LeRobot's ``task_description``, the text of the
-      collected training data. ``paraphrase`` gives a held-out paraphrase instead, chosen from each
+    * ``instruction_set``: ``train`` (default) gives ``paraphrases.training_instruction``, the text
+      of the collected training data (LeRobot's ``task_description``, with push-back-v3 told apart
+      from push-v3). ``paraphrase`` gives a held-out paraphrase instead, chosen from each
       episode's reset seed (``lerobot_arvrm.envs.paraphrases.paraphrase_for_seed``): the "unseen
       instruction" evaluation.
-    * ``features`` / ``features_map``: derived in ``__post_init__`` exactly like LeRobot's
-      (``pixels/top`` or ``top`` -> ``observation.image``, ``agent_pos`` -> ``observation.state``,
-      ``action`` (4,)), but with the configured image shape.
+    * ``features`` / ``features_map``: derived in ``__post_init__`` like LeRobot's (``pixels`` ->
+      ``observation.image``, ``agent_pos`` -> ``observation.state``, ``action`` (4,)), with the
+      configured image shape and the camera under ``pixels`` instead of ``pixels/top`` / ``top``.
     """
 
     task: str = "reach-v3"
@@ -163,11 +171,12 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
                 f"observation_height/width must be positive, got "
                 f"{self.observation_height}x{self.observation_width}"
             )
-        super().__post_init__()  # LeRobot's keys (and its obs_type check), with a 480x480 shape ...
+        super().__post_init__()  # LeRobot's keys (and its obs_type check), 480x480 under "pixels/top"/"top" ...
+        for key in ("top", "pixels/top"):  # ... which become the configured shape under "pixels"
+            self.features.pop(key, None)
         shape = (self.observation_height, self.observation_width, 3)
-        for key in ("top", "pixels/top"):  # ... which we replace by the configured one
-            if key in self.features:
-                self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+        self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+        self.features_map = {**self.features_map, "pixels": OBS_IMAGE}
 
     @property
     def gym_kwargs(self) -> dict[str, Any]:

@@ -37,7 +37,7 @@ def _build_class():
     import numpy as np
     from lerobot.envs import metaworld as lerobot_metaworld
 
-    from .paraphrases import INSTRUCTION_SETS, paraphrase_for_seed, paraphrases_of
+    from .paraphrases import INSTRUCTION_SETS, paraphrase_for_seed, paraphrases_of, training_instruction
 
     class ArvrmMetaworldGymEnv(lerobot_metaworld.MetaworldEnv):
         """LeRobot's Meta-World env rendering ``observation_height x observation_width`` frames.
@@ -50,8 +50,9 @@ def _build_class():
             observation_width, observation_height: rendered image size (default 128x128).
             shadows: keep MuJoCo shadows (LeRobot's look, ~3-4x slower on CPU). Default off.
             reset_on_success: LeRobot resets the env inside ``step`` on success (default True).
-            instruction_set: ``train`` (LeRobot's ``task_description``) or ``paraphrase`` (a
-                held-out paraphrase chosen from the reset seed).
+            instruction_set: ``train`` (``paraphrases.training_instruction``: LeRobot's
+                ``task_description`` unless two tasks share it) or ``paraphrase`` (a held-out
+                paraphrase chosen from the reset seed).
         """
 
         def __init__(
@@ -86,9 +87,12 @@ def _build_class():
             self.last_raw_obs: np.ndarray | None = None
             self._in_step = False
             self.instruction_set = instruction_set
+            # Replace LeRobot's text right away: a paraphrase run must never show a training
+            # instruction, and LeRobot's text is not distinct for every task.
             if instruction_set == "paraphrase":
-                # Replace LeRobot's text right away: no caller may ever see the training instruction.
                 self.task_description = paraphrases_of(self.task)[0]
+            else:
+                self.task_description = training_instruction(self.task)
 
         def _ensure_env(self) -> None:
             if self._env is not None:

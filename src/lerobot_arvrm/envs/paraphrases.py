@@ -1,30 +1,43 @@
 """Held-out instructions for the "unseen instruction" evaluation (``--env.instruction_set=paraphrase``).
 
 The paper evaluates a policy on instructions it never saw during training. Our training data uses
-exactly one instruction per Meta-World task, LeRobot's ``TASK_DESCRIPTIONS`` text (written by
-``arvrm-collect-metaworld``). ``PARAPHRASES`` holds four hand-written rewordings for each of the
+exactly one instruction per Meta-World task, :func:`training_instruction`: LeRobot's
+``TASK_DESCRIPTIONS`` text, except where LeRobot gives two tasks one text (``push-v3`` and
+``push-back-v3`` are both "Push the puck to a goal"; :data:`TRAINING_OVERRIDES`), since a
+language-conditioned policy could not tell them apart. ``arvrm-collect-metaworld`` writes it and
+``--env.instruction_set=train`` shows it. ``PARAPHRASES`` holds four hand-written rewordings for each of the
 50 Meta-World v3 tasks. They describe the same goal in other words (synonyms, word order, a little
 more or less detail) and meet these rules, which ``tests/test_paraphrases.py`` checks:
 
 * none of them equals any task's training instruction, ignoring case, spacing and punctuation;
-* each paraphrase belongs to one task only, so it still names the task unambiguously (LeRobot
-  gives ``push-v3`` and ``push-back-v3`` the same training text; their paraphrases differ).
+* each paraphrase belongs to one task only, so it still names the task unambiguously.
 
 Which paraphrase an episode gets depends only on its reset seed (:func:`paraphrase_for_seed`), so
 evaluations are reproducible, and ``lerobot-eval``'s consecutive seeds (1000, 1001, ...) use every
 paraphrase of a task equally often.
 
-This module is pure data plus two small functions; it must not import Meta-World or LeRobot's
-Meta-World env (the plugin imports ``lerobot_arvrm.envs`` on every LeRobot CLI start).
+This module is pure data plus small functions; it must not import Meta-World or LeRobot's
+Meta-World env at import time (the plugin imports ``lerobot_arvrm.envs`` on every LeRobot CLI
+start): :func:`training_instruction` reads LeRobot's texts when it is called.
 """
 
 from __future__ import annotations
 
-__all__ = ["INSTRUCTION_SETS", "PARAPHRASES", "paraphrase_for_seed", "paraphrases_of"]
+__all__ = [
+    "INSTRUCTION_SETS",
+    "PARAPHRASES",
+    "TRAINING_OVERRIDES",
+    "paraphrase_for_seed",
+    "paraphrases_of",
+    "training_instruction",
+]
 
-#: Values of ``--env.instruction_set``: ``train`` keeps LeRobot's instruction (the training data's),
-#: ``paraphrase`` replaces it by one of ``PARAPHRASES[task]``.
+#: Values of ``--env.instruction_set``: ``train`` gives :func:`training_instruction` (the training
+#: data's), ``paraphrase`` one of ``PARAPHRASES[task]``.
 INSTRUCTION_SETS = ("train", "paraphrase")
+
+#: Training instructions that replace LeRobot's text of a task, which it shares with another task.
+TRAINING_OVERRIDES: dict[str, str] = {"push-back-v3": "Push the puck back to a goal"}
 
 PARAPHRASES: dict[str, tuple[str, ...]] = {
     "assembly-v3": (
@@ -328,6 +341,14 @@ PARAPHRASES: dict[str, tuple[str, ...]] = {
         "Slide the window pane to close it",
     ),
 }
+
+
+def training_instruction(task: str) -> str:
+    """A Meta-World task's training instruction (``reach-v3``; ``metaworld-`` prefix allowed)."""
+    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+
+    name = task.removeprefix("metaworld-")
+    return TRAINING_OVERRIDES.get(name) or TASK_DESCRIPTIONS[name]
 
 
 def paraphrases_of(task: str) -> tuple[str, ...]:
