@@ -5,6 +5,7 @@ import shutil
 
 import numpy as np
 import pytest
+from cli import run_cli
 from human_synthetic import CONVERTED, TASKS, make_manifest_corpus
 from lerobot.datasets import dataset_tools
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -91,6 +92,15 @@ def test_modify_tasks_in_place(dataset):
     loaded = LeRobotDataset(REPO, root=dataset.root)
     assert loaded[0]["task"] == "lift the cup"
     assert loaded[len(loaded) - 1]["task"] == TASKS[CONVERTED[2]]
+
+
+def test_lerobot_dataset_viz_saves_an_episode(converted, tmp_path):
+    """The viz extra (rerun-sdk) is what lerobot-dataset-viz needs; --save writes the .rrd headless."""
+    run_cli(
+        "lerobot-dataset-viz", "--repo-id", REPO, "--root", str(converted), "--episode-index", "1",
+        "--num-workers", "0", "--save", "1", "--output-dir", str(tmp_path),
+    )  # fmt: skip
+    assert (tmp_path / "local_human_tools_episode_1.rrd").stat().st_size > 0
 
 
 def sidecar(root) -> dict:
