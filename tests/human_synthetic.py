@@ -92,6 +92,23 @@ def make_manifest_corpus(root: Path) -> dict:
     }
 
 
+def manifest_config(corpus: dict, output: Path, repo_id: str, **overrides):
+    """The ``ConvertConfig`` of the manifest corpus with its precomputed keypoints, no progress bars."""
+    import dataclasses
+
+    from lerobot_arvrm.human.convert import ConvertConfig
+
+    base = ConvertConfig(
+        manifest=corpus["manifest"],
+        estimator="precomputed",
+        keypoints_dir=corpus["keypoints_dir"],
+        output=output,
+        repo_id=repo_id,
+        progress=False,
+    )
+    return dataclasses.replace(base, **overrides)
+
+
 def make_ego4d_corpus(root: Path) -> dict:
     """An Ego4D-layout directory: two 4 s videos narrated, a third video without its file."""
     for uid in ("vid_a", "vid_b"):

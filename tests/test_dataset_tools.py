@@ -6,11 +6,11 @@ import shutil
 import numpy as np
 import pytest
 from cli import run_cli
-from human_synthetic import CONVERTED, TASKS, make_manifest_corpus
+from human_synthetic import CONVERTED, TASKS, make_manifest_corpus, manifest_config
 from lerobot.datasets import dataset_tools
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_arvrm.human.convert import ConvertConfig, ConvertError, convert
+from lerobot_arvrm.human.convert import ConvertError, convert
 from lerobot_arvrm.sidecars import carry_sidecars, main
 
 REPO = "local/human_tools"
@@ -22,17 +22,8 @@ def corpus(tmp_path_factory):
     return make_manifest_corpus(tmp_path_factory.mktemp("corpus"))
 
 
-def convert_config(corpus, output) -> ConvertConfig:
-    return ConvertConfig(
-        manifest=corpus["manifest"],
-        estimator="precomputed",
-        keypoints_dir=corpus["keypoints_dir"],
-        output=output,
-        repo_id=REPO,
-        resolution=32,
-        video=False,
-        progress=False,
-    )
+def convert_config(corpus, output):
+    return manifest_config(corpus, output, REPO, resolution=32, video=False)
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,5 @@
 """arvrm-convert-human: dataset contract, skipped clips, resume after a kill, workers, errors."""
 
-import dataclasses
 import json
 
 import numpy as np
@@ -13,6 +12,7 @@ from human_synthetic import (
     assert_same_dataset,
     make_ego4d_corpus,
     make_manifest_corpus,
+    manifest_config,
 )
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -31,17 +31,8 @@ def corpus(tmp_path_factory):
 
 
 def _cfg(corpus, output, **overrides) -> ConvertConfig:
-    base = ConvertConfig(
-        manifest=corpus["manifest"],
-        estimator="precomputed",
-        keypoints_dir=corpus["keypoints_dir"],
-        output=output,
-        repo_id=REPO,
-        resolution=RES,
-        video=False,  # PNG frames: lossless, so runs can be compared pixel for pixel
-        progress=False,
-    )
-    return dataclasses.replace(base, **overrides)
+    # PNG frames: lossless, so runs can be compared pixel for pixel
+    return manifest_config(corpus, output, REPO, **{"resolution": RES, "video": False, **overrides})
 
 
 @pytest.fixture(scope="module")

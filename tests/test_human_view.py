@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
-from human_synthetic import make_manifest_corpus
+from human_synthetic import make_manifest_corpus, manifest_config
 
-from lerobot_arvrm.human.convert import ConvertConfig, convert
+from lerobot_arvrm.human.convert import convert
 from lerobot_arvrm.human.view import main
 
 pytest.importorskip("matplotlib")
@@ -18,17 +18,7 @@ REPO = "local/human_view_test"
 def dataset(tmp_path_factory):
     corpus = make_manifest_corpus(tmp_path_factory.mktemp("corpus"))
     root = tmp_path_factory.mktemp("converted") / "ds"
-    convert(
-        ConvertConfig(
-            manifest=corpus["manifest"],
-            estimator="precomputed",
-            keypoints_dir=corpus["keypoints_dir"],
-            output=root,
-            repo_id=REPO,
-            resolution=32,
-            progress=False,
-        )
-    )
+    convert(manifest_config(corpus, root, REPO, resolution=32))
     return root
 
 
