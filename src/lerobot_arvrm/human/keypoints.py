@@ -178,7 +178,8 @@ def pixels_to_canonical(
 
 
 def keypoints_from_feature(x):
-    """Stored ``(..., 126)`` -> canonical ``(..., 2, 21, 3)``: a view of a NumPy array or tensor.
+    """Stored ``(..., 126)`` -> canonical ``(..., 2, 21, 3)`` (NumPy array or tensor; a view of it
+    when its memory allows, as for a dataset's or batch's contiguous rows).
 
     Everything that reads ``observation.hand_keypoints`` from a dataset or batch calls this.
     """
