@@ -118,6 +118,46 @@ def test_cached_select_action_equals_full_recompute(make_policy):
         torch.testing.assert_close(cached, full, rtol=1e-5, atol=1e-6)
 
 
+def test_strided_rollout_reads_every_stride_th_step_as_the_training_window(make_policy):
+    stride = 2
+    policy = make_policy(history_stride=stride).eval()
+    t = policy.config.history_length
+    assert policy.config.observation_delta_indices == [stride * i for i in range(1 - t, 1)]
+    total = (t - 1) * stride + 4  # past the span of one window
+    batch = random_batch(policy.config, batch_size=2, time=total)
+    policy.reset()
+    for now, step in enumerate(single_steps(batch)):
+        cached = policy.select_action(step)
+        frames = list(range(now, -1, -stride))[:t][::-1]  # what the delta indices load, unpadded
+        window = {k: (v[:, frames] if torch.is_tensor(v) else v) for k, v in batch.items()}
+        torch.testing.assert_close(cached, policy.predict_window(window)[:, -1], rtol=1e-5, atol=1e-6)
+
+
+def test_cameras_of_different_sizes_train_act_and_reload(tiny_vit_dir, tmp_path):
+    """CALVIN's layout: a 200 px static camera and an 84 px gripper camera."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_arvrm import ARVRMPolicy
+
+    sizes = {"observation.images.static": 200, "observation.images.gripper": 84}
+    config = small_config(tiny_vit_dir, cameras=tuple(sizes))
+    for key, side in sizes.items():
+        config.input_features[key] = PolicyFeature(FeatureType.VISUAL, (3, side, side))
+    torch.manual_seed(0)
+    policy = ARVRMPolicy(config)
+    batch = random_batch(config, batch_size=2)
+    for key, side in sizes.items():
+        batch[key] = torch.rand(2, config.history_length, 3, side, side)
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+    policy.eval().save_pretrained(tmp_path)
+    loaded = ARVRMPolicy.from_pretrained(tmp_path).eval()
+    policy.reset()
+    for step in single_steps(batch)[:3]:
+        torch.testing.assert_close(loaded.select_action(step), policy.select_action(step))
+
+
 def test_reset_clears_the_history(make_policy):
     policy = make_policy().eval()
     steps = single_steps(random_batch(policy.config, batch_size=2, time=3))
