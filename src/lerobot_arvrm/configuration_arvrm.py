@@ -5,6 +5,7 @@ source of each is in its comment, and ``docs/design.md`` explains each choice th
 open. Fields that only a later training stage uses say so.
 """
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -19,7 +20,7 @@ from .retrieval.text_index import BACKENDS as RETRIEVAL_BACKENDS
 STAGES = ("pretrain", "finetune")
 # What stage 2 does with human clips: nothing (GR-1-style robot training), replay
 # them through the keypoint head (the paper's "+ retrieval" ablation row), or the full method.
-HUMAN_BRANCHES = ("none", "replay", "ar")
+HUMAN_BRANCHES = ("auto", "none", "replay", "ar")
 INFERENCE_HEADS = ("state", "ar", "mean")
 AR_LOSS_STEPS = ("all", "last")
 
@@ -138,8 +139,11 @@ class ARVRMConfig(PreTrainedConfig):
     allow_untrained_keypoint_modules: bool = False
     # "ar": L = L_state + ar_loss_weight * L_AR with retrieved human windows (the full method);
     # "replay": L = L_state + replay_loss_weight * L_kpt on the retrieved windows (ablation row
-    # "+ retrieval", no analogical map); "none": L_state only (GR-1-style; no human data).
-    human_branch: str = "ar"
+    # "+ retrieval", no analogical map); "none": L_state only (GR-1-style; no human data);
+    # "auto": "ar" when a human dataset is given (human_root / human_repo_id), else "none", so
+    # that a plain `lerobot-train --policy.type=arvrm` on a robot dataset trains. The choice is
+    # logged and saved with the checkpoint as the concrete branch.
+    human_branch: str = "auto"
     # The human LeRobotDataset (from arvrm-convert-human) that stage 2 retrieves from. Its frozen
     # features and retrieval index are computed once and stored under
     # <human_root>/arvrm_features/<encoder fingerprint>/ for reuse.
@@ -241,6 +245,13 @@ class ARVRMConfig(PreTrainedConfig):
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
+        if self.human_branch == "auto":
+            has_human_data = bool(self.human_root or self.human_repo_id)
+            self.human_branch = "ar" if has_human_data and self.stage == "finetune" else "none"
+            logging.info(
+                "ARVRM human_branch=auto -> %r (%s)", self.human_branch,
+                "a human dataset is given" if has_human_data else "no --policy.human_root: robot data only",
+            )  # fmt: skip
         if self.inference_head != "state" and self.human_branch != "ar":
             raise ValueError(
                 f"inference_head={self.inference_head!r} reads the analogical map, which only "
