@@ -105,12 +105,15 @@ def checkpoint_stats(path: Path, log: Path | None, batch_size: int) -> dict:
 def planted_grid(seeds: int, steps: int) -> list[dict]:
     sys.path.insert(0, str(TESTS))
     from conftest import small_config
+    from synthetic import make_human_dataset
     from test_analogical_map import JOINT_OF, S, K, planted_map_run
     from transformers import ViTMAEConfig, ViTMAEModel
 
     from lerobot_arvrm import ARVRMPolicy
 
     tiny = tempfile.mkdtemp()
+    human_root = Path(tempfile.mkdtemp()) / "human"  # a stage-2 run needs its human dataset to exist
+    make_human_dataset(human_root, episodes=2, frames=4)
     torch.manual_seed(0)
     vit = ViTMAEConfig(image_size=32, patch_size=8, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
                        intermediate_size=64, mask_ratio=0.0)  # fmt: skip
@@ -122,7 +125,7 @@ def planted_grid(seeds: int, steps: int) -> list[dict]:
         for noise in (0.0, 0.1, 0.5):
             cell = {"new_module_lr_multiplier": multiplier, "analogy_init_noise": noise, "corr": [], "rows_right": [], "l_ar": [], "l_ar_fixed_m": []}
             for seed in range(seeds):
-                fields = dict(human_branch="ar", human_root="unused", allow_untrained_keypoint_modules=True, optimizer_lr=3e-4,
+                fields = dict(human_branch="ar", human_root=str(human_root), allow_untrained_keypoint_modules=True, optimizer_lr=3e-4,
                               new_module_lr_multiplier=multiplier, analogy_init_noise=noise)  # fmt: skip
                 torch.manual_seed(seed)
                 m, l_ar = planted_map_run(ARVRMPolicy(small_config(tiny, **fields)), steps, seed=seed)

@@ -71,6 +71,17 @@ def small_config(image_encoder: str, cameras=("observation.images.front",), **ov
     return config
 
 
+@pytest.fixture(scope="session")
+def tiny_human_root(tmp_path_factory):
+    """A small human LeRobotDataset (as arvrm-convert-human writes) for stage-2 policies whose
+    tests attach their own human windows: a stage-2 run needs its human dataset to exist."""
+    from synthetic import make_human_dataset
+
+    root = tmp_path_factory.mktemp("human_data") / "human"
+    make_human_dataset(root, episodes=2, frames=4)
+    return root
+
+
 @pytest.fixture
 def make_policy(tiny_vit_dir):
     def build(**kwargs) -> ARVRMPolicy:

@@ -79,9 +79,9 @@ def planted_map_run(policy, steps: int, train_m: bool = True, seed: int = 0) -> 
     return analogy.m.detach().clone(), sum(late) / len(late)
 
 
-def test_the_analogical_map_recovers_a_planted_sparse_map(tiny_vit_dir, tmp_path):
+def test_the_analogical_map_recovers_a_planted_sparse_map(tiny_vit_dir, tiny_human_root):
     fields = dict(
-        human_branch="ar", human_root=str(tmp_path / "unused"), allow_untrained_keypoint_modules=True,
+        human_branch="ar", human_root=str(tiny_human_root), allow_untrained_keypoint_modules=True,
         optimizer_lr=3e-4,  # the small CPU configuration's rate
     )  # fmt: skip
     torch.manual_seed(0)

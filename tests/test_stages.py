@@ -29,9 +29,9 @@ def stage1_dir(tiny_vit_dir, tmp_path):
     return path
 
 
-def stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, **overrides) -> ARVRMPolicy:
+def stage2_policy(tiny_vit_dir, stage1_dir, human_root, **overrides) -> ARVRMPolicy:
     torch.manual_seed(1)
-    fields = dict(stage1_checkpoint=str(stage1_dir), human_branch="ar", human_root=str(tmp_path / "no_human_data"))
+    fields = dict(stage1_checkpoint=str(stage1_dir), human_branch="ar", human_root=str(human_root))
     return ARVRMPolicy(small_config(tiny_vit_dir, **{**fields, **overrides}))
 
 
@@ -97,11 +97,11 @@ def test_keypoint_query_reads_only_the_past(tiny_vit_dir):
     assert not torch.allclose(before[:, 2:], after[:, 2:])
 
 
-def test_stage_two_starts_from_the_stage_one_weights(tiny_vit_dir, stage1_dir, tmp_path):
+def test_stage_two_starts_from_the_stage_one_weights(tiny_vit_dir, stage1_dir, tiny_human_root):
     import safetensors.torch
 
     stage1 = {k.removeprefix("model."): v for k, v in safetensors.torch.load_file(stage1_dir / "model.safetensors").items()}
-    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path)
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root)
     state = policy.model.state_dict()
     shared_and_keypoint = [k for k in state if k.startswith(("transformer.", "resampler.", "embed_lang.", "keypoint_encoder.", "heads.keypoint.", "embed_img.0."))]
     assert shared_and_keypoint
@@ -120,9 +120,9 @@ def test_stage_two_without_pretraining_and_without_human_branch_has_no_keypoint_
     assert not any(n.startswith(("keypoint_encoder.", "heads.keypoint.", "analogy.")) for n in names)
 
 
-def test_stage_one_checkpoint_of_another_architecture_is_refused(tiny_vit_dir, stage1_dir, tmp_path):
+def test_stage_one_checkpoint_of_another_architecture_is_refused(tiny_vit_dir, stage1_dir, tiny_human_root):
     with pytest.raises(ValueError, match="dim_model: 32 in the checkpoint, 64 here"):
-        stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, dim_model=64)
+        stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root, dim_model=64)
 
 
 def test_human_branch_without_a_human_dataset_is_refused(tiny_vit_dir):
@@ -130,17 +130,24 @@ def test_human_branch_without_a_human_dataset_is_refused(tiny_vit_dir):
         ARVRMPolicy(small_config(tiny_vit_dir, human_branch="ar"))
 
 
+def test_a_human_root_that_holds_no_dataset_is_refused_at_once_and_left_alone(tiny_vit_dir, stage1_dir, tmp_path):
+    typo = tmp_path / "humna"
+    with pytest.raises(FileNotFoundError, match="--policy.human_root=.*humna: no LeRobotDataset there"):
+        stage2_policy(tiny_vit_dir, stage1_dir, typo)
+    assert not typo.exists()
+
+
 @pytest.mark.parametrize("branch", ["ar", "replay"])
-def test_human_branch_without_stage_one_is_refused_unless_allowed(tiny_vit_dir, tmp_path, branch):
-    fields = dict(human_branch=branch, human_root=str(tmp_path / "human"))
+def test_human_branch_without_stage_one_is_refused_unless_allowed(tiny_vit_dir, tiny_human_root, branch):
+    fields = dict(human_branch=branch, human_root=str(tiny_human_root))
     with pytest.raises(ValueError, match="no --policy.stage1_checkpoint"):
         ARVRMPolicy(small_config(tiny_vit_dir, **fields))
     ARVRMPolicy(small_config(tiny_vit_dir, allow_untrained_keypoint_modules=True, **fields))
 
 
 @pytest.mark.parametrize("freeze_backbone", [False, True])
-def test_stage_two_step_changes_only_the_trainable_modules(tiny_vit_dir, stage1_dir, tmp_path, freeze_backbone):
-    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, freeze_backbone=freeze_backbone, optimizer_lr=1e-2).train()
+def test_stage_two_step_changes_only_the_trainable_modules(tiny_vit_dir, stage1_dir, freeze_backbone, tiny_human_root):
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root, freeze_backbone=freeze_backbone, optimizer_lr=1e-2).train()
     before = {k: v.clone() for k, v in policy.model.state_dict().items()}
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     loss, metrics = policy.forward(with_human_windows(policy))
@@ -158,8 +165,8 @@ def test_stage_two_step_changes_only_the_trainable_modules(tiny_vit_dir, stage1_
     assert {"l_state", "l_ar", "alpha"} <= set(metrics)
 
 
-def test_ar_loss_pairs_only_valid_steps_of_both_windows(tiny_vit_dir, stage1_dir, tmp_path):
-    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path).eval()
+def test_ar_loss_pairs_only_valid_steps_of_both_windows(tiny_vit_dir, stage1_dir, tiny_human_root):
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root).eval()
     batch = with_human_windows(policy)
     base = policy.forward(batch)[1]["l_ar"]
     # Sample 0's first window starts at its clip's first frame after 2 padded steps: values
@@ -172,9 +179,9 @@ def test_ar_loss_pairs_only_valid_steps_of_both_windows(tiny_vit_dir, stage1_dir
     assert policy.forward(edited)[1]["l_ar"] != pytest.approx(base, rel=1e-6)
 
 
-def test_replay_branch_trains_the_keypoint_head_on_retrieved_windows(tiny_vit_dir, stage1_dir, tmp_path):
+def test_replay_branch_trains_the_keypoint_head_on_retrieved_windows(tiny_vit_dir, stage1_dir, tiny_human_root):
     policy = stage2_policy(
-        tiny_vit_dir, stage1_dir, tmp_path, human_branch="replay", freeze_keypoint_modules=False
+        tiny_vit_dir, stage1_dir, tiny_human_root, human_branch="replay", freeze_keypoint_modules=False
     ).train()
     loss, metrics = policy.forward(with_human_windows(policy))
     loss.backward()
@@ -183,19 +190,21 @@ def test_replay_branch_trains_the_keypoint_head_on_retrieved_windows(tiny_vit_di
     assert policy.model.heads["keypoint"].out.weight.grad.abs().sum() > 0
 
 
-def test_stage_two_checkpoint_acts_without_human_data_or_stage_one(tiny_vit_dir, stage1_dir, tmp_path):
-    policy = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path).eval()
+def test_stage_two_checkpoint_acts_without_human_data_or_stage_one(tiny_vit_dir, stage1_dir, tmp_path, tiny_human_root):
+    human = shutil.copytree(tiny_human_root, tmp_path / "human")
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, human).eval()
     policy.save_pretrained(tmp_path / "stage2")
     shutil.rmtree(stage1_dir)  # neither the stage-1 checkpoint nor the human data exist at eval
+    shutil.rmtree(human)
     loaded = ARVRMPolicy.from_pretrained(tmp_path / "stage2").eval()
     step = {k: (v[:, 0] if torch.is_tensor(v) else v) for k, v in random_batch(loaded.config, 2).items()}
     policy.reset(), loaded.reset()
     torch.testing.assert_close(loaded.select_action(step), policy.select_action(step))
 
 
-def test_cached_frozen_keypoint_tokens_equal_the_encoder(tiny_vit_dir, stage1_dir, tmp_path):
-    cached = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path).eval()  # frozen: tokens cached per frame
-    direct = stage2_policy(tiny_vit_dir, stage1_dir, tmp_path, freeze_keypoint_modules=False).eval()
+def test_cached_frozen_keypoint_tokens_equal_the_encoder(tiny_vit_dir, stage1_dir, tiny_human_root):
+    cached = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root).eval()  # frozen: tokens cached per frame
+    direct = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root, freeze_keypoint_modules=False).eval()
     batch = with_human_windows(cached)
     first = cached.forward(batch)[0]
     torch.testing.assert_close(cached.forward(batch)[0], first)  # served from the cache

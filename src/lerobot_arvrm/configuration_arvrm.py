@@ -202,6 +202,9 @@ class ARVRMConfig(PreTrainedConfig):
     feature_cache_mb: int = 0
 
     # --- Normalization ------------------------------------------------------------------------
+    # The processors refuse to run when a feature they normalise (state and action, mean/std)
+    # has no statistics; true normalises such features with the identity instead.
+    allow_missing_stats: bool = False
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             # Images stay in [0, 1]; the frozen image encoder applies its own normalisation.

@@ -25,6 +25,7 @@ t predicts the keypoints of step t+1.
 
 import contextvars
 from collections import deque
+from pathlib import Path
 
 import safetensors.torch
 import torch
@@ -38,6 +39,7 @@ from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, keypoints_fro
 from .model import losses
 from .model.arvrm import ARVRM
 from .model.encoders import FrameFeatureCache, FrozenImageEncoder, FrozenTextEncoder
+from .checkpoint import check_checkpoint_files, refuse_non_finite
 from .retrieval.windows import HumanWindows
 from .stage1 import load_stage1_weights
 
@@ -83,10 +85,13 @@ class ARVRMPolicy(PreTrainedPolicy):
         self.reset()
 
     @classmethod
-    def from_pretrained(cls, *args, **kwargs):
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs):
+        """LeRobot's loading, after checking a local checkpoint's files: a config.json that is
+        not JSON, and normaliser statistics that lack a feature, are named errors here."""
+        check_checkpoint_files(Path(pretrained_name_or_path))
         token = _LOADING_CHECKPOINT.set(True)
         try:
-            return super().from_pretrained(*args, **kwargs)
+            return super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
         finally:
             _LOADING_CHECKPOINT.reset(token)
 
@@ -133,8 +138,18 @@ class ARVRMPolicy(PreTrainedPolicy):
         top-J human windows (human_branch "replay"); ``model/losses.py`` has the equations.
         Returns the loss (scalar, or (B,) with ``reduction="none"``).
         """
-        if self.config.stage == "pretrain":
-            return self._pretrain_loss(batch, reduction)
+        loss, metrics = self._pretrain_loss(batch, reduction) if self.config.stage == "pretrain" else self._finetune_loss(batch, reduction)
+        if not torch.isfinite(loss).all():
+            frames = batch.get("index")
+            raise FloatingPointError(
+                f"non-finite training loss ({metrics}) on the batch of dataset frames "
+                f"{frames.flatten().tolist()[:8] if torch.is_tensor(frames) else '?'}: training stops here rather than "
+                "write NaN weights. Check the dataset for NaN/inf or out-of-range values (hand keypoints are image "
+                "fractions and depth / 0.4 m), or lower the learning rate."
+            )
+        return loss, metrics
+
+    def _finetune_loss(self, batch: dict, reduction: str) -> tuple[Tensor, dict]:
         lang, state, cls, patches, step_valid = self._robot_inputs(batch, augment=self.training)
         human = self._human_windows(batch, lang, cls[:, :, 0], step_valid) if self.config.uses_human_clips else None
         pred = self.model(lang, state, cls, patches, step_valid, human)
@@ -187,9 +202,20 @@ class ARVRMPolicy(PreTrainedPolicy):
         the history; the transformer then runs over the last ``history_length`` steps.
         """
         state = self._require(batch, OBS_STATE)
-        if state.ndim != 2:
-            raise ValueError(f"`{OBS_STATE}` must be (batch, dim) at inference, got {tuple(state.shape)}.")
+        expected = tuple(self.config.robot_state_feature.shape)
+        if state.ndim != 2 or tuple(state.shape[1:]) != expected:
+            raise ValueError(
+                f"`{OBS_STATE}` must be (batch, {expected[0]}) at inference (the policy was trained on a "
+                f"{expected[0]}-d state), got {tuple(state.shape)}."
+            )
         frames = self._camera_frames(batch, has_time=False)  # (B, 1, C, 3, H, W)
+        # A NaN here would reach every action of the next history_length steps through the cache.
+        for key, value in ((OBS_STATE, state), *((k, batch[k]) for k in self.camera_keys)):
+            if value.is_floating_point() and not torch.isfinite(value).all():
+                raise ValueError(
+                    f"`{key}` holds non-finite values (NaN or inf) at this control step; the policy refuses to "
+                    "act on them. Check the sensor or the env's observation."
+                )
         cls, patches = self._encode_frames(frames)
         tokens = self.model.embed_observations(state[:, None], cls, patches)
         if self._history and self._history[-1].shape[0] != tokens.shape[0]:
@@ -422,6 +448,7 @@ class ARVRMPolicy(PreTrainedPolicy):
     @classmethod
     def _load_as_safetensor(cls, model: "ARVRMPolicy", model_file: str, map_location: str, strict: bool):
         state = safetensors.torch.load_file(model_file)
+        refuse_non_finite(state, model_file)
         missing, unexpected = model.load_state_dict(state, strict=False)
         missing = [k for k in missing if not k.startswith(FROZEN_PREFIXES)]
         if missing or unexpected:
@@ -442,6 +469,11 @@ def _check_fresh_run(config: ARVRMConfig) -> None:
             f"human_branch={config.human_branch!r} retrieves human clips, but no human dataset is "
             "given: pass --policy.human_root=<dir> (and --policy.human_repo_id=<id>) of a dataset made "
             "by arvrm-convert-human, or --policy.human_branch=none to train on robot data only."
+        )
+    if config.human_root and not (Path(config.human_root) / "meta" / "info.json").is_file():
+        raise FileNotFoundError(
+            f"--policy.human_root={config.human_root}: no LeRobotDataset there (no meta/info.json). Point it at "
+            "the --output directory of arvrm-convert-human."
         )
     if not config.stage1_checkpoint and not config.allow_untrained_keypoint_modules:
         raise ValueError(

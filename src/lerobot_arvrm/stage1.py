@@ -15,6 +15,7 @@ from pathlib import Path
 import safetensors.torch
 import torch
 
+from .checkpoint import refuse_non_finite
 from .configuration_arvrm import ARVRMConfig
 from .model.arvrm import ARVRM
 
@@ -91,6 +92,7 @@ def load_stage1_weights(model: ARVRM, config: ARVRMConfig) -> dict[str, list[str
         )
     # The policy saves its core under `model.`; the frozen encoders are not in the file.
     state = {k.removeprefix("model."): v for k, v in safetensors.torch.load_file(str(weights_file)).items()}
+    refuse_non_finite(state, f"--policy.stage1_checkpoint={config.stage1_checkpoint} ({weights_file})")
     wanted_groups = {"shared", "keypoint"} if config.has_keypoint_modules else {"shared"}
     own = dict(model.named_parameters())
     loaded = []
