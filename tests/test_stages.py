@@ -202,6 +202,19 @@ def test_stage_two_checkpoint_acts_without_human_data_or_stage_one(tiny_vit_dir,
     torch.testing.assert_close(loaded.select_action(step), policy.select_action(step))
 
 
+def test_the_keypoint_token_cache_is_bounded_and_serves_the_same_tokens(tiny_vit_dir, stage1_dir, tiny_human_root):
+    from lerobot_arvrm.model.keypoint_encoder import KeypointTokenCache
+
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root).eval()
+    token_bytes = policy.config.dim_model * 4
+    policy.model.keypoint_token_cache = KeypointTokenCache(max_bytes=5 * token_bytes)
+    batch = with_human_windows(policy)  # 2 x 2 windows of 4 steps: more than 5 distinct frames
+    first = policy.forward(batch)[0]
+    assert len(policy.model.keypoint_token_cache) == 5
+    torch.testing.assert_close(policy.forward(batch)[0], first)
+    assert len(policy.model.keypoint_token_cache) == 5
+
+
 def test_cached_frozen_keypoint_tokens_equal_the_encoder(tiny_vit_dir, stage1_dir, tiny_human_root):
     cached = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root).eval()  # frozen: tokens cached per frame
     direct = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root, freeze_keypoint_modules=False).eval()
