@@ -1,4 +1,4 @@
-"""The analogical map between hand keypoints and robot components (paper eq. 6-7).
+"""The analogical map between hand keypoints and robot components (paper eq. 16-17).
 
 For a retrieved human window j, the keypoint head's node features f_k (K hand-joint nodes) are
 mapped onto the S robot-component nodes by a learnable m (S x K) and mixed with the robot's own
@@ -32,7 +32,7 @@ class AnalogicalMap(nn.Module):
         self.readout = nn.Linear(num_robot_nodes * dim, action_dim)
 
     def mix(self, keypoint_nodes: torch.Tensor, state_nodes: torch.Tensor) -> torch.Tensor:
-        """f* = (1 - alpha) m f_k + alpha f_s (paper eq. 6).
+        """f* = (1 - alpha) m f_k + alpha f_s (paper eq. 16).
 
         keypoint_nodes (.., K, d), state_nodes (.., S, d) (broadcastable) -> f* (.., S, d).
         """
@@ -40,5 +40,5 @@ class AnalogicalMap(nn.Module):
         return (1 - self.alpha) * mapped + self.alpha * state_nodes
 
     def forward(self, keypoint_nodes: torch.Tensor, state_nodes: torch.Tensor) -> torch.Tensor:
-        """-> actions (.., action_dim) = Linear(vec(f*)) (paper eq. 7)."""
+        """-> actions (.., action_dim) = Linear(vec(f*)) (paper eq. 17)."""
         return self.readout(self.mix(keypoint_nodes, state_nodes).flatten(-2))

@@ -25,7 +25,7 @@ def masked_mean(values: Tensor, weight: Tensor, reduction: str, over: tuple[int,
 
 
 def keypoint_loss(pred: Tensor, target: Tensor, hand_mask: Tensor, reduction: str = "mean") -> Tensor:
-    """L_pretrain = sum_t MSE(KeypointHead(z_k_t), k_t) (paper eq. 3), over present hands only.
+    """L_pretrain = sum_t MSE(KeypointHead(z_k_t), k_t) (paper eq. 11), over present hands only.
 
     Args:
         pred, target: (.., 2, 21, 3) next-step keypoints, hand-first.
@@ -36,7 +36,7 @@ def keypoint_loss(pred: Tensor, target: Tensor, hand_mask: Tensor, reduction: st
 
 
 def state_loss(actions: Tensor, target: Tensor, step_weight: Tensor, reduction: str = "mean") -> Tensor:
-    """L_state = MSE(StateHead(z_s_t), s_t) (paper eq. 4), over the valid steps of the window.
+    """L_state = MSE(StateHead(z_s_t), s_t) (paper eq. 14), over the valid steps of the window.
 
     Args:
         actions, target: (B, T, A) normalised actions (the state deltas a_t = s_{t+1} - s_t).
@@ -48,7 +48,7 @@ def state_loss(actions: Tensor, target: Tensor, step_weight: Tensor, reduction: 
 def analogical_loss(
     ar_actions: Tensor, target: Tensor, step_weight: Tensor, human_valid: Tensor, reduction: str = "mean"
 ) -> Tensor:
-    """L_AR = sum_j MSE(Linear(f*_j), s_T) (paper eq. 7): the sum over the J retrieved windows of
+    """L_AR = sum_j MSE(Linear(f*_j), s_T) (paper eq. 17): the sum over the J retrieved windows of
     each window's mean over the steps valid in both the robot and the human window.
 
     Args:

@@ -1,6 +1,6 @@
 """Top-J human windows for robot samples, by AR-VRM's similarity over frozen features.
 
-The paper scores a human window H for a robot sample R as (docs/design.md, "Retrieval")::
+The paper scores a human window H for a robot sample R as (its eq. 15; docs/design.md, "Retrieval")::
 
     sim(R, H) = cos(z_l^R, z_l^H) + sum_t cos(z_{o_t}^R, z_{o_t}^H)
 
