@@ -123,7 +123,8 @@ def draw_retrieval(policy, robot_dataset, sample: int, human_dataset, path: Path
             f"#{j + 1} {last_item['task']!r}: sim {found.scores[0, j]:.2f} = "
             f"lang {found.language[0, j]:.2f} + vis {found.visual[0, j]:.2f}"
         )
-    fig.suptitle("Retrieved human windows (paper's score: cos(lang) + sum over steps of cos(frame))", fontsize=10)
+    visual = "mean" if policy.config.retrieval_vis_sum_normalize else "sum (the paper's score)"
+    fig.suptitle(f"Retrieved human windows (score: cos(lang) + {visual} over steps of cos(frame))", fontsize=10)
     fig.subplots_adjust(left=0.02, right=0.98, top=0.86, bottom=0.02, hspace=0.5, wspace=0.05)
     for row, label in enumerate(labels):  # a caption above each row
         box = axes[row, 0].get_position()
