@@ -144,10 +144,11 @@ def test_pictures_of_the_map_and_the_retrieved_clips(policy, tmp_path):
 
     from lerobot_arvrm.pictures import write_pictures
 
-    make_robot_dataset(tmp_path / "robot", episodes=1, frames=6)
+    make_robot_dataset(tmp_path / "robot", episodes=3, frames=6)  # tasks 0, 1, 0
     policy.save_pretrained(tmp_path / "checkpoint")
     written = write_pictures(tmp_path / "checkpoint", tmp_path / "pictures", "local/synthetic", tmp_path / "robot")
-    assert [p.name for p in written] == ["analogical_map.png", "retrieval.png"]
+    # one retrieval per task, at its first episode's first full window (T = 4: frame 3, 6 + 3)
+    assert [p.name for p in written] == ["analogical_map.png", "retrieval_3.png", "retrieval_9.png"]
     for path in written:
         image = np.asarray(Image.open(path).convert("L"))
         assert image.shape[0] > 200 and image.std() > 10  # drawn, not blank

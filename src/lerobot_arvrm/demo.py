@@ -98,10 +98,9 @@ def write_report(out: Path, results: dict[str, dict], checkpoint: Path, robot: P
         "",
         "![analogical map](analogical_map.png)",
         "",
-        "Human windows retrieved for a robot sample:",
+        "Human windows retrieved for the first full window of each robot task:",
         "",
-        "![retrieval](retrieval.png)",
-        "",
+        *(f"![retrieval]({path.name})\n" for path in sorted(report.glob("retrieval_*.png"))),
         "Wall time per step (minutes): " + ", ".join(f"{k} {v / 60:.1f}" for k, v in timings.items()),
         "",
     ]

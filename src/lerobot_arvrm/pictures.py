@@ -145,10 +145,14 @@ def write_pictures(
     output: str | Path,
     robot_repo_id: str | None = None,
     robot_root: str | Path | None = None,
-    sample: int | None = None,
+    samples: list[int] | None = None,
     human_root: str | Path | None = None,
 ) -> list[Path]:
-    """Write the pictures of a stage-2 checkpoint; returns the written paths."""
+    """Write the pictures of a stage-2 checkpoint; returns the written paths.
+
+    ``samples``: robot dataset indices whose retrieved windows are drawn, one ``retrieval_<i>.png``
+    each; by default the first full window of every task (a task's retrieval can fail where
+    another's succeeds, and one sample would hide it)."""
     from .modeling_arvrm import ARVRMPolicy
 
     policy = ARVRMPolicy.from_pretrained(str(checkpoint)).eval()
@@ -176,14 +180,26 @@ def write_pictures(
     robot = LeRobotDataset(robot_repo_id, root=robot_root, delta_timestamps={k: deltas for k in keys})
     source = policy.human_source()
     human = LeRobotDataset(source.store.spec["repo_id"], root=config.human_root)
-    if sample is None:
-        sample = min(len(robot) - 1, config.history_length - 1)  # a full window of episode 0
-    if not 0 <= sample < len(robot):
-        raise SystemExit(f"--sample {sample} is outside the robot dataset's {len(robot)} frames")
-    written.append(output / "retrieval.png")
-    with torch.no_grad():
-        draw_retrieval(policy, robot, sample, human, written[1])
+    if samples is None:
+        samples = first_full_window_per_task(meta, config.robot_window_offsets)
+    for sample in samples:
+        if not 0 <= sample < len(robot):
+            raise SystemExit(f"--sample {sample} is outside the robot dataset's {len(robot)} frames")
+        written.append(output / f"retrieval_{sample}.png")
+        with torch.no_grad():
+            draw_retrieval(policy, robot, sample, human, written[-1])
     return written
+
+
+def first_full_window_per_task(meta, offsets: list[int]) -> list[int]:
+    """The frame of each task's first episode at which a robot window first holds no padding
+    (or the episode's last frame, for an episode shorter than the window)."""
+    first_episode: dict[int, tuple[int, int]] = {}
+    for episode in meta.episodes:
+        task = meta.tasks.loc[episode["tasks"][0], "task_index"]
+        start, end = int(episode["dataset_from_index"]), int(episode["dataset_to_index"])
+        first_episode.setdefault(int(task), (start, end))
+    return [min(end - 1, start - offsets[0]) for _, (start, end) in sorted(first_episode.items())]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,10 +208,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output", required=True, help="directory for the PNG files")
     parser.add_argument("--robot-repo-id", help="robot dataset to take the retrieval example from")
     parser.add_argument("--robot-root", help="its local root")
-    parser.add_argument("--sample", type=int, help="robot dataset index (default: the first full window)")
+    parser.add_argument(
+        "--sample", type=int, action="append", dest="samples",
+        help="robot dataset index to draw the retrieval of (repeatable; default: the first full window of every task)",
+    )  # fmt: skip
     parser.add_argument("--human-root", help="the human dataset, if it moved since training")
     args = parser.parse_args(argv)
-    for path in write_pictures(args.checkpoint, args.output, args.robot_repo_id, args.robot_root, args.sample, args.human_root):
+    for path in write_pictures(args.checkpoint, args.output, args.robot_repo_id, args.robot_root, args.samples, args.human_root):
         print(f"wrote {path}")
     return 0
 
