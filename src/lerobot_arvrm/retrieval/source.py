@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import fcntl
 import logging
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -31,6 +33,11 @@ class HumanClipSource:
                 "dataset made by arvrm-convert-human."
             )
         repo_id = config.human_repo_id or f"local/{Path(config.human_root).name}"
+        with _building_lock(config.human_root, repo_id):
+            return cls._open(config, repo_id, text_encoder, image_encoder)
+
+    @classmethod
+    def _open(cls, config, repo_id: str, text_encoder, image_encoder) -> HumanClipSource:
         store = HumanFeatureStore.build_or_load(
             repo_id,
             config.human_root,
@@ -79,3 +86,25 @@ class HumanClipSource:
         found = self.index.search(lang.float().cpu(), robot_cls.float().cpu(), step_valid.cpu(), k=self.num_retrieved)
         windows = self.store.windows(found.frame_indices.numpy(), self.window, found.scores.numpy())
         return windows.to(lang.device)
+
+
+@contextmanager
+def _building_lock(human_root: str | None, repo_id: str):
+    """Hold the human dataset's feature-building lock: the processes of a multi-process run (and
+    separate runs on one human dataset) open the source at the same time, and the first builds
+    the store and index while the others wait, then load them. Without it each process would
+    build them, and one's clean-up deleted another's work in progress."""
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    features = (Path(human_root) if human_root else HF_LEROBOT_HOME / repo_id) / "arvrm_features"
+    features.mkdir(parents=True, exist_ok=True)
+    with open(features / ".build.lock", "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            logger.info("Waiting for another process to finish the retrieval features in %s", features)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
