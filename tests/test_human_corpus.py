@@ -192,10 +192,12 @@ def test_killed_run_resumes_without_duplicates(tmp_path, corpus, monkeypatch):
     with pytest.raises(Kill):
         make_corpus(_config(root))
     monkeypatch.setattr(generate_module, "render_video", real_render)
-    assert not (root / "ego4d.json").exists()  # metadata only once every video is there
-    assert len(list((root / "v2" / "full_scale").iterdir())) == 1
+    assert not root.exists()  # the corpus appears at --root only once it is complete
+    build = tmp_path / ".ego4d.corpus-work" / "corpus"
+    assert not (build / "ego4d.json").exists()  # metadata only once every video is there
+    assert len(list((build / "v2" / "full_scale").iterdir())) == 1
     # a temp file of a write the kill interrupted
-    (root / "ground_truth" / f".{calls[0].video_uid}.npz.tmp999").write_bytes(b"torn")
+    (build / "ground_truth" / f".{calls[0].video_uid}.npz.tmp999").write_bytes(b"torn")
 
     result = make_corpus(_config(root))
     assert len(result.rendered) == 1 and result.rendered[0].video_uid != calls[0].video_uid

@@ -136,13 +136,16 @@ def test_existing_output_dir(reference, tmp_path):
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("hi")
-    with pytest.raises(CollectError, match="not an arvrm-collect-metaworld dataset"):
-        collect(_cfg(foreign))
+    for overwrite in (False, True):  # --overwrite replaces only this tool's own output
+        with pytest.raises(CollectError, match="not an arvrm-collect-metaworld output"):
+            collect(_cfg(foreign, overwrite=overwrite))
     assert (foreign / "notes.txt").exists()
-    # --overwrite replaces it (once the new dataset is complete)
-    res = collect(_cfg(foreign, episodes_per_task=1, overwrite=True))
-    assert res.num_episodes == 1 and not (foreign / "notes.txt").exists()
-    assert LeRobotDataset(REPO, root=foreign).num_episodes == 1
+    # --overwrite rebuilds its own output made with other arguments
+    own = tmp_path / "own"
+    collect(_cfg(own, episodes_per_task=1))
+    res = collect(_cfg(own, episodes_per_task=1, post_success_steps=2, overwrite=True))
+    assert res.num_episodes == 1 and not res.already_complete
+    assert json.loads((own / "meta" / "arvrm_collect.json").read_text())["fingerprint"]["post_success_steps"] == 2
 
 
 def _assert_same_dataset(a: Path, b: Path):

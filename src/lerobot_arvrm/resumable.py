@@ -1,23 +1,17 @@
 """Building blocks of long dataset-writing jobs that survive a kill and resume where they stopped.
 
-The project's dataset commands (``arvrm-collect-metaworld``, ``arvrm-convert-human``, the human
-corpus generator) share one recipe; this module holds its generic parts:
+:class:`lerobot_arvrm.job.ResumableJob` puts them together for the project's dataset commands;
+:mod:`lerobot_arvrm.retrieval` uses some on their own.
 
-1. A work directory next to the output, locked by :func:`locked_work_dir`, which also keeps the
-   job's *fingerprint* (every argument that affects the output) in ``config.json``: a rerun with
-   the same fingerprint resumes, a different one is refused with the differing arguments named
-   (:func:`fingerprint_diff`), or wiped with ``overwrite``.
-2. Each finished unit of work (an episode, a clip) is written with :func:`atomic_write_npz` /
-   :func:`atomic_write_bytes` (temp file, fsync, ``rename``, fsync of the directory), then
-   committed by one fsynced line of a :class:`Journal`. A kill loses at most the units in flight;
-   a torn last journal line is dropped when the journal is reopened.
-3. The dataset is built from the journal into ``<work>/dataset`` and moved to the output with
-   one ``rename`` (:func:`publish_dir`), so the output either does not exist or is complete.
-   :func:`existing_output_info` tells whether an existing output was made with the same
-   fingerprint (nothing to do), or must be refused.
-
-:func:`run_resumable` puts the three together: a job supplies only the locked work itself, how
-to read its result back from a finished output, and how to print it.
+* Atomic files: :func:`atomic_write_npz` / :func:`atomic_write_bytes` / :func:`atomic_write_json`
+  (temp file, fsync, ``rename``, fsync of the directory).
+* :class:`Journal`: finished units of work, one fsynced JSON line each; a torn last line (a kill
+  mid-write) is dropped when it is reopened.
+* Input stamps (:func:`file_stamps`, :func:`changed_inputs`): size and mtime of the files a unit
+  read, so a resume can tell a unit made from inputs that have changed since.
+* The output root: its lock (:func:`output_lock`, one per root whatever the tool) and its
+  publication in one rename (:func:`publish_dir`), which replaces only the directory its caller
+  checked, so the output either does not exist or is complete, and nobody else's is deleted.
 """
 
 from __future__ import annotations
@@ -27,10 +21,9 @@ import fcntl
 import json
 import os
 import shutil
-import time
 from collections.abc import Callable, Hashable, Iterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
@@ -39,17 +32,17 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_npz",
-    "existing_output_info",
+    "changed_inputs",
+    "dir_identity",
+    "file_stamps",
     "fingerprint_diff",
     "fsync_dir",
-    "locked_work_dir",
+    "output_lock",
+    "output_lock_path",
     "publish_dir",
     "quiet_dataset_writing",
     "quiet_video_encoders",
-    "run_resumable",
 ]
-
-Result = TypeVar("Result")
 
 
 def fsync_dir(path: Path) -> None:
@@ -156,133 +149,111 @@ def _diff_parts(there: dict, now: dict, prefix: str) -> list[str]:
     return parts
 
 
-def existing_output_info(
-    root: Path,
-    info_name: str,
-    fingerprint: dict,
-    *,
-    overwrite: bool,
-    tool: str,
-    error: type[Exception],
-) -> dict | None:
-    """What to do with an existing output directory ``root`` of the job with ``fingerprint``.
+# ---------------------------------------------------------------------------------------------
+# input stamps: has an input file changed since a unit of work read it?
 
-    Returns ``root/meta/<info_name>`` (parsed) when ``root`` is a complete output of the same
-    fingerprint, i.e. there is nothing to do; ``None`` when ``root`` does not exist or
-    ``overwrite`` is set. Otherwise raises ``error`` naming the differing arguments.
+
+def file_stamps(paths) -> dict[str, list[int] | None]:
+    """``{absolute path: [size, mtime_ns]}`` of each file (``None`` for a missing one).
+
+    Size and modification time, not a content hash: a resume stats every input of every unit
+    (Ego4D: 800k clips), and rewriting a file (re-rendering, re-estimating) changes both.
     """
-    if not root.exists():
-        return None
-    info = None
-    with contextlib.suppress(ValueError, OSError):
-        info = json.loads((root / "meta" / info_name).read_text())
-    if overwrite:
-        return None
-    if isinstance(info, dict) and info.get("fingerprint") == fingerprint:
-        return info
-    why = (
-        f"it was made with other arguments ({fingerprint_diff(info['fingerprint'], fingerprint)})"
-        if isinstance(info, dict) and isinstance(info.get("fingerprint"), dict)
-        else f"it is not an {tool} dataset"
-    )
-    raise error(
-        f"Output directory {root} already exists and {why}. "
-        "Use another output directory, delete it, or pass --overwrite to replace it."
-    )
+    stamps = {}
+    for path in paths:
+        path = Path(path).absolute()
+        try:
+            st = path.stat()
+        except OSError:
+            stamps[str(path)] = None
+        else:
+            stamps[str(path)] = [st.st_size, st.st_mtime_ns]
+    return stamps
+
+
+def changed_inputs(recorded: dict[str, list[int] | None]) -> list[str]:
+    """The files of ``recorded`` (:func:`file_stamps`) whose stamp differs now, described."""
+    now = file_stamps(recorded)
+    changed = []
+    for path, old in recorded.items():
+        new = now[str(Path(path).absolute())]
+        if old != new:
+            was = "missing" if old is None else f"{old[0]} bytes, mtime {old[1]}"
+            is_ = "missing" if new is None else f"{new[0]} bytes, mtime {new[1]}"
+            changed.append(f"{path} ({was} then, {is_} now)")
+    return changed
+
+
+# ---------------------------------------------------------------------------------------------
+# the output root: its lock, its checks, its publication
+
+
+def output_lock_path(root: Path) -> Path:
+    """The one lock file of an output root, whichever tool writes it (``<parent>/.<name>.lock``)."""
+    return root.parent / f".{root.name}.lock"
 
 
 @contextlib.contextmanager
-def locked_work_dir(
-    work: Path,
-    fingerprint: dict,
-    *,
-    overwrite: bool,
-    what: str,
-    error: type[Exception],
-) -> Iterator[Path]:
-    """Hold the exclusive lock of the work directory ``work`` of a job with ``fingerprint``.
+def output_lock(root: Path, tool: str, error: type[Exception]) -> Iterator[None]:
+    """Hold the exclusive lock of the output root ``root`` for ``tool``.
 
-    A work directory left by an interrupted job with another fingerprint is refused (``error``
-    naming the differing arguments), or emptied when ``overwrite`` is set; ``what`` names the job
-    in messages ("collection", "conversion"). The fingerprint is then (re)written to
-    ``config.json``. Yields ``work``.
+    Every dataset-writing tool takes this same lock for its root, so two of them (the same tool
+    or two different ones) never write or replace one root at once. The lock file names its
+    holder, so the refusal says who holds it. The kernel drops the lock when the holder dies.
     """
-    work.mkdir(parents=True, exist_ok=True)
-    with open(work / "lock", "a+") as lock:
+    path = output_lock_path(root)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(path, "a+")  # noqa: SIM115 - closed below
+    except OSError as e:
+        raise error(
+            f"{root}: cannot create the lock file {path} ({e.strerror}); the directory "
+            f"{path.parent} must be writable, or choose an output elsewhere"
+        ) from None
+    with lock:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise error(f"Another {what} is running in {work}.") from None
-        config_path = work / "config.json"
-        if config_path.exists():
-            try:
-                old = json.loads(config_path.read_text())
-            except ValueError:
-                old = None
-            if old != fingerprint:
-                if not overwrite:
-                    diff = (
-                        fingerprint_diff(old, fingerprint)
-                        if isinstance(old, dict)
-                        else "unreadable config"
-                    )
-                    raise error(
-                        f"{work} holds an interrupted {what} with other arguments ({diff}). "
-                        "Rerun with the same arguments to resume it, or pass --overwrite to "
-                        "discard it."
-                    )
-                for child in work.iterdir():
-                    if child.name != "lock":
-                        shutil.rmtree(child) if child.is_dir() else child.unlink()
-        atomic_write_json(config_path, fingerprint)
-        yield work  # the lock is released when the file closes
+            lock.seek(0)
+            holder = lock.read().strip() or "another job"
+            raise error(
+                f"{root} is being written by {holder} (lock {path}); wait for it to finish, or "
+                "choose another output directory"
+            ) from None
+        lock.seek(0)
+        lock.truncate()
+        lock.write(f"{tool} (pid {os.getpid()})\n")
+        lock.flush()
+        yield
 
 
-def run_resumable(
-    root: Path,
-    work: Path,
-    fingerprint: dict,
-    *,
-    info_name: str,
-    overwrite: bool,
-    tool: str,
-    what: str,
-    error: type[Exception],
-    run: Callable[[Path], Result],
-    result_from_info: Callable[[dict], Result],
-    print_summary: Callable[[Result, float], None],
-) -> Result:
-    """Run (or resume, or skip) the job of ``fingerprint`` that writes ``root`` via ``work``.
+def dir_identity(path: Path) -> tuple[int, int] | None:
+    """``(st_dev, st_ino)`` of the directory at ``path`` (not following a link), or ``None``."""
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return None
+    return (st.st_dev, st.st_ino)
 
-    A complete output of the same fingerprint is left as it is (its result is read back with
-    ``result_from_info(root/meta/<info_name>)``, and a work directory left by a kill right after
-    the final rename is removed). Otherwise ``run(work)`` does the job while holding the work
-    directory's lock (:func:`locked_work_dir`), and the work directory is removed once it returns.
-    Either way ``print_summary(result, seconds)`` reports it; ``tool`` and ``what`` name the
-    command and the job in messages, ``error`` is the exception raised on a refused output.
+
+def publish_dir(build: Path, root: Path, *, replaces: tuple[int, int] | None = None) -> None:
+    """Move the finished ``build`` directory to ``root`` in one rename.
+
+    ``root`` must not exist, be an empty directory, or be the very directory ``replaces``
+    identifies (:func:`dir_identity`, taken when its owner was checked): anything else at
+    ``root`` was put there by someone else since, and is never deleted (``FileExistsError``).
     """
-    t_start = time.perf_counter()
-    info = existing_output_info(
-        root, info_name, fingerprint, overwrite=overwrite, tool=tool, error=error
-    )
-    if info is not None:
-        if work.exists():
-            shutil.rmtree(work)
-        print(f"{root} is already a complete {what} with these arguments; nothing to do.")
-        result = result_from_info(info)
-        print_summary(result, 0.0)
-        return result
-    with locked_work_dir(work, fingerprint, overwrite=overwrite, what=what, error=error):
-        result = run(work)
-        shutil.rmtree(work, ignore_errors=True)
-    print_summary(result, time.perf_counter() - t_start)
-    return result
-
-
-def publish_dir(build: Path, root: Path) -> None:
-    """Move the finished ``build`` directory to ``root``, replacing an older ``root`` only now."""
-    if root.exists():
-        shutil.rmtree(root)
+    now = dir_identity(root)
+    if now is not None:
+        if root.is_dir() and not root.is_symlink() and not any(root.iterdir()):
+            root.rmdir()
+        elif now != replaces:
+            raise FileExistsError(
+                f"{root} appeared or changed while this job ran; it was left as it is and the "
+                f"finished result is in {build}"
+            )
+        else:
+            shutil.rmtree(root)
     os.rename(build, root)
     fsync_dir(root.parent)
 

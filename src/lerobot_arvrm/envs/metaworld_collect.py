@@ -66,7 +66,6 @@ complete).
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import shutil
@@ -80,15 +79,8 @@ from typing import Any
 
 import numpy as np
 
-from ..resumable import (
-    Journal,
-    atomic_write_json,
-    atomic_write_npz,
-    publish_dir,
-    quiet_dataset_writing,
-    quiet_video_encoders,
-    run_resumable,
-)
+from ..job import JobConfig, JobError, ResumableJob
+from ..resumable import Journal, atomic_write_npz, quiet_dataset_writing
 
 FORMAT_VERSION = 1
 FPS = 80  # LeRobot's Meta-World fps (lerobot.envs.configs.MetaworldEnv.fps)
@@ -102,13 +94,14 @@ INFO_FILE = "arvrm_collect.json"  # written to <root>/meta/
 __all__ = ["CollectConfig", "CollectResult", "TaskStats", "collect", "dataset_features", "main"]
 
 
-class CollectError(RuntimeError):
+class CollectError(JobError):
     """A user-facing error (bad arguments, conflicting output directory)."""
 
 
 @dataclass
-class CollectConfig:
-    """Arguments of :func:`collect` (the CLI flags, with ``-`` for ``_``)."""
+class CollectConfig(JobConfig):
+    """Arguments of :func:`collect` (the CLI flags, with ``-`` or ``_``; ``-n`` is
+    ``--episodes-per-task``, ``--task`` is ``--tasks``)."""
 
     tasks: str = "reach-v3"
     """One task (``reach-v3``), a comma list, ``mt10``, ``mt50`` or easy/medium/hard/very_hard."""
@@ -131,10 +124,6 @@ class CollectConfig:
     """Steps recorded after the first successful step."""
     shadows: bool = False
     """Render shadows (LeRobot's look; ~3x slower on CPU)."""
-    overwrite: bool = False
-    """Replace an existing output / discard a work dir made with other arguments."""
-    progress: bool = True
-    """Show tqdm progress bars."""
 
 
 @dataclass
@@ -202,21 +191,8 @@ def resolve_tasks(tasks: str) -> list[str]:
     return out
 
 
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for pkg in ("lerobot", "metaworld", "mujoco"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:  # pragma: no cover
-            out[pkg] = "?"
-    return out
-
-
-def _fingerprint(cfg: CollectConfig, tasks: list[str]) -> dict[str, Any]:
+def _settings(cfg: CollectConfig, tasks: list[str]) -> dict[str, Any]:
     return {
-        "format_version": FORMAT_VERSION,
         "repo_id": cfg.repo_id,
         "tasks": tasks,
         "episodes_per_task": int(cfg.episodes_per_task),
@@ -229,7 +205,6 @@ def _fingerprint(cfg: CollectConfig, tasks: list[str]) -> dict[str, Any]:
         "video": bool(cfg.video),
         "camera": CAMERA_NAME,
         "fps": FPS,
-        "versions": _versions(),
     }
 
 
@@ -242,12 +217,6 @@ def _load_episode_npz(path: Path, n_frames: int | None = None) -> dict[str, np.n
     if n_frames is not None and any(len(v) != n_frames for v in ep.values()):
         raise ValueError(f"{path}: expected {n_frames} frames")
     return ep
-
-
-def _attempt_key(entry: dict) -> tuple[str, int]:
-    """Journal key of an attempt; raises on entries missing the fields the collector reads."""
-    bool(entry["success"]), int(entry["seed"]), int(entry["n_frames"])
-    return str(entry["task"]), int(entry["attempt"])
 
 
 def _rollout(env, expert, seed: int, noise_rng, action_noise: float, post_success_steps: int):
@@ -290,14 +259,274 @@ def _rollout_inner(env, expert, seed, noise_rng, action_noise, post_success_step
     return True, first_success, ep
 
 
-def _tqdm(enabled: bool, **kw):
-    from tqdm.auto import tqdm
-
-    return tqdm(disable=not enabled, dynamic_ncols=True, file=sys.stderr, **kw)
-
-
 # ---------------------------------------------------------------------------------------------
 # main entry point
+
+
+class CollectJob(ResumableJob[CollectResult]):
+    """``arvrm-collect-metaworld`` as a :class:`~lerobot_arvrm.job.ResumableJob`: units are
+    attempts."""
+
+    tool = "arvrm-collect-metaworld"
+    what = "collection"
+    error = CollectError
+    config_class = CollectConfig
+    info_path = f"meta/{INFO_FILE}"
+    work_suffix = "collect-work"
+    format_version = FORMAT_VERSION
+    flag_aliases = {"n": "episodes_per_task", "task": "tasks"}
+
+    @classmethod
+    def setup_process(cls) -> None:
+        super().setup_process()
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (osmesa works too)
+
+    @classmethod
+    def extra_commands(cls) -> dict[str, Callable[[], None]]:
+        return {"--list-tasks": _print_tasks}
+
+    def prepare(self) -> Path:
+        from lerobot.utils.constants import HF_LEROBOT_HOME
+
+        cfg = self.cfg
+        for ok, message in (
+            (cfg.episodes_per_task >= 1, "--episodes-per-task must be >= 1"),
+            (cfg.resolution >= 8, "--resolution must be >= 8"),
+            (cfg.seed >= 0, "--seed must be >= 0"),
+            (cfg.action_noise >= 0, "--action-noise must be >= 0"),
+            (cfg.post_success_steps >= 0, "--post-success-steps must be >= 0"),
+            (cfg.max_attempts_factor >= 1, "--max-attempts-factor must be >= 1"),
+        ):
+            if not ok:
+                raise CollectError(message)
+        self.tasks = resolve_tasks(cfg.tasks)
+        self.max_attempts = math.ceil(cfg.max_attempts_factor * cfg.episodes_per_task)
+        root = Path(cfg.root) if cfg.root is not None else Path(HF_LEROBOT_HOME) / cfg.repo_id
+        self.root = root.expanduser().absolute()
+        return self.root
+
+    def settings(self) -> dict:
+        return _settings(self.cfg, self.tasks)
+
+    def packages(self) -> tuple[str, ...]:
+        return ("lerobot", "metaworld", "mujoco")
+
+    def unit_key(self, entry: dict) -> tuple[str, int]:
+        """Journal key of an attempt; raises on entries missing the fields the collector reads."""
+        bool(entry["success"]), int(entry["seed"]), int(entry["n_frames"])
+        return str(entry["task"]), int(entry["attempt"])
+
+    def execute(self, work: Path, journal: Journal) -> tuple[Path, dict, CollectResult]:
+        from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+
+        cfg, tasks, max_attempts = self.cfg, self.tasks, self.max_attempts
+        stats = {t: TaskStats(task=t, description=TASK_DESCRIPTIONS[t]) for t in tasks}
+        kept: dict[str, list[dict]] = {t: [] for t in tasks}
+        n = cfg.episodes_per_task
+        self.attempts_run = self.attempts_resumed = 0
+        t0 = time.perf_counter()
+
+        if cfg.seed <= 1000 < cfg.seed + max_attempts:
+            print(
+                f"note: attempt seeds [{cfg.seed}, {cfg.seed + max_attempts}) include 1000, "
+                "lerobot-eval's default first seed; use another --seed if you evaluate on these "
+                "tasks."
+            )
+
+        bar = self.bar(total=len(tasks) * n, desc="episodes", unit="ep")
+        try:
+            for task in tasks:
+                self._collect_task(task, stats[task], kept[task], journal, work, bar)
+                st = stats[task]
+                if st.episodes < n:
+                    bar.update(n - st.episodes)
+                    print(
+                        f"warning: {task}: only {st.episodes}/{n} successful episodes in "
+                        f"{max_attempts} attempts (raise --max-attempts-factor)."
+                    )
+        finally:
+            bar.close()
+        rollout_s = time.perf_counter() - t0
+
+        total = sum(s.episodes for s in stats.values())
+        if total == 0:
+            raise CollectError("No successful episode was collected; nothing to write.")
+
+        # ---- build the dataset from the journal (the base publishes it with one rename)
+        t1 = time.perf_counter()
+        build = work / "dataset"
+        if build.exists():
+            shutil.rmtree(build)  # a build interrupted by a kill
+        with quiet_dataset_writing(build):
+            self._build_dataset(kept, stats, work, build)
+        info = {
+            "tasks": {t: _stats_json(s) for t, s in stats.items()},
+            "episodes": [
+                {
+                    "episode_index": i,
+                    "task": e["task"],
+                    "attempt": e["attempt"],
+                    "seed": e["seed"],
+                    "first_success_step": e["first_success_step"],
+                    "length": e["n_frames"],
+                }
+                for i, e in enumerate(e for t in tasks for e in kept[t])
+            ],
+        }
+        res = self.result_from_info(info, already_complete=False)
+        res.rollout_s, res.build_s = rollout_s, time.perf_counter() - t1
+        res.attempts_run, res.attempts_resumed = self.attempts_run, self.attempts_resumed
+        return build, info, res
+
+    def _collect_task(self, task, st: TaskStats, kept: list, journal: Journal, work: Path, bar):
+        """Attempts of one task until enough successes: journaled ones replayed, others run."""
+        from lerobot.envs.metaworld import TASK_NAME_TO_ID, TASK_POLICY_MAPPING
+
+        from .metaworld_sim import make_gym_env
+
+        cfg = self.cfg
+        env = expert = None
+        try:
+            for attempt in range(self.max_attempts):
+                if st.episodes >= cfg.episodes_per_task:
+                    break
+                seed = cfg.seed + attempt
+                entry = journal.entries.get((task, attempt))
+                ep_path = _episode_path(work, task, attempt)
+                if entry is not None and entry["success"]:
+                    try:  # a journaled success must have its (atomically written) file
+                        _load_episode_npz(ep_path, entry["n_frames"])
+                    except Exception:  # noqa: BLE001 - lost/corrupt file: redo this attempt
+                        journal.drop((task, attempt))
+                        entry = None
+                if entry is None:
+                    if env is None:
+                        env = make_gym_env(
+                            task,
+                            camera_name=CAMERA_NAME,
+                            obs_type="pixels_agent_pos",
+                            observation_width=cfg.resolution,
+                            observation_height=cfg.resolution,
+                            shadows=cfg.shadows,
+                            reset_on_success=False,
+                        )
+                        expert = TASK_POLICY_MAPPING[task]()
+                    noise_rng = np.random.default_rng([seed, TASK_NAME_TO_ID[task]])
+                    success, first, ep = _rollout(
+                        env, expert, seed, noise_rng, cfg.action_noise, cfg.post_success_steps
+                    )
+                    if success:
+                        atomic_write_npz(ep_path, ep)
+                    entry = {
+                        "task": task,
+                        "attempt": attempt,
+                        "seed": seed,
+                        "success": success,
+                        "first_success_step": first,
+                        "n_frames": 0 if ep is None else len(ep["action"]),
+                    }
+                    journal.append(entry)
+                    self.attempts_run += 1
+                else:
+                    self.attempts_resumed += 1
+                st.attempts += 1
+                if entry["success"]:
+                    st.successes += 1
+                    st.episodes += 1
+                    st.frames += entry["n_frames"]
+                    st.seeds.append(entry["seed"])
+                    kept.append(entry)
+                    bar.update(1)
+                bar.set_postfix(task=task, attempt=attempt, ok=f"{st.successes}/{st.attempts}")
+                self.event("attempt", entry)
+        finally:
+            if env is not None:
+                env.close()
+
+    def _build_dataset(self, kept, stats, work, build) -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        cfg = self.cfg
+        ds = LeRobotDataset.create(
+            repo_id=cfg.repo_id,
+            fps=FPS,
+            features=dataset_features(cfg.resolution, cfg.video),
+            root=build,
+            robot_type=ROBOT_TYPE,
+            use_videos=cfg.video,
+            # video: encode while frames are added (same bitstream, ~1.7x faster than PNG files)
+            streaming_encoding=cfg.video,
+            image_writer_threads=0 if cfg.video else 2,
+        )
+        bar = self.bar(total=sum(len(v) for v in kept.values()), desc="writing", unit="ep")
+        try:
+            index = 0
+            for task in self.tasks:
+                desc = stats[task].description
+                for entry in kept[task]:
+                    path = _episode_path(work, task, entry["attempt"])
+                    ep = _load_episode_npz(path, entry["n_frames"])
+                    n_frames = len(ep["action"])
+                    for i in range(n_frames):
+                        ds.add_frame(
+                            {
+                                "observation.image": ep["image"][i],
+                                "observation.state": ep["state"][i],
+                                "action": ep["action"][i],
+                                "next.reward": ep["reward"][i : i + 1],
+                                "next.success": ep["success"][i : i + 1],
+                                "next.done": np.array([i == n_frames - 1]),
+                                "task": desc,
+                            }
+                        )
+                    ds.save_episode()
+                    bar.update(1)
+                    self.event(
+                        "build_episode", {"index": index, "task": task, "attempt": entry["attempt"]}
+                    )
+                    index += 1
+        finally:
+            bar.close()
+        ds.finalize()
+
+    def result_from_info(self, info: dict, already_complete: bool = True) -> CollectResult:
+        tasks = {}
+        for t, d in info["tasks"].items():
+            tasks[t] = TaskStats(**{k: v for k, v in d.items() if k != "success_rate"})
+        return CollectResult(
+            root=self.root,
+            repo_id=self.cfg.repo_id,
+            tasks=tasks,
+            num_episodes=sum(s.episodes for s in tasks.values()),
+            num_frames=sum(s.frames for s in tasks.values()),
+            already_complete=already_complete,
+        )
+
+    def print_summary(self, res: CollectResult, elapsed: float) -> None:
+        print(f"\nMeta-World expert collection -> {res.root} (repo_id {res.repo_id})")
+        print(f"{'task':32s} {'success':>9s} {'rate':>6s} {'episodes':>8s} {'frames':>7s}")
+        for s in res.tasks.values():
+            print(
+                f"{s.task:32s} {s.successes:4d}/{s.attempts:<4d} {100 * s.success_rate:5.1f}% "
+                f"{s.episodes:8d} {s.frames:7d}"
+            )
+        att = sum(s.attempts for s in res.tasks.values())
+        suc = sum(s.successes for s in res.tasks.values())
+        if att:
+            print(
+                f"{'all':32s} {suc:4d}/{att:<4d} {100 * suc / att:5.1f}% {res.num_episodes:8d} "
+                f"{res.num_frames:7d}"
+            )
+        if not res.already_complete:
+            print(
+                f"attempts simulated: {res.attempts_run} (+{res.attempts_resumed} from the "
+                f"journal); rollouts {res.rollout_s:.1f} s, dataset writing {res.build_s:.1f} s, "
+                f"total {elapsed:.1f} s"
+            )
+
+
+def _episode_path(work: Path, task: str, attempt: int) -> Path:
+    return work / "episodes" / task / f"attempt_{attempt:05d}.npz"
 
 
 def collect(
@@ -312,216 +541,7 @@ def collect(
     (``kind="build_episode"``, info with index/task/attempt). Exceptions it raises propagate
     (the tests use this to simulate a kill).
     """
-    from lerobot.utils.constants import HF_LEROBOT_HOME
-
-    if cfg.episodes_per_task < 1:
-        raise CollectError("--episodes-per-task must be >= 1")
-    if cfg.resolution < 8:
-        raise CollectError("--resolution must be >= 8")
-    if cfg.seed < 0:
-        raise CollectError("--seed must be >= 0")
-    if cfg.action_noise < 0:
-        raise CollectError("--action-noise must be >= 0")
-    if cfg.post_success_steps < 0:
-        raise CollectError("--post-success-steps must be >= 0")
-    if cfg.max_attempts_factor < 1:
-        raise CollectError("--max-attempts-factor must be >= 1")
-    tasks = resolve_tasks(cfg.tasks)
-    max_attempts = math.ceil(cfg.max_attempts_factor * cfg.episodes_per_task)
-    root = Path(cfg.root) if cfg.root is not None else Path(HF_LEROBOT_HOME) / cfg.repo_id
-    root = root.expanduser().absolute()
-    fp = _fingerprint(cfg, tasks)
-    return run_resumable(
-        root,
-        root.parent / f".{root.name}.collect-work",
-        fp,
-        info_name=INFO_FILE,
-        overwrite=cfg.overwrite,
-        tool="arvrm-collect-metaworld",
-        what="collection",
-        error=CollectError,
-        run=lambda work: _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event),
-        result_from_info=lambda info: _result_from_info(
-            root, cfg.repo_id, info, already_complete=True
-        ),
-        print_summary=_print_summary,
-    )
-
-
-def _collect_locked(cfg, tasks, max_attempts, root, work, fp, on_event) -> CollectResult:
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS, TASK_NAME_TO_ID, TASK_POLICY_MAPPING
-
-    from .metaworld_sim import make_gym_env
-
-    journal = Journal(work / "journal.jsonl", key=_attempt_key)
-    stats = {t: TaskStats(task=t, description=TASK_DESCRIPTIONS[t]) for t in tasks}
-    kept: dict[str, list[dict]] = {t: [] for t in tasks}
-    n = cfg.episodes_per_task
-    attempts_run = attempts_resumed = 0
-    t0 = time.perf_counter()
-
-    if cfg.seed <= 1000 < cfg.seed + max_attempts:
-        print(
-            f"note: attempt seeds [{cfg.seed}, {cfg.seed + max_attempts}) include 1000, lerobot-eval's "
-            "default first seed; use another --seed if you evaluate on these tasks."
-        )
-
-    bar = _tqdm(cfg.progress, total=len(tasks) * n, desc="episodes", unit="ep")
-    try:
-        for task in tasks:
-            st = stats[task]
-            env = expert = None
-            try:
-                for attempt in range(max_attempts):
-                    if st.episodes >= n:
-                        break
-                    seed = cfg.seed + attempt
-                    entry = journal.entries.get((task, attempt))
-                    ep_path = work / "episodes" / task / f"attempt_{attempt:05d}.npz"
-                    if entry is not None and entry["success"]:
-                        try:  # a journaled success must have its (atomically written) file
-                            _load_episode_npz(ep_path, entry["n_frames"])
-                        except Exception:  # noqa: BLE001 - lost/corrupt file: redo this attempt
-                            journal.drop((task, attempt))
-                            entry = None
-                    if entry is None:
-                        if env is None:
-                            env = make_gym_env(
-                                task,
-                                camera_name=CAMERA_NAME,
-                                obs_type="pixels_agent_pos",
-                                observation_width=cfg.resolution,
-                                observation_height=cfg.resolution,
-                                shadows=cfg.shadows,
-                                reset_on_success=False,
-                            )
-                            expert = TASK_POLICY_MAPPING[task]()
-                        noise_rng = np.random.default_rng([seed, TASK_NAME_TO_ID[task]])
-                        success, first, ep = _rollout(
-                            env, expert, seed, noise_rng, cfg.action_noise, cfg.post_success_steps
-                        )
-                        if success:
-                            atomic_write_npz(ep_path, ep)
-                        entry = {
-                            "task": task,
-                            "attempt": attempt,
-                            "seed": seed,
-                            "success": success,
-                            "first_success_step": first,
-                            "n_frames": 0 if ep is None else len(ep["action"]),
-                        }
-                        journal.append(entry)
-                        attempts_run += 1
-                    else:
-                        attempts_resumed += 1
-                    st.attempts += 1
-                    if entry["success"]:
-                        st.successes += 1
-                        st.episodes += 1
-                        st.frames += entry["n_frames"]
-                        st.seeds.append(entry["seed"])
-                        kept[task].append(entry)
-                        bar.update(1)
-                    bar.set_postfix(task=task, attempt=attempt, ok=f"{st.successes}/{st.attempts}")
-                    if on_event is not None:
-                        on_event("attempt", dict(entry))
-            finally:
-                if env is not None:
-                    env.close()
-            if st.episodes < n:
-                bar.update(n - st.episodes)
-                print(
-                    f"warning: {task}: only {st.episodes}/{n} successful episodes in {max_attempts} "
-                    "attempts (raise --max-attempts-factor)."
-                )
-    finally:
-        bar.close()
-        journal.close()
-    rollout_s = time.perf_counter() - t0
-
-    total = sum(s.episodes for s in stats.values())
-    if total == 0:
-        raise CollectError("No successful episode was collected; nothing to write.")
-
-    # ---- build the dataset from the journal, then publish it with one rename ---------------
-    t1 = time.perf_counter()
-    build = work / "dataset"
-    if build.exists():
-        shutil.rmtree(build)  # a build interrupted by a kill
-    _build_dataset(cfg, tasks, kept, stats, work, build, on_event)
-    info = {
-        "fingerprint": fp,
-        "tasks": {t: _stats_json(s) for t, s in stats.items()},
-        "episodes": [
-            {
-                "episode_index": i,
-                "task": e["task"],
-                "attempt": e["attempt"],
-                "seed": e["seed"],
-                "first_success_step": e["first_success_step"],
-                "length": e["n_frames"],
-            }
-            for i, e in enumerate(e for t in tasks for e in kept[t])
-        ],
-    }
-    atomic_write_json(build / "meta" / INFO_FILE, info)
-    publish_dir(build, root)  # --overwrite: an old root is replaced only now
-    build_s = time.perf_counter() - t1
-
-    res = _result_from_info(root, cfg.repo_id, info)
-    res.rollout_s, res.build_s = rollout_s, build_s
-    res.attempts_run, res.attempts_resumed = attempts_run, attempts_resumed
-    return res
-
-
-def _build_dataset(cfg, tasks, kept, stats, work, build, on_event) -> None:
-    with quiet_dataset_writing(build):
-        _build_dataset_inner(cfg, tasks, kept, stats, work, build, on_event)
-
-
-def _build_dataset_inner(cfg, tasks, kept, stats, work, build, on_event) -> None:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    ds = LeRobotDataset.create(
-        repo_id=cfg.repo_id,
-        fps=FPS,
-        features=dataset_features(cfg.resolution, cfg.video),
-        root=build,
-        robot_type=ROBOT_TYPE,
-        use_videos=cfg.video,
-        # video: encode while frames are added (same bitstream, ~1.7x faster than PNG temp files)
-        streaming_encoding=cfg.video,
-        image_writer_threads=0 if cfg.video else 2,
-    )
-    bar = _tqdm(cfg.progress, total=sum(len(v) for v in kept.values()), desc="writing", unit="ep")
-    try:
-        index = 0
-        for task in tasks:
-            desc = stats[task].description
-            for entry in kept[task]:
-                path = work / "episodes" / task / f"attempt_{entry['attempt']:05d}.npz"
-                ep = _load_episode_npz(path, entry["n_frames"])
-                n_frames = len(ep["action"])
-                for i in range(n_frames):
-                    ds.add_frame(
-                        {
-                            "observation.image": ep["image"][i],
-                            "observation.state": ep["state"][i],
-                            "action": ep["action"][i],
-                            "next.reward": ep["reward"][i : i + 1],
-                            "next.success": ep["success"][i : i + 1],
-                            "next.done": np.array([i == n_frames - 1]),
-                            "task": desc,
-                        }
-                    )
-                ds.save_episode()
-                bar.update(1)
-                if on_event is not None:
-                    on_event("build_episode", {"index": index, "task": task, "attempt": entry["attempt"]})
-                index += 1
-    finally:
-        bar.close()
-    ds.finalize()
+    return CollectJob(cfg, on_event=on_event).run()
 
 
 def _stats_json(s: TaskStats) -> dict:
@@ -530,103 +550,22 @@ def _stats_json(s: TaskStats) -> dict:
     return d
 
 
-def _result_from_info(root: Path, repo_id: str, info: dict, already_complete: bool = False) -> CollectResult:
-    tasks = {}
-    for t, d in info["tasks"].items():
-        d = {k: v for k, v in d.items() if k != "success_rate"}
-        tasks[t] = TaskStats(**d)
-    return CollectResult(
-        root=root,
-        repo_id=repo_id,
-        tasks=tasks,
-        num_episodes=sum(s.episodes for s in tasks.values()),
-        num_frames=sum(s.frames for s in tasks.values()),
-        already_complete=already_complete,
-    )
+def _print_tasks() -> None:
+    from .metaworld_env import metaworld_task_groups, metaworld_task_names
 
-
-def _print_summary(res: CollectResult, elapsed: float) -> None:
-    print(f"\nMeta-World expert collection -> {res.root} (repo_id {res.repo_id})")
-    print(f"{'task':32s} {'success':>9s} {'rate':>6s} {'episodes':>8s} {'frames':>7s}")
-    for s in res.tasks.values():
-        print(
-            f"{s.task:32s} {s.successes:4d}/{s.attempts:<4d} {100 * s.success_rate:5.1f}% "
-            f"{s.episodes:8d} {s.frames:7d}"
-        )
-    att = sum(s.attempts for s in res.tasks.values())
-    suc = sum(s.successes for s in res.tasks.values())
-    if att:
-        print(f"{'all':32s} {suc:4d}/{att:<4d} {100 * suc / att:5.1f}% {res.num_episodes:8d} {res.num_frames:7d}")
-    if not res.already_complete:
-        print(
-            f"attempts simulated: {res.attempts_run} (+{res.attempts_resumed} from the journal); "
-            f"rollouts {res.rollout_s:.1f} s, dataset writing {res.build_s:.1f} s, total {elapsed:.1f} s"
-        )
+    for g, ts in metaworld_task_groups().items():
+        print(f"{g}: {','.join(ts)}")
+    print("tasks: " + ",".join(metaworld_task_names()))
 
 
 # ---------------------------------------------------------------------------------------------
 # CLI
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="arvrm-collect-metaworld",
-        description="Collect Meta-World scripted-expert demonstrations into a LeRobotDataset v3 "
-        "(format of --env.type=arvrm_metaworld). Rerun with the same arguments to resume.",
-    )
-    d = CollectConfig()
-    p.add_argument(
-        "--tasks",
-        "--task",
-        default=d.tasks,
-        help="task (reach-v3), comma list, mt10, mt50, or easy/medium/hard/very_hard (default %(default)s)",
-    )
-    p.add_argument("--episodes-per-task", "-n", type=int, default=d.episodes_per_task)
-    p.add_argument("--seed", type=int, default=d.seed, help="base seed; attempt a uses seed+a")
-    p.add_argument("--resolution", type=int, default=d.resolution, help="square image size (default 128)")
-    p.add_argument("--action-noise", type=float, default=d.action_noise, help="gaussian std on expert actions")
-    p.add_argument("--root", default=None, help="output dir (default $HF_LEROBOT_HOME/<repo-id>)")
-    p.add_argument("--repo-id", default=d.repo_id)
-    p.add_argument(
-        "--max-attempts-factor",
-        type=float,
-        default=d.max_attempts_factor,
-        help="at most ceil(factor * episodes-per-task) attempts per task (default %(default)s)",
-    )
-    p.add_argument(
-        "--video", action=argparse.BooleanOptionalAction, default=d.video, help="MP4 video or PNG image storage"
-    )
-    p.add_argument(
-        "--post-success-steps",
-        type=int,
-        default=d.post_success_steps,
-        help="steps kept after the first success (default %(default)s)",
-    )
-    p.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=d.shadows)
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output / stale work dir")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
-    p.add_argument("--list-tasks", action="store_true", help="print the valid task names and exit")
-    return p
-
-
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (osmesa works too)
-    quiet_video_encoders()
-    if args.list_tasks:
-        from .metaworld_env import metaworld_task_groups, metaworld_task_names
-
-        for g, ts in metaworld_task_groups().items():
-            print(f"{g}: {','.join(ts)}")
-        print("tasks: " + ",".join(metaworld_task_names()))
-        return 0
-    kw = {k: v for k, v in vars(args).items() if k != "list_tasks"}
-    try:
-        collect(CollectConfig(**kw))
-    except CollectError as e:
-        print(f"arvrm-collect-metaworld: error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    """``arvrm-collect-metaworld``; ``--help`` lists the flags (:class:`CollectConfig`'s fields),
+    ``--list-tasks`` the valid task names."""
+    return CollectJob.main(argv)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ __all__ = [
     "ClipWindowRule",
     "HumanClip",
     "SkipReport",
+    "ego4d_annotation_paths",
     "read_ego4d",
     "read_manifest",
 ]
@@ -60,6 +61,7 @@ SKIP_OUTSIDE_VIDEO = "timestamp_outside_video"
 SKIP_TOO_SHORT = "window_too_short"
 SKIP_BAD_ROW = "bad_row"
 SKIP_DUPLICATE = "duplicate"
+SKIP_UNSAFE_UID = "unsafe_video_uid"
 
 BOUNDARY_MODES = ("clip", "shift")
 
@@ -185,22 +187,95 @@ class ClipWindowRule:
         return (start, end), None
 
 
+_NARRATION_CANDIDATES = ("v2/annotations/narration.json", "narration.json")
+_METADATA_CANDIDATES = ("ego4d.json", "v2/ego4d.json")
+
+
 def _first_existing(root: Path, candidates: tuple[str, ...]) -> Path | None:
     return next((root / c for c in candidates if (root / c).is_file()), None)
 
 
+def ego4d_annotation_paths(
+    root: str | Path, narration_path: str | Path | None, metadata_path: str | Path | None
+) -> list[Path]:
+    """The narration and metadata files :func:`read_ego4d` reads (those found, defaults
+    resolved as it resolves them)."""
+    root = Path(root).absolute()
+    found = [
+        Path(given) if given is not None else _first_existing(root, candidates)
+        for given, candidates in (
+            (narration_path, _NARRATION_CANDIDATES),
+            (metadata_path, _METADATA_CANDIDATES),
+        )
+    ]
+    return [p for p in found if p is not None]
+
+
+def _is_number(value) -> bool:
+    """A finite JSON number; ``true``/``false`` are not (Python counts bools as ints)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    keys = [k for k, _ in pairs]
+    if len(set(keys)) != len(keys):
+        twice = sorted({k for k in keys if keys.count(k) > 1})
+        raise ValueError(f"duplicate key(s) {twice}: the later one would silently replace the first")
+    return dict(pairs)
+
+
+def _load_json(path: Path, what: str):
+    """A JSON file; a ValueError naming the file for text that is not JSON or repeats a key."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f, object_pairs_hook=_unique_keys)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not a valid {what} ({e}); fix or re-download the file") from None
+
+
+def _structure_error(path: Path, where: str, expected: str, got) -> ValueError:
+    return ValueError(
+        f"{path}: {where} must be {expected}, got {type(got).__name__}; the file does not "
+        "follow Ego4D's layout (see lerobot_arvrm.human.clips)"
+    )
+
+
 def _load_ego4d_durations(path: Path) -> dict[str, float]:
     """``ego4d.json`` -> ``{video_uid: duration_sec}`` for videos whose duration is known."""
-    with open(path) as f:
-        videos = json.load(f).get("videos", [])
+    metadata = _load_json(path, "Ego4D metadata file (JSON)")
+    if not isinstance(metadata, dict) or not isinstance(metadata.get("videos", []), list):
+        raise _structure_error(path, '"videos"', "a list in an object", metadata)
     durations = {}
-    for video in videos:
+    for index, video in enumerate(metadata.get("videos", [])):
+        if not isinstance(video, dict):
+            raise _structure_error(path, f"videos[{index}]", "an object", video)
         duration = video.get(
             "duration_sec", (video.get("video_metadata") or {}).get("video_duration_sec")
         )
-        if "video_uid" in video and isinstance(duration, int | float) and duration > 0:
+        if "video_uid" in video and _is_number(duration) and duration > 0:
             durations[video["video_uid"]] = float(duration)
     return durations
+
+
+def _narration_entries(path: Path, uid: str, video, pass_name: str) -> list[dict] | None:
+    """A video's narrations of one pass (``None`` when the pass is absent), structure checked."""
+    if not isinstance(video, dict):
+        raise _structure_error(path, f"video {uid!r}", "an object of narration passes", video)
+    narration_pass = video.get(pass_name)
+    if narration_pass is None:
+        return None
+    where = f"{uid!r} {pass_name}"
+    if not isinstance(narration_pass, dict):
+        raise _structure_error(path, where, 'an object with a "narrations" list', narration_pass)
+    entries = narration_pass.get("narrations")
+    if entries is None:
+        return None
+    if not isinstance(entries, list):
+        raise _structure_error(path, f"{where} narrations", "a list", entries)
+    for index, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            raise _structure_error(path, f"{where} narrations[{index}]", "an object", entry)
+    return entries
 
 
 def read_ego4d(
@@ -233,14 +308,14 @@ def read_ego4d(
         if not _PASS_NAME.match(name):
             raise ValueError(f"pass names look like 'narration_pass_1', got {name!r}")
     if narration_path is None:
-        narration_path = _first_existing(root, ("v2/annotations/narration.json", "narration.json"))
+        narration_path = _first_existing(root, _NARRATION_CANDIDATES)
         if narration_path is None:
             raise FileNotFoundError(
                 f"no v2/annotations/narration.json or narration.json under {root}; "
                 "pass narration_path="
             )
     if metadata_path is None:
-        metadata_path = _first_existing(root, ("ego4d.json", "v2/ego4d.json"))
+        metadata_path = _first_existing(root, _METADATA_CANDIDATES)
         if metadata_path is None:
             raise FileNotFoundError(
                 f"no ego4d.json or v2/ego4d.json under {root}; pass metadata_path="
@@ -249,8 +324,12 @@ def read_ego4d(
         Path(videos_dir).absolute() if videos_dir is not None else root / "v2" / "full_scale"
     )
 
-    with open(narration_path) as f:
-        narrations_by_video = json.load(f)
+    narration_path = Path(narration_path)
+    narrations_by_video = _load_json(narration_path, "Ego4D narration file (JSON)")
+    if not isinstance(narrations_by_video, dict):
+        raise _structure_error(
+            narration_path, "the top level", "an object {video_uid: passes}", narrations_by_video
+        )
     durations = _load_ego4d_durations(Path(metadata_path))
 
     clips: list[HumanClip] = []
@@ -260,12 +339,15 @@ def read_ego4d(
         # Video-level problems are found once per video but counted per narration, so the counts
         # always add up to the number of candidate clips.
         video_problem = None
-        if uid not in durations:
+        if not _SAFE_ID.match(uid):
+            # the uid names the video file and the clip files: "../x" would leave their folders
+            video_problem = (SKIP_UNSAFE_UID, f"{uid!r} is not made of [A-Za-z0-9._-]")
+        elif uid not in durations:
             video_problem = (SKIP_METADATA_MISSING, f"{uid} not in {metadata_path}")
         elif not video_path.is_file():
             video_problem = (SKIP_VIDEO_MISSING, str(video_path))
         for pass_name in passes:
-            entries = (narrations_by_video[uid].get(pass_name) or {}).get("narrations")
+            entries = _narration_entries(narration_path, uid, narrations_by_video[uid], pass_name)
             if entries is None:
                 report.add(SKIP_NO_PASS, f"{uid}: no {pass_name}")
                 continue
@@ -274,6 +356,9 @@ def read_ego4d(
             for index, entry in enumerate(entries):
                 clip_id = f"{uid}_{pass_tag}_{index:05d}"
                 raw = entry.get("narration_text") or ""
+                if not isinstance(raw, str):
+                    report.add(SKIP_BAD_NARRATION, f"{clip_id}: narration_text={raw!r}")
+                    continue
                 cleaned = clean_narration(raw)
                 if cleaned.text is None:
                     report.add(cleaned.reason, f"{clip_id}: {raw!r}")
@@ -282,7 +367,7 @@ def read_ego4d(
                     report.add(video_problem[0], f"{clip_id}: {video_problem[1]}")
                     continue
                 t = entry.get("timestamp_sec")
-                if not isinstance(t, int | float) or not math.isfinite(t):
+                if not _is_number(t):
                     report.add(SKIP_BAD_NARRATION, f"{clip_id}: timestamp_sec={t!r}")
                     continue
                 span, reason = window.window(float(t), durations[uid])
@@ -323,9 +408,25 @@ def _manifest_rows(path: Path):
         raise ValueError(f"{path}: manifest must be .csv or .jsonl, got {suffix!r}")
 
 
+def _seconds(value) -> float:
+    """A manifest time: a number or numeric text; ``true`` is not a time (``float(True)`` is 1)."""
+    if isinstance(value, bool):
+        raise TypeError(f"{value!r} is not a number of seconds")
+    return float(value)
+
+
 def read_manifest(path: str | Path) -> tuple[list[HumanClip], SkipReport]:
     """Clips listed in a CSV or JSONL manifest (format in the module docstring), in file order."""
     path = Path(path)
+    try:
+        return _read_manifest(path)
+    except UnicodeDecodeError as e:
+        raise ValueError(
+            f"{path}: not UTF-8 text ({e}); save the manifest as UTF-8 (e.g. iconv -f latin1 -t utf-8)"
+        ) from None
+
+
+def _read_manifest(path: Path) -> tuple[list[HumanClip], SkipReport]:
     clips: list[HumanClip] = []
     report = SkipReport()
     seen: set[str] = set()
@@ -340,7 +441,7 @@ def read_manifest(path: str | Path) -> tuple[list[HumanClip], SkipReport]:
             report.add(SKIP_BAD_ROW, f"{where}: no {', '.join(missing)}")
             continue
         try:
-            start, end = float(row["start_sec"]), float(row["end_sec"])
+            start, end = _seconds(row["start_sec"]), _seconds(row["end_sec"])
         except (TypeError, ValueError):
             report.add(
                 SKIP_BAD_ROW, f"{where}: start_sec={row['start_sec']!r} end_sec={row['end_sec']!r}"

@@ -37,6 +37,9 @@ JOINT_ORDERS = ("mediapipe", "interhand")
 # Present-hand x/y outside this range cannot be A3's [0, 1] image fractions (a hand may reach a
 # little past the frame edge); it almost surely means pixel coordinates.
 _XY_PLAUSIBLE = (-0.5, 1.5)
+# Present-hand z is depth relative to the wrist in units of 0.4 m; no joint of a hand is 0.8 m
+# from its wrist, so a larger |z| means other units (millimetres, metres not divided by 0.4).
+_Z_PLAUSIBLE = 2.0
 
 
 @dataclass(frozen=True)
@@ -155,6 +158,13 @@ class PrecomputedKeypoints(KeypointEstimator):
                 path, "confidence", fields["confidence"], (t, NUM_HANDS), "hands (left, right)"
             )
             confidence = confidence.astype(np.float32)
+            shown = confidence[present]
+            if not (np.isfinite(shown).all() and ((shown >= 0) & (shown <= 1)).all()):
+                raise ValueError(
+                    f"{path}: field 'confidence' must be in [0, 1] for the hands marked present, "
+                    f"got values in [{np.nanmin(shown):.3g}, {np.nanmax(shown):.3g}]"
+                    f"{' and NaN/inf' if not np.isfinite(shown).all() else ''}"
+                )
         else:
             confidence = present.astype(np.float32)
 
@@ -170,6 +180,13 @@ class PrecomputedKeypoints(KeypointEstimator):
                 f"{path}: field 'keypoints' x/y range [{visible[..., :2].min():.3g}, "
                 f"{visible[..., :2].max():.3g}] is not image fractions; divide pixel positions by "
                 f"the frame width/height (keypoints.pixels_to_canonical)"
+            )
+        if visible.size and np.abs(visible[..., 2]).max() > _Z_PLAUSIBLE:
+            raise ValueError(
+                f"{path}: field 'keypoints' z range [{visible[..., 2].min():.3g}, "
+                f"{visible[..., 2].max():.3g}] is not wrist-relative depth in units of 0.4 m "
+                f"(|z| <= {_Z_PLAUSIBLE}); subtract the wrist's depth and divide metres by 0.4 "
+                "(keypoints.pixels_to_canonical)"
             )
         keypoints = np.where(present[..., None, None], keypoints, 0.0).astype(np.float32)
         confidence = np.where(present, confidence, 0.0).astype(np.float32)

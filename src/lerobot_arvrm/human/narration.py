@@ -23,8 +23,9 @@ Rules of :func:`clean_narration`, in order:
    is rewritten only before a body part because elsewhere "her"/"his" may mean someone else
    ("C gives her the cup"). Text with neither tag nor subject (a manifest of instructions such as
    "pick up the cup") is taken as an instruction already and only normalised.
-6. Normalisation: lowercase, trailing punctuation stripped, runs of spaces collapsed. Text empty
-   after this (e.g. "#C C") is dropped (``empty``).
+6. Normalisation: control characters (NUL, tabs, newlines, ...) become spaces, lowercase,
+   trailing punctuation stripped, runs of spaces collapsed. Text empty after this (e.g. "#C C")
+   is dropped (``empty``).
 
 Only the first verb is lemmatised: "C picks up a knife and cuts an onion" gives "pick up a knife
 and cuts an onion". Finding further verbs would need a part-of-speech tagger (a new dependency),
@@ -80,6 +81,7 @@ _POSSESSIVE_BODY_PART = re.compile(rf"\b(?:his|her|their)\s+(?={_BODY_PART}\b)")
 _LEADING_TAG_C = re.compile(r"^#c\b\s*")
 _LEADING_SUBJECT_C = re.compile(r"^c\b\s*")
 _TRAILING_PUNCT = re.compile(r"[\s.,;:!?]+$")
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 
 @dataclass(frozen=True)
@@ -109,7 +111,7 @@ def lemmatize_verb(word: str) -> str:
 
 
 def _normalise(text: str) -> str:
-    return _TRAILING_PUNCT.sub("", " ".join(text.lower().split()))
+    return _TRAILING_PUNCT.sub("", " ".join(_CONTROL.sub(" ", text).lower().split()))
 
 
 def _lemmatize_first_verb(text: str) -> str:

@@ -51,7 +51,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..resumable import atomic_write_json, fingerprint_diff, publish_dir
+from ..resumable import atomic_write_json, dir_identity, fingerprint_diff, publish_dir
 from .text_index import RETRIEVAL_EXTRA, ExactTexts, FaissTexts, try_import_faiss
 
 logger = logging.getLogger(__name__)
@@ -374,7 +374,7 @@ class HumanWindowIndex:
         self._texts.save(build)
         meta = {"fingerprint": self.fingerprint, "build": self.build_settings, "settings": self.query_settings}
         atomic_write_json(build / META_FILE, meta)  # written last: its presence marks a complete index
-        publish_dir(build, directory)
+        publish_dir(build, directory, replaces=dir_identity(directory))  # checked above
 
     @classmethod
     def load(

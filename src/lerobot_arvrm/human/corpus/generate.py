@@ -24,7 +24,7 @@ Layout under ``--root``::
                                      fps, width, height               scalars
                                    hands (left, right), MediaPipe joint order; absent hands are
                                    zeros (lerobot_arvrm.human.keypoints)
-    .arvrm-corpus/                 the generator's lock, argument fingerprint and summary
+    .arvrm-corpus/info.json        the generator's argument fingerprint and summary
 
 Narration pass 1 is what ``read_ego4d`` reads by default; pass 2 narrates the same actions in
 other words, as Ego4D's second annotator does. One in seven pass-1 narrations is written as Ego4D
@@ -34,37 +34,34 @@ Each action lasts about 3.5 s with its narration near its middle, so the default
 (``ClipWindowRule``, +-1.75 s) holds one action.
 
 Everything is a function of the arguments: the same ``--seed`` gives the same videos and ground
-truth. A rerun resumes: each video's ground truth and then its MP4 are written atomically
-(temp file + rename), finished videos are skipped, leftover temp files of a killed run are
-removed, and the two metadata files are written last. A rerun with other arguments is refused
-(``--overwrite`` replaces the corpus).
+truth. The generator is a :class:`~lerobot_arvrm.job.ResumableJob` (lock, fingerprint, journal,
+publication as the other dataset tools): the corpus is written into
+``<root>/../.<root name>.corpus-work/corpus``, each video's ground truth and then its MP4
+atomically (temp file + rename) and then journaled; the two metadata files are written last, and
+the finished corpus is renamed to ``--root``. A rerun resumes with the videos that are not
+journaled (leftover temp files of a killed run are removed); a rerun with other arguments is
+refused (``--overwrite`` rebuilds the generator's own corpus, never another directory).
 """
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
+import contextlib
 import io
-import json
 import multiprocessing
 import os
-import shutil
 import sys
 import time
 import uuid
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-from ...resumable import (
-    atomic_write_bytes,
-    atomic_write_json,
-    atomic_write_npz,
-    fingerprint_diff,
-    locked_work_dir,
-)
+from ...job import JobConfig, JobError, ResumableJob, die_with
+from ...resumable import Journal, atomic_write_bytes, atomic_write_json, atomic_write_npz
 from .scenes import (
     ACTIONS_PER_VIDEO,
     MT10_TASKS,
@@ -81,30 +78,36 @@ NARRATION_FILE = "v2/annotations/narration.json"
 METADATA_FILE = "ego4d.json"
 VIDEOS_DIR = "v2/full_scale"
 GROUND_TRUTH_DIR = "ground_truth"
-WORK_DIR = ".arvrm-corpus"
+INFO_FILE = ".arvrm-corpus/info.json"
 VIDEO_CRF = 18  # visually lossless for these flat-shaded scenes, ~0.5 MB per 10 s at 256x256
 
 
-class CorpusError(RuntimeError):
+class CorpusError(JobError):
     """A user-facing error (bad arguments, an output directory that cannot be used)."""
 
 
+def _default_workers() -> int:
+    return min(4, len(os.sched_getaffinity(0)))
+
+
 @dataclass
-class CorpusConfig:
-    """Arguments of :func:`make_corpus` (the CLI flags, with ``-`` for ``_``)."""
+class CorpusConfig(JobConfig):
+    """Arguments of :func:`make_corpus` (the CLI flags, with ``-`` or ``_``)."""
 
     root: str | Path = "human_corpus"
+    """Output directory."""
     tasks: str = "all"
     """``all``, ``mt10`` or a comma list of task names (see ``--list-tasks``)."""
     variants_per_task: int = 3
+    """Videos per task."""
     actions_per_video: int = ACTIONS_PER_VIDEO
+    """Narrated actions per video, ~3.8 s each."""
     resolution: str = "256"
     """``N`` (square) or ``WxH``; both even (H.264 4:2:0)."""
     fps: float = 30.0
     seed: int = 0
-    workers: int = 1
-    overwrite: bool = False
-    progress: bool = True
+    workers: int = field(default_factory=_default_workers)
+    """Rendering processes, one video each (default: CPUs, at most 4)."""
 
 
 @dataclass
@@ -142,15 +145,8 @@ def parse_resolution(text: str) -> tuple[int, int]:
     return width, height
 
 
-def _versions() -> dict[str, str]:
-    from importlib.metadata import version
-
-    return {pkg: version(pkg) for pkg in ("mujoco", "av")}
-
-
-def _fingerprint(cfg: CorpusConfig, tasks: list[str], size: tuple[int, int]) -> dict:
+def _settings(cfg: CorpusConfig, tasks: list[str], size: tuple[int, int]) -> dict:
     return {
-        "format_version": FORMAT_VERSION,
         "tasks": tasks,
         "variants_per_task": int(cfg.variants_per_task),
         "actions_per_video": int(cfg.actions_per_video),
@@ -158,7 +154,6 @@ def _fingerprint(cfg: CorpusConfig, tasks: list[str], size: tuple[int, int]) -> 
         "fps": float(cfg.fps),
         "seed": int(cfg.seed),
         "crf": VIDEO_CRF,
-        "versions": _versions(),
     }
 
 
@@ -219,10 +214,13 @@ def render_video(spec: VideoSpec, width: int, height: int, fps: float, root: Pat
     return VideoStats(spec.video_uid, len(truths), render_s, encode_s)
 
 
-def _is_finished(root: Path, spec: VideoSpec) -> bool:
-    return (root / VIDEOS_DIR / f"{spec.video_uid}.mp4").is_file() and (
-        root / GROUND_TRUTH_DIR / f"{spec.video_uid}.npz"
-    ).is_file()
+def _is_finished(root: Path, spec: VideoSpec, entry: dict | None) -> bool:
+    """Journaled, with both of its files in ``root``."""
+    return (
+        entry is not None
+        and (root / VIDEOS_DIR / f"{spec.video_uid}.mp4").is_file()
+        and (root / GROUND_TRUTH_DIR / f"{spec.video_uid}.npz").is_file()
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -282,39 +280,6 @@ def _metadata(spec: VideoSpec, width: int, height: int, fps: float) -> dict:
 # the corpus
 
 
-def _owned_outputs(root: Path) -> list[Path]:
-    return [root / p for p in (NARRATION_FILE, METADATA_FILE, VIDEOS_DIR, GROUND_TRUTH_DIR)]
-
-
-def _check_root(root: Path, fingerprint: dict, overwrite: bool) -> None:
-    """Refuse (or, with ``overwrite``, clear) a root holding another corpus."""
-    config = root / WORK_DIR / "config.json"
-    old = None
-    if config.is_file():
-        try:
-            old = json.loads(config.read_text())
-        except ValueError:
-            old = "unreadable"
-    has_outputs = any(p.exists() for p in _owned_outputs(root))
-    if old == fingerprint or (old is None and not has_outputs):
-        return
-    if not overwrite:
-        why = (
-            f"it holds a corpus made with other arguments ({fingerprint_diff(old, fingerprint)})"
-            if isinstance(old, dict)
-            else "it holds files that arvrm-make-human-corpus did not make"
-        )
-        raise CorpusError(
-            f"{root}: {why}. Rerun with the same arguments to resume, use another --root, or "
-            "pass --overwrite to replace it."
-        )
-    for path in _owned_outputs(root):
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
-
-
 def _remove_temp_files(root: Path) -> None:
     """Delete the temp files (``.<name>.tmp<pid>``) of writes that a kill interrupted."""
     for directory in (VIDEOS_DIR, GROUND_TRUTH_DIR):
@@ -322,171 +287,169 @@ def _remove_temp_files(root: Path) -> None:
             path.unlink()
 
 
-def _tqdm(enabled: bool, **kwargs):
-    from tqdm.auto import tqdm
+class CorpusJob(ResumableJob[CorpusResult]):
+    """``arvrm-make-human-corpus`` as a :class:`~lerobot_arvrm.job.ResumableJob`: units are
+    videos."""
 
-    return tqdm(disable=not enabled, **kwargs)
+    tool = "arvrm-make-human-corpus"
+    what = "corpus"
+    error = CorpusError
+    config_class = CorpusConfig
+    info_path = INFO_FILE
+    work_suffix = "corpus-work"
+    format_version = FORMAT_VERSION
 
+    @classmethod
+    def setup_process(cls) -> None:
+        super().setup_process()
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; workers inherit it
 
-def make_corpus(cfg: CorpusConfig) -> CorpusResult:
-    """Write (or finish) the corpus of ``cfg`` under ``cfg.root``."""
-    try:
-        tasks = resolve_tasks(cfg.tasks)
-    except ValueError as e:
-        raise CorpusError(str(e)) from None
-    width, height = parse_resolution(cfg.resolution)
-    for name, value, low in (
-        ("--variants-per-task", cfg.variants_per_task, 1),
-        ("--actions-per-video", cfg.actions_per_video, 1),
-        ("--workers", cfg.workers, 1),
-    ):
-        if value < low:
-            raise CorpusError(f"{name} must be >= {low}, got {value}")
-    if not 0 < cfg.fps <= 120:
-        raise CorpusError(f"--fps must be in (0, 120], got {cfg.fps}")
-    fps = float(cfg.fps)
-    root = Path(cfg.root).absolute()
-    start = time.perf_counter()
-    specs = [
-        draw_video_spec(task, variant, cfg.seed, num_actions=cfg.actions_per_video)
-        for task in tasks
-        for variant in range(cfg.variants_per_task)
-    ]
-    fingerprint = _fingerprint(cfg, tasks, (width, height))
-    _check_root(root, fingerprint, cfg.overwrite)
-    with locked_work_dir(
-        root / WORK_DIR,
-        fingerprint,
-        overwrite=cfg.overwrite,
-        what="corpus generation",
-        error=CorpusError,
-    ):
-        _remove_temp_files(root)
-        todo = [spec for spec in specs if not _is_finished(root, spec)]
-        rendered = _render_all(todo, width, height, fps, root, cfg.workers, cfg.progress)
+    @classmethod
+    def extra_commands(cls) -> dict[str, Callable[[], None]]:
+        return {"--list-tasks": _print_tasks}
+
+    def prepare(self) -> Path:
+        cfg = self.cfg
+        try:
+            self.tasks = resolve_tasks(cfg.tasks)
+        except ValueError as e:
+            raise CorpusError(str(e)) from None
+        self.size = parse_resolution(cfg.resolution)
+        for name, value, low in (
+            ("--variants-per-task", cfg.variants_per_task, 1),
+            ("--actions-per-video", cfg.actions_per_video, 1),
+            ("--workers", cfg.workers, 1),
+        ):
+            if value < low:
+                raise CorpusError(f"{name} must be >= {low}, got {value}")
+        if not 0 < cfg.fps <= 120:
+            raise CorpusError(f"--fps must be in (0, 120], got {cfg.fps}")
+        self.specs = [
+            draw_video_spec(task, variant, cfg.seed, num_actions=cfg.actions_per_video)
+            for task in self.tasks
+            for variant in range(cfg.variants_per_task)
+        ]
+        self.root = Path(cfg.root).expanduser().absolute()
+        return self.root
+
+    def settings(self) -> dict:
+        return _settings(self.cfg, self.tasks, self.size)
+
+    def packages(self) -> tuple[str, ...]:
+        return ("mujoco", "av")
+
+    def unit_key(self, entry: dict) -> str:
+        int(entry["frames"])
+        return str(entry["video_uid"])
+
+    def execute(self, work: Path, journal: Journal) -> tuple[Path, dict, CorpusResult]:
+        start = time.perf_counter()
+        cfg, specs, (width, height) = self.cfg, self.specs, self.size
+        fps = float(cfg.fps)
+        build = work / "corpus"
+        _remove_temp_files(build)
+        todo = [s for s in specs if not _is_finished(build, s, journal.entries.get(s.video_uid))]
+        rendered = []
+        videos = _render_all(todo, width, height, fps, build, cfg.workers, self.bar)
+        with contextlib.closing(videos):  # an interruption shuts the pool down at once
+            for stats in videos:
+                journal.append(asdict(stats))
+                rendered.append(stats)
+                self.event("video", asdict(stats))
         # Metadata last: a reader never sees a video listed before its file exists.
-        atomic_write_json(root / NARRATION_FILE, {s.video_uid: _narrations(s, fps) for s in specs})
+        atomic_write_json(build / NARRATION_FILE, {s.video_uid: _narrations(s, fps) for s in specs})
         atomic_write_json(
-            root / METADATA_FILE,
+            build / METADATA_FILE,
             {"version": "v2", "videos": [_metadata(s, width, height, fps) for s in specs]},
         )
         result = CorpusResult(
-            root=root,
+            root=self.root,
             videos=len(specs),
             frames=sum(s.num_frames(fps) for s in specs),
             rendered=rendered,
             wall_s=time.perf_counter() - start,
         )
-        atomic_write_json(
-            root / WORK_DIR / "summary.json",
-            {
-                "videos": result.videos,
-                "frames": result.frames,
-                "last_run": {
-                    "rendered_videos": len(rendered),
-                    "rendered_frames": result.rendered_frames,
-                    "wall_s": round(result.wall_s, 2),
-                    "workers": cfg.workers,
-                },
+        info = {
+            "videos": result.videos,
+            "frames": result.frames,
+            "last_run": {
+                "rendered_videos": len(rendered),
+                "rendered_frames": result.rendered_frames,
+                "wall_s": round(result.wall_s, 2),
+                "workers": cfg.workers,
             },
+        }
+        return build, info, result
+
+    def result_from_info(self, info: dict) -> CorpusResult:
+        return CorpusResult(self.root, info["videos"], info["frames"], rendered=[], wall_s=0.0)
+
+    def print_summary(self, result: CorpusResult, elapsed: float) -> None:
+        fps, rendered = self.cfg.fps, result.rendered_frames
+        work_s = sum(v.render_s + v.encode_s for v in result.rendered)
+        print(
+            f"{result.root}: {result.videos} videos, {result.frames} frames "
+            f"({result.frames / fps / 60:.1f} min at {fps:g} fps); this run rendered "
+            f"{len(result.rendered)} videos in {elapsed:.1f} s"
+            + (
+                f" ({rendered / elapsed:.0f} frames/s with {self.cfg.workers} workers; "
+                f"{rendered / max(work_s, 1e-9):.0f} frames/s per worker, rendering + encoding)"
+                if rendered and elapsed
+                else ""
+            )
         )
-    return result
 
 
-def _render_all(todo, width, height, fps, root, workers, progress) -> list[VideoStats]:
-    bar = _tqdm(progress, total=sum(s.num_frames(fps) for s in todo), desc="rendering", unit="fr")
-    done: list[VideoStats] = []
+def make_corpus(
+    cfg: CorpusConfig, *, on_event: Callable[[str, dict], None] | None = None
+) -> CorpusResult:
+    """Write (or finish) the corpus of ``cfg`` at ``cfg.root``.
+
+    ``on_event("video", stats)`` is called after each journaled video (tests raise from it to
+    simulate a kill).
+    """
+    return CorpusJob(cfg, on_event=on_event).run()
+
+
+def _render_all(todo, width, height, fps, root, workers, make_bar):
+    """Render the videos of ``todo`` into ``root``; yields their :class:`VideoStats` as each
+    finishes (the caller journals it)."""
+    bar = make_bar(total=sum(s.num_frames(fps) for s in todo), desc="rendering", unit="fr")
     try:
         if workers == 1 or len(todo) <= 1:
             for spec in todo:
-                done.append(render_video(spec, width, height, fps, root))
-                bar.update(done[-1].frames)
+                stats = render_video(spec, width, height, fps, root)
+                bar.update(stats.frames)
+                yield stats
         else:
             # fork: workers start at once, without importing the package again, and safely,
             # because this process only plans (GL contexts are opened in the workers).
             context = multiprocessing.get_context("fork")
-            with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+            with concurrent.futures.ProcessPoolExecutor(
+                workers, mp_context=context, initializer=die_with, initargs=(os.getpid(),)
+            ) as pool:
                 jobs = [pool.submit(render_video, s, width, height, fps, root) for s in todo]
                 for job in concurrent.futures.as_completed(jobs):
-                    done.append(job.result())
-                    bar.update(done[-1].frames)
+                    stats = job.result()
+                    bar.update(stats.frames)
+                    yield stats
     finally:
         bar.close()
-    return done
+
+
+def _print_tasks() -> None:
+    print("mt10: " + ",".join(MT10_TASKS))
+    print("all: " + ",".join(TASKS))
 
 
 # ---------------------------------------------------------------------------------------------
 # CLI
 
 
-def build_parser() -> argparse.ArgumentParser:
-    d = CorpusConfig()
-    p = argparse.ArgumentParser(
-        prog="arvrm-make-human-corpus",
-        description="Render an egocentric hand-video corpus in Ego4D's layout, with exact "
-        "ground-truth keypoints (offline, MuJoCo). Rerun with the same arguments to resume.",
-    )
-    p.add_argument("--root", default=d.root, help="output directory (default %(default)s)")
-    p.add_argument("--tasks", default=d.tasks, help="all, mt10 or a comma list (default all)")
-    p.add_argument(
-        "--variants-per-task",
-        type=int,
-        default=d.variants_per_task,
-        help="videos per task (default %(default)s)",
-    )
-    p.add_argument(
-        "--actions-per-video",
-        type=int,
-        default=d.actions_per_video,
-        help="narrated actions per video, ~3.8 s each (default %(default)s)",
-    )
-    p.add_argument(
-        "--resolution", default=d.resolution, help="N or WxH pixels (default %(default)s)"
-    )
-    p.add_argument("--fps", type=float, default=d.fps, help="frame rate (default %(default)s)")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=min(4, len(os.sched_getaffinity(0))),
-        help="rendering processes, one video each (default: CPUs, at most 4)",
-    )
-    p.add_argument(
-        "--overwrite", action="store_true", help="replace a corpus made with other arguments"
-    )
-    p.add_argument("--no-progress", dest="progress", action="store_false")
-    p.add_argument("--list-tasks", action="store_true", help="print the task names and exit")
-    return p
-
-
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.list_tasks:
-        print("mt10: " + ",".join(MT10_TASKS))
-        print("all: " + ",".join(TASKS))
-        return 0
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; workers inherit it
-    kwargs = {k: v for k, v in vars(args).items() if k != "list_tasks"}
-    cfg = CorpusConfig(**kwargs)
-    try:
-        result = make_corpus(cfg)
-    except CorpusError as e:
-        print(f"arvrm-make-human-corpus: error: {e}", file=sys.stderr)
-        return 2
-    rendered = result.rendered_frames
-    print(
-        f"{result.root}: {result.videos} videos, {result.frames} frames "
-        f"({result.frames / cfg.fps / 60:.1f} min at {cfg.fps:g} fps); this run rendered "
-        f"{len(result.rendered)} videos in {result.wall_s:.1f} s"
-        + (
-            f" ({rendered / result.wall_s:.0f} frames/s with {cfg.workers} workers; "
-            f"{rendered / max(sum(v.render_s + v.encode_s for v in result.rendered), 1e-9):.0f} "
-            "frames/s per worker, rendering + encoding)"
-            if rendered
-            else ""
-        )
-    )
-    return 0
+    """``arvrm-make-human-corpus``; ``--help`` lists the flags (:class:`CorpusConfig`'s fields),
+    ``--list-tasks`` the task names."""
+    return CorpusJob.main(argv)
 
 
 if __name__ == "__main__":
