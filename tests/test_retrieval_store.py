@@ -113,3 +113,27 @@ def test_a_robot_dataset_is_refused_with_the_fix(tmp_path, encoders, tiny_vit_di
             "local/synthetic", tmp_path / "robot", text, image, image_encoder_spec=tiny_vit_dir,
             text_encoder_spec="offline:minilm", progress=False,
         )
+
+
+def test_store_follows_task_strings_edited_in_place(human_root, encoders, tiny_vit_dir):
+    """Task strings rewritten in place, as LeRobot's modify_tasks does (which cannot rewrite this
+    dataset's multi-dimensional keypoint column, so meta/tasks.parquet is edited directly)."""
+    import pandas as pd
+
+    text, image = encoders
+    first = build(human_root, encoders, tiny_vit_dir)
+    other_encoders = HumanFeatureStore.build_or_load(
+        "local/human", human_root, text, image, image_encoder_spec=tiny_vit_dir, text_encoder_spec="another text encoder",
+        batch_size=4, progress=False,
+    )
+    tasks_file = human_root / "meta" / "tasks.parquet"
+    tasks = pd.read_parquet(tasks_file)
+    tasks.index = [("wipe the whole table" if t == HUMAN_TASKS[0] else t) for t in tasks.index]
+    tasks.to_parquet(tasks_file)
+
+    again = build(human_root, encoders, tiny_vit_dir)
+    assert again.directory != first.directory
+    assert "wipe the whole table" in again.tasks and HUMAN_TASKS[0] not in again.tasks
+    torch.testing.assert_close(torch.from_numpy(again.text_embeddings), text(list(again.tasks)).float())
+    # the superseded store is deleted; the store of other encoders is not superseded by it
+    assert not first.directory.exists() and other_encoders.directory.is_dir()

@@ -11,8 +11,9 @@ Layout, next to the dataset: ``<human root>/arvrm_features/<fingerprint>/``
 =================== ==================== ===================================================
 file                dtype, shape         content
 =================== ==================== ===================================================
-``spec.json``                            what the features were computed with (encoders,
-                                         dataset size); its hash names the directory
+``spec.json``                            what the features were computed with (encoders)
+                                         and from (the task strings, the dataset's files);
+                                         its hash names the directory
 ``cls.npy``         float16 (N, D)       image encoder's global feature per frame
 ``patches.npy``     float16 (N, P, D)    patch features per frame
 ``keypoints.npy``   float32 (N, 2,21,3)  canonical hand keypoints
@@ -27,6 +28,12 @@ file                dtype, shape         content
 N frames, U distinct tasks. Size: about ``2 * P * D`` bytes per frame (EfficientNet-Lite0 at 128
 px: 16 x 1280 -> 41 KB; MAE ViT-B/16: 196 x 768 -> 301 KB), so a corpus of Ego4D's size needs a
 subset or a smaller patch grid; the build prints the size before it starts.
+
+The store is keyed on what it encodes: the task strings (edited in place, as LeRobot's
+``modify_tasks`` does, they change the key) and the frames' identity, the size and mtime of every
+file under the dataset's ``data/``, ``videos/``, ``images/`` and ``meta/``. A changed dataset
+therefore gets a new store; once it is complete, the stores it supersedes (same format, dataset
+and encoders, other content) are deleted, so a dataset keeps one store per encoder set.
 
 Building is resumable: frames are encoded in chunks, each written atomically to ``chunks/``
 under a work directory and skipped on a rerun; the finished store is moved into place in one
@@ -46,10 +53,12 @@ import torch
 from torch import Tensor
 
 from ..human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY
-from ..resumable import atomic_write_json, atomic_write_npz, fsync_dir
+from ..resumable import atomic_write_json, atomic_write_npz, file_stamps, fsync_dir
 from .windows import HumanWindows
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: keyed on content (tasks, files), not on counts
+# what identifies the frames and tasks a store encodes (the store itself lives beside them)
+CONTENT_DIRS = ("data", "videos", "images", "meta")
 CHUNK_FRAMES = 1024
 ARRAYS = ("cls", "patches", "keypoints", "present", "episode", "text_id")
 
@@ -133,6 +142,7 @@ class HumanFeatureStore:
             "image_encoder": image_encoder_spec,
             "image_encoder_size": image_encoder.image_size,
             "text_encoder": text_encoder_spec,
+            "content": _content_digest(Path(dataset.root), _task_strings(dataset)),
         }
         digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
         base = Path(dataset.root) / "arvrm_features"
@@ -146,7 +156,34 @@ class HumanFeatureStore:
         (work / "store").rename(final)
         fsync_dir(base)
         shutil.rmtree(work)
+        _remove_superseded(base, spec, keep=final)
         return cls(final)
+
+
+def _content_digest(root: Path, tasks: list[str]) -> str:
+    """A hash of the task strings and of the stamps of the dataset's files (module docstring)."""
+    files = sorted(p for d in CONTENT_DIRS for p in (root / d).rglob("*") if p.is_file())
+    stamps = {str(p.relative_to(root)): s for p, s in zip(files, file_stamps(files).values(), strict=True)}
+    return hashlib.sha1(json.dumps([tasks, stamps], sort_keys=True).encode()).hexdigest()
+
+
+def _remove_superseded(base: Path, spec: dict, keep: Path) -> None:
+    """Delete the complete stores of this dataset and these encoders made from other content.
+
+    Only directories whose ``spec.json`` differs from ``spec`` in ``content`` alone: stores of
+    other encoders may still be used by other configs, and anything else is not ours.
+    """
+    same_key = {k: v for k, v in spec.items() if k != "content"}
+    for directory in base.iterdir():
+        if directory == keep or directory.name.startswith(".") or not directory.is_dir():
+            continue
+        try:
+            other = json.loads((directory / "spec.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(other, dict) and {k: v for k, v in other.items() if k != "content"} == same_key:
+            logging.info("Removing the superseded feature store %s", directory)
+            shutil.rmtree(directory, ignore_errors=True)
 
 
 def _single_camera(dataset) -> str:
