@@ -399,26 +399,23 @@ def _run_process_pool(
         initargs=(settings, os.getpid()),
     )
     todo = iter(clips)
-    pending = {}
+    pending = set()
     try:
         while True:
             # a few clips queued per worker keep them busy without submitting 800k futures
             while len(pending) < 4 * workers and (clip := next(todo, None)) is not None:
-                pending[pool.submit(_convert_in_worker, clip)] = clip
+                pending.add(pool.submit(_convert_in_worker, clip))
             if not pending:
                 return
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for future in done:
-                clip = pending.pop(future)
-                try:
-                    entry = future.result()
-                except BrokenProcessPool:
-                    raise ConvertError(
-                        f"a worker process died while converting (clip {clip.clip_id} among "
-                        "others; killed, or out of memory). The clips finished so far are "
-                        "journaled: rerun to resume, with fewer --workers if memory ran out"
-                    ) from None
-                yield entry
+                yield future.result()
+    except BrokenProcessPool:
+        raise ConvertError(
+            "a worker process died while converting (killed, or out of memory). The clips "
+            "finished so far are journaled: rerun to resume, with fewer --workers if memory ran "
+            "out"
+        ) from None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
