@@ -102,7 +102,7 @@ def test_a_clip_leaves_no_litert_chatter_on_stderr(estimator, capfd):
 
 
 def test_rejects_frames_that_are_not_uint8_rgb(estimator):
-    with pytest.raises(ValueError, match=r"uint8 \(T, H, W, 3\).*clip c1"):
+    with pytest.raises(ValueError, match=r"uint8 \(H, W, 3\).*clip c1"):
         estimator.estimate(np.zeros((2, 8, 8, 3), np.float32), 30.0, clip_id="c1")
 
 

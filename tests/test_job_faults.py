@@ -402,3 +402,37 @@ def test_precomputed_non_finite_confidence_is_refused(tmp_path):
     np.savez(tmp_path / "clip.npz", keypoints=keypoints, present=present, confidence=confidence)
     with pytest.raises(ValueError, match=r"clip\.npz: field 'confidence' must be in \[0, 1\]"):
         PrecomputedKeypoints(tmp_path).load("clip")
+
+
+def test_a_long_clip_is_streamed_not_held(tmp_path):
+    """A 60 s clip of 640 x 480 video is 180 frames (166 MB) at 3 fps; converting it holds one."""
+    import av
+    import tracemalloc
+
+    from lerobot_arvrm.human.clips import HumanClip
+    from lerobot_arvrm.human.convert import ClipSettings, convert_clip
+    from lerobot_arvrm.human.estimators import PrecomputedKeypoints
+
+    video = tmp_path / "long.mp4"
+    with av.open(str(video), "w") as container:  # 5 fps keeps the encoding short
+        stream = container.add_stream("libx264", rate=5)
+        stream.width, stream.height, stream.pix_fmt = 640, 480, "yuv420p"
+        for f in range(300):
+            image = np.full((480, 640, 3), f % 200, dtype=np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    write_keypoints(tmp_path / "kp", "long", sampled_frames(0.0, 60.0), seed=0, hands="all")
+    spec = {"name": "precomputed", "keypoints_dir": str(tmp_path / "kp"), "joint_order": "mediapipe"}
+    settings = ClipSettings(fps=3, resolution=32, min_detection_rate=0.5, image_format="PNG",
+                            clips_dir=str(tmp_path / "clips"), estimator=spec)  # fmt: skip
+    clip = HumanClip("long", video, 0.0, 60.0, "wave", "wave", "manifest")
+    tracemalloc.start()
+    try:
+        entry = convert_clip(clip, PrecomputedKeypoints(tmp_path / "kp"), settings)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert entry["status"] == "converted" and entry["frames"] == 180
+    assert peak < 30 * 2**20, f"{peak / 2**20:.0f} MB held for the clip"

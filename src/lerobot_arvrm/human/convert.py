@@ -90,7 +90,7 @@ from .clips import (
 )
 from .estimators import JOINT_ORDERS, KeypointEstimator, PrecomputedKeypoints
 from .keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, HANDS, NUM_HANDS, NUM_JOINTS
-from .video import VideoReadError, read_frames_at, resize_frames, sample_timestamps
+from .video import VideoReadError, iter_frames_at, resize_frame, sample_timestamps
 
 __all__ = [
     "IMAGE_KEY",
@@ -263,16 +263,18 @@ def stage_path(clips_dir: str | Path, clip_id: str) -> Path:
     return Path(clips_dir) / shard / f"{clip_id}.npz"
 
 
-def _encode_images(frames: np.ndarray, image_format: str) -> dict[str, np.ndarray]:
-    """uint8 ``(T, S, S, 3)`` -> ``{"images": all files' bytes, "image_offsets": (T + 1,)}``."""
+def _encode_image(frame: np.ndarray, image_format: str) -> bytes:
+    """uint8 ``(S, S, 3)`` -> the bytes of one JPEG or PNG file."""
     from PIL import Image
 
-    files = []
-    for frame in frames:
-        buffer = io.BytesIO()
-        options = {"quality": JPEG_QUALITY} if image_format == "JPEG" else {}
-        Image.fromarray(frame).save(buffer, format=image_format, **options)
-        files.append(buffer.getvalue())
+    buffer = io.BytesIO()
+    options = {"quality": JPEG_QUALITY} if image_format == "JPEG" else {}
+    Image.fromarray(frame).save(buffer, format=image_format, **options)
+    return buffer.getvalue()
+
+
+def _pack_images(files: list[bytes]) -> dict[str, np.ndarray]:
+    """Image files -> ``{"images": all files' bytes, "image_offsets": (T + 1,)}``."""
     offsets = np.cumsum([0] + [len(f) for f in files], dtype=np.int64)
     return {"images": np.frombuffer(b"".join(files), dtype=np.uint8), "image_offsets": offsets}
 
@@ -318,30 +320,38 @@ def convert_clip(clip: HumanClip, estimator: KeypointEstimator, settings: ClipSe
         return {**entry, "status": "skipped", "reason": reason, "detail": detail}
 
     timestamps = sample_timestamps(clip.start_sec, clip.end_sec, settings.fps)
+    # Frames stream from the decoder through the estimator; each is resized and encoded as it
+    # passes, so memory holds one original frame and the small encoded ones, whatever the length.
+    files: list[bytes] = []
+    source_size = []
+
+    def frames() -> Iterator[np.ndarray]:
+        for frame in iter_frames_at(clip.video_path, timestamps):
+            source_size[:] = [int(frame.shape[1]), int(frame.shape[0])]
+            files.append(_encode_image(resize_frame(frame, settings.resolution), settings.image_format))
+            yield frame
+
     try:
-        frames = read_frames_at(clip.video_path, timestamps)
+        hands = estimator.estimate(frames(), settings.fps, clip_id=clip.clip_id)
     except VideoReadError as e:
         return skipped(e.reason, str(e))
-    try:
-        hands = estimator.estimate(frames, settings.fps, clip_id=clip.clip_id)
     except FileNotFoundError as e:
         return skipped(SKIP_KEYPOINTS_MISSING, str(e))
     except ValueError as e:
         return skipped(SKIP_KEYPOINTS_INVALID, str(e))
     with_hands = int(hands.present.any(axis=1).sum())
-    rate = with_hands / len(frames)
+    rate = with_hands / len(files)
     if rate < settings.min_detection_rate:
-        return skipped(SKIP_NO_HANDS, f"hands in {with_hands}/{len(frames)} frames")
-    staged = _encode_images(resize_frames(frames, settings.resolution), settings.image_format)
+        return skipped(SKIP_NO_HANDS, f"hands in {with_hands}/{len(files)} frames")
+    staged = _pack_images(files)
     staged.update(keypoints=hands.keypoints, present=hands.present)
     atomic_write_npz(stage_path(settings.clips_dir, clip.clip_id), staged)
-    height, width = frames.shape[1:3]
     return {
         **entry,
         "status": "converted",
-        "frames": len(frames),
+        "frames": len(files),
         "detection_rate": rate,
-        "source_size": [int(width), int(height)],
+        "source_size": source_size,
     }
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import abc
 import zipfile
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -81,13 +82,15 @@ class KeypointEstimator(abc.ABC):
 
     @abc.abstractmethod
     def estimate(
-        self, frames: np.ndarray, fps: float, *, clip_id: str | None = None
+        self, frames: Iterable[np.ndarray], fps: float, *, clip_id: str | None = None
     ) -> HandKeypoints:
         """Keypoints for each frame.
 
         Args:
-            frames: uint8 ``(T, H, W, 3)`` RGB frames of one clip, in time order, at their original
-                resolution (A3 coordinates are fractions of the original frame).
+            frames: the uint8 ``(H, W, 3)`` RGB frames of one clip, in time order, at their
+                original resolution (A3 coordinates are fractions of the original frame): a
+                ``(T, H, W, 3)`` array, or an iterator (the converter streams them, so that a
+                long clip is never held in memory), consumed once, frame by frame.
             fps: the rate the frames were sampled at (trackers use it for timestamps).
             clip_id: the clip's ``HumanClip.clip_id``; estimators that look results up per clip
                 need it, image-based ones ignore it.
@@ -109,15 +112,18 @@ class PrecomputedKeypoints(KeypointEstimator):
         return self.directory / f"{clip_id}.npz"
 
     def estimate(
-        self, frames: np.ndarray, fps: float, *, clip_id: str | None = None
+        self, frames: Iterable[np.ndarray], fps: float, *, clip_id: str | None = None
     ) -> HandKeypoints:
         if clip_id is None:
             raise ValueError("PrecomputedKeypoints.estimate needs clip_id= to find the clip's file")
+        # The frames are only counted, but all of them: a video that cannot be decoded fails
+        # here, before the file is looked at, as with an estimator that reads the pixels.
+        count = sum(1 for _ in frames)
         result = self.load(clip_id)
-        if result.num_frames != len(frames):
+        if result.num_frames != count:
             raise ValueError(
                 f"{self.path_for(clip_id)}: holds {result.num_frames} frames but the clip was "
-                f"sampled to {len(frames)} frames at {fps} fps; recompute the file at the same "
+                f"sampled to {count} frames at {fps} fps; recompute the file at the same "
                 f"sampling (same clip window and fps)"
             )
         return result

@@ -28,7 +28,7 @@ import contextlib
 import importlib.resources
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -142,26 +142,26 @@ class MediaPipeHandEstimator(KeypointEstimator):
         return LEFT if (label == "Left") != self.mirrored else RIGHT
 
     def estimate(
-        self, frames: np.ndarray, fps: float, *, clip_id: str | None = None
+        self, frames: Iterable[np.ndarray], fps: float, *, clip_id: str | None = None
     ) -> HandKeypoints:
-        frames = np.asarray(frames)
-        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-            raise ValueError(
-                f"frames must be uint8 (T, H, W, 3) RGB, got {frames.dtype} {frames.shape}"
-                + (f" (clip {clip_id})" if clip_id else "")
-            )
         if not fps > 0:
             raise ValueError(f"fps must be > 0, got {fps}")
-        t = len(frames)
-        keypoints = np.zeros((t, NUM_HANDS, NUM_JOINTS, 3), np.float32)
-        present = np.zeros((t, NUM_HANDS), bool)
-        confidence = np.zeros((t, NUM_HANDS), np.float32)
+        keypoints, present, confidence = [], [], []
         options = self._vision.HandLandmarkerOptions(**self._options)
         timestamp_ms = -1
         with _native_chatter_silenced():
             landmarker = self._vision.HandLandmarker.create_from_options(options)
         try:
             for i, frame in enumerate(frames):
+                frame = np.asarray(frame)
+                if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:
+                    raise ValueError(
+                        f"frames must be uint8 (H, W, 3) RGB, got {frame.dtype} {frame.shape}"
+                        + (f" (clip {clip_id})" if clip_id else "")
+                    )
+                keypoints.append(np.zeros((NUM_HANDS, NUM_JOINTS, 3), np.float32))
+                present.append(np.zeros(NUM_HANDS, bool))
+                confidence.append(np.zeros(NUM_HANDS, np.float32))
                 image = self._mp.Image(
                     image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(frame)
                 )
@@ -176,15 +176,19 @@ class MediaPipeHandEstimator(KeypointEstimator):
                 ):
                     hand = self._hand_index(handedness[0].category_name)
                     score = float(handedness[0].score)
-                    if present[i, hand] and confidence[i, hand] >= score:
+                    if present[i][hand] and confidence[i][hand] >= score:
                         continue  # both detections claim this hand: keep the more confident
                     xy = np.array([(p.x, p.y) for p in landmarks], np.float32)
                     z = np.array([p.z for p in world], np.float32)
-                    keypoints[i, hand, :, :2] = xy
-                    keypoints[i, hand, :, 2] = (z - z[WRIST]) / DEPTH_SCALE_M
-                    present[i, hand] = True
-                    confidence[i, hand] = score
+                    keypoints[i][hand, :, :2] = xy
+                    keypoints[i][hand, :, 2] = (z - z[WRIST]) / DEPTH_SCALE_M
+                    present[i][hand] = True
+                    confidence[i][hand] = score
         finally:
             with _native_chatter_silenced():
                 landmarker.close()
-        return HandKeypoints(keypoints=keypoints, present=present, confidence=confidence)
+        return HandKeypoints(
+            keypoints=np.array(keypoints, np.float32).reshape(-1, NUM_HANDS, NUM_JOINTS, 3),
+            present=np.array(present, bool).reshape(-1, NUM_HANDS),
+            confidence=np.array(confidence, np.float32).reshape(-1, NUM_HANDS),
+        )

@@ -12,13 +12,16 @@ microsecond of slack absorbs float rounding). For a constant-rate video with fra
 the first frame; one later than the last frame's time plus one frame duration is past the end of
 the video (:data:`PAST_VIDEO_END`).
 
-:func:`read_frames_at` seeks once, to the keyframe before the first timestamp, and decodes forward
-to the last one, so a clip costs the decoding of its own span plus at most one GOP.
+:func:`iter_frames_at` seeks once, to the keyframe before the first timestamp, and decodes forward
+to the last one, so a clip costs the decoding of its own span plus at most one GOP; it yields the
+frames one by one, so memory does not grow with the clip's length (:func:`read_frames_at` stacks
+them).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +30,9 @@ __all__ = [
     "PAST_VIDEO_END",
     "UNREADABLE",
     "VideoReadError",
+    "iter_frames_at",
     "read_frames_at",
+    "resize_frame",
     "resize_frames",
     "sample_timestamps",
 ]
@@ -57,10 +62,16 @@ def sample_timestamps(start_sec: float, end_sec: float, fps: float) -> np.ndarra
 
 
 def read_frames_at(path: str | Path, timestamps: np.ndarray) -> np.ndarray:
-    """uint8 ``(T, H, W, 3)`` RGB: the frames on screen at the ascending ``timestamps`` (s).
+    """uint8 ``(T, H, W, 3)`` RGB: :func:`iter_frames_at`'s frames, stacked."""
+    return np.stack(list(iter_frames_at(path, timestamps)))
+
+
+def iter_frames_at(path: str | Path, timestamps: np.ndarray) -> Iterator[np.ndarray]:
+    """uint8 ``(H, W, 3)`` RGB frames, one per ascending timestamp (s): the frame on screen then.
 
     Frames keep the video's resolution. Raises :class:`VideoReadError` when the file cannot be
-    opened or decoded, has no video stream, or ends before the last timestamp.
+    opened or decoded, has no video stream, or ends before the last timestamp (then after the
+    frames before the end were yielded).
     """
     import av
 
@@ -72,34 +83,35 @@ def read_frames_at(path: str | Path, timestamps: np.ndarray) -> np.ndarray:
             if not container.streams.video:
                 raise VideoReadError(UNREADABLE, f"{path}: no video stream")
             stream = container.streams.video[0]
-            return _decode_at(container, stream, timestamps, path)
+            yield from _decode_at(container, stream, timestamps, path)
     except av.FFmpegError as e:
         # strerror only: str(e) appends FFmpeg's last log line when av logging is on, and the
         # detail must not depend on the process's logging set-up (runs are compared exactly)
         raise VideoReadError(UNREADABLE, f"{path}: {e.strerror}") from e
 
 
-def _decode_at(container, stream, timestamps: np.ndarray, path) -> np.ndarray:
+def _decode_at(container, stream, timestamps: np.ndarray, path) -> Iterator[np.ndarray]:
     time_base = float(stream.time_base)
     stream_start = (stream.start_time or 0) * time_base
     container.seek(int((stream_start + timestamps[0]) / time_base), stream=stream, backward=True)
-    picked: list[np.ndarray] = []
+    picked = 0  # timestamps served so far
     shown = shown_rgb = None  # the frame on screen before the current one, and its pixels
     shown_time = -math.inf
     for frame in container.decode(stream):
         if frame.time is None:
             continue  # no presentation time: cannot be placed on the timeline
         frame_time = frame.time - stream_start
-        while len(picked) < len(timestamps) and frame_time > timestamps[len(picked)] + _SLACK_SEC:
+        while picked < len(timestamps) and frame_time > timestamps[picked] + _SLACK_SEC:
             # `frame` comes after this timestamp, so the frame on screen at it is `shown`
             # (before the first frame: the first frame).
             if shown is None:
                 shown, shown_time = frame, frame_time
             if shown_rgb is None:
                 shown_rgb = shown.to_ndarray(format="rgb24")
-            picked.append(shown_rgb)
-        if len(picked) == len(timestamps):
-            return np.stack(picked)
+            picked += 1
+            yield shown_rgb
+        if picked == len(timestamps):
+            return
         if shown is not frame:
             shown, shown_rgb, shown_time = frame, None, frame_time
     if shown is None:
@@ -117,21 +129,21 @@ def _decode_at(container, stream, timestamps: np.ndarray, path) -> np.ndarray:
             f"{last_shown_until:.3f} s",
         )
     last_rgb = shown_rgb if shown_rgb is not None else shown.to_ndarray(format="rgb24")
-    picked.extend(last_rgb for _ in range(len(timestamps) - len(picked)))
-    return np.stack(picked)
+    for _ in range(len(timestamps) - picked):
+        yield last_rgb
 
 
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
-    """uint8 ``(T, H, W, 3)`` -> ``(T, size, size, 3)``: the whole frame, squeezed (no crop).
+    """uint8 ``(T, H, W, 3)`` -> ``(T, size, size, 3)``: each frame as :func:`resize_frame`."""
+    return np.stack([resize_frame(frame, size) for frame in frames])
+
+
+def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
+    """uint8 ``(H, W, 3)`` -> ``(size, size, 3)``: the whole frame, squeezed (no crop).
 
     Keypoint fractions of the frame (A3's ``x = u / W``, ``y = v / H``) therefore hold on the
     resized frame too. Antialiased bilinear (PIL), so downscaling by 5x or more does not alias.
     """
     from PIL import Image
 
-    return np.stack(
-        [
-            np.asarray(Image.fromarray(frame).resize((size, size), Image.Resampling.BILINEAR))
-            for frame in frames
-        ]
-    )
+    return np.asarray(Image.fromarray(frame).resize((size, size), Image.Resampling.BILINEAR))
