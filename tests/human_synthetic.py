@@ -92,6 +92,18 @@ def make_manifest_corpus(root: Path) -> dict:
     }
 
 
+def convert_config(corpus: dict, output: Path, **overrides):
+    """The ``ConvertConfig`` of a test conversion of ``corpus``'s clips with their precomputed
+    keypoints: PNG frames (lossless, so runs compare pixel for pixel), no progress bars. The
+    manifest's clips unless ``corpus`` has an Ego4D ``root``."""
+    from lerobot_arvrm.human.convert import ConvertConfig
+
+    source = {"ego4d_root": corpus["root"]} if "root" in corpus else {"manifest": corpus["manifest"]}
+    fields = dict(estimator="precomputed", keypoints_dir=corpus["keypoints_dir"], output=output,
+                  video=False, progress=False)  # fmt: skip
+    return ConvertConfig(**{**source, **fields, **overrides})
+
+
 def make_ego4d_corpus(root: Path) -> dict:
     """An Ego4D-layout directory: two 4 s videos narrated, a third video without its file."""
     for uid in ("vid_a", "vid_b"):

@@ -1,6 +1,5 @@
 """arvrm-convert-human: dataset contract, skipped clips, resume after a kill, workers, errors."""
 
-import dataclasses
 import json
 
 import numpy as np
@@ -11,6 +10,7 @@ from human_synthetic import (
     TASKS,
     VIDEO_FPS,
     assert_same_dataset,
+    convert_config,
     make_ego4d_corpus,
     make_manifest_corpus,
 )
@@ -30,17 +30,7 @@ def corpus(tmp_path_factory):
 
 
 def _cfg(corpus, output, **overrides) -> ConvertConfig:
-    base = ConvertConfig(
-        manifest=corpus["manifest"],
-        estimator="precomputed",
-        keypoints_dir=corpus["keypoints_dir"],
-        output=output,
-        repo_id=REPO,
-        resolution=RES,
-        video=False,  # PNG frames: lossless, so runs can be compared pixel for pixel
-        progress=False,
-    )
-    return dataclasses.replace(base, **overrides)
+    return convert_config(corpus, output, **{"repo_id": REPO, "resolution": RES, **overrides})
 
 
 @pytest.fixture(scope="module")
@@ -175,17 +165,7 @@ def test_existing_output(corpus, reference):
 def test_ego4d_layout(tmp_path):
     ego = make_ego4d_corpus(tmp_path / "ego4d")
     root = tmp_path / "ds"
-    cfg = ConvertConfig(
-        ego4d_root=ego["root"],
-        estimator="precomputed",
-        keypoints_dir=ego["keypoints_dir"],
-        output=root,
-        repo_id=REPO,
-        resolution=32,
-        video=False,
-        progress=False,
-    )
-    result = convert(cfg)
+    result = convert(convert_config(ego, root, repo_id=REPO, resolution=32))
     assert result.num_episodes == 2
     info = json.loads((root / "meta" / "arvrm_human.json").read_text())
     assert [

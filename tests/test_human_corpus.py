@@ -220,3 +220,15 @@ def test_killed_run_resumes_without_duplicates(tmp_path, corpus, monkeypatch):
     assert make_corpus(_config(root)).rendered == []
     with pytest.raises(CorpusError, match="other arguments.*fps"):
         make_corpus(_config(root, fps=15.0))
+
+
+def test_a_corpus_of_the_previous_layout_is_refused_then_rebuilt_with_overwrite(tmp_path):
+    """Before the job framework the corpus was written in place, marked by .arvrm-corpus/config.json."""
+    root = tmp_path / "ego4d"
+    (root / ".arvrm-corpus").mkdir(parents=True)
+    (root / ".arvrm-corpus" / "config.json").write_text("{}")
+    (root / "ego4d.json").write_text("{}")
+    with pytest.raises(CorpusError, match="made by an older arvrm-make-human-corpus"):
+        make_corpus(_config(root))
+    result = make_corpus(_config(root, overwrite=True))
+    assert result.videos == 2 and (root / ".arvrm-corpus" / "info.json").is_file()

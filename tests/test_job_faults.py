@@ -6,7 +6,6 @@ its own copy, since several edit it); ``slow`` ones start the console script in 
 """
 
 import contextlib
-import dataclasses
 import json
 import re
 import os
@@ -20,15 +19,18 @@ import numpy as np
 import pytest
 from human_synthetic import (
     assert_same_dataset,
+    convert_config,
     make_ego4d_corpus,
     make_manifest_corpus,
     make_video,
     sampled_frames,
     write_keypoints,
 )
+from kill import Kill, kill_after
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from processes import alive, children, descendants, parent
 
-from lerobot_arvrm.human.convert import ConvertConfig, ConvertError, convert, main
+from lerobot_arvrm.human.convert import ConvertError, convert, main
 
 REPO = "local/human_faults"
 
@@ -38,33 +40,8 @@ def corpus(tmp_path):
     return make_manifest_corpus(tmp_path / "corpus")
 
 
-def _cfg(corpus, output, **overrides) -> ConvertConfig:
-    base = ConvertConfig(
-        manifest=corpus["manifest"],
-        estimator="precomputed",
-        keypoints_dir=corpus["keypoints_dir"],
-        output=output,
-        repo_id=REPO,
-        resolution=32,
-        video=False,
-        progress=False,
-    )
-    return dataclasses.replace(base, **overrides)
-
-
-class Kill(Exception):
-    pass
-
-
-def _kill_after(n: int):
-    seen = []
-
-    def hook(kind, info):
-        seen.append(info)
-        if len(seen) == n:
-            raise Kill
-
-    return hook
+def _cfg(corpus, output, **overrides):
+    return convert_config(corpus, output, **{"repo_id": REPO, "resolution": 32, **overrides})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -76,7 +53,7 @@ def test_resume_reconverts_clips_whose_video_changed(corpus, tmp_path):
     are converted again, so the dataset equals an uninterrupted run on the new video."""
     root = tmp_path / "ds"
     with pytest.raises(Kill):
-        convert(_cfg(corpus, root), on_event=_kill_after(2))  # c0 and c1, both of v0.mp4
+        convert(_cfg(corpus, root), on_event=kill_after(2))  # c0 and c1, both of v0.mp4
     make_video(corpus["manifest"].parent / "videos" / "v0.mp4", size=(96, 72))  # other resolution
     result = convert(_cfg(corpus, root))
     assert result.clips_resumed == 0  # both journaled clips were of the changed video
@@ -87,7 +64,7 @@ def test_resume_reconverts_clips_whose_video_changed(corpus, tmp_path):
 def test_resume_reconverts_clips_whose_keypoint_file_changed(corpus, tmp_path):
     root = tmp_path / "ds"
     with pytest.raises(Kill):
-        convert(_cfg(corpus, root), on_event=_kill_after(2))
+        convert(_cfg(corpus, root), on_event=kill_after(2))
     write_keypoints(corpus["keypoints_dir"], "c1", sampled_frames(1.5, 3.5), seed=99, hands="all")
     result = convert(_cfg(corpus, root))
     assert result.clips_resumed == 1  # c0 only
@@ -109,7 +86,7 @@ def test_finished_output_with_changed_inputs_is_not_nothing_to_do(corpus, tmp_pa
 def test_overwrite_discards_the_journal(corpus, tmp_path):
     root = tmp_path / "ds"
     with pytest.raises(Kill):
-        convert(_cfg(corpus, root), on_event=_kill_after(2))
+        convert(_cfg(corpus, root), on_event=kill_after(2))
     result = convert(_cfg(corpus, root, overwrite=True))
     assert (result.clips_run, result.clips_resumed) == (6, 0)
 
@@ -226,30 +203,6 @@ def test_symlinked_output_is_refused_before_any_work(corpus, tmp_path):
     assert work == [] and LeRobotDataset(REPO, root=real).num_episodes == 3
 
 
-def _descendants(pid: int) -> set[int]:
-    """Every live process below ``pid`` (children, grandchildren, ...), from /proc."""
-    parents = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        parents[int(stat.parent.name)] = int(fields[1])
-    found, frontier = set(), {pid}
-    while frontier:
-        frontier = {child for child, parent in parents.items() if parent in frontier} - found
-        found |= frontier
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 def test_a_killed_pool_worker_is_a_named_error_and_the_rerun_resumes(corpus, tmp_path):
     root = tmp_path / "ds"
     killed = []
@@ -257,7 +210,7 @@ def test_a_killed_pool_worker_is_a_named_error_and_the_rerun_resumes(corpus, tmp
     def kill_a_worker(kind, info):
         if not killed:  # the pool's workers are the children of the forkserver, our child
             me = os.getpid()
-            workers = {p for p in _descendants(me) if _parent(p) in _children(me)}
+            workers = {p for p in descendants(me) if parent(p) in children(me)}
             killed.append(min(workers))
             os.kill(killed[0], signal.SIGKILL)
 
@@ -267,17 +220,6 @@ def test_a_killed_pool_worker_is_a_named_error_and_the_rerun_resumes(corpus, tmp
     assert killed
     result = convert(_cfg(corpus, root, manifest=manifest, workers=2))
     assert result.clips_resumed >= 1 and result.num_episodes == 60
-
-
-def _parent(pid: int) -> int | None:
-    try:
-        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
-    except OSError:
-        return None
-
-
-def _children(pid: int) -> set[int]:
-    return {p for p in _descendants(pid) if _parent(p) == pid}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -319,16 +261,16 @@ def test_workers_die_with_the_conversion(corpus, tmp_path, sig):
                 break
             time.sleep(0.1)
         assert proc.poll() is None, "the conversion ended before it could be signalled"
-        helpers = _descendants(proc.pid)
+        helpers = descendants(proc.pid)
         assert len(helpers) >= 3  # forkserver, resource tracker, workers
         os.kill(proc.pid, sig)
         proc.wait(timeout=120)
         deadline = time.monotonic() + 60  # a bound, not a timing: they exit as soon as they see it
-        while any(_alive(p) for p in helpers) and time.monotonic() < deadline:
+        while any(alive(p) for p in helpers) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not [p for p in helpers if _alive(p)], "processes outlived the conversion"
+        assert not [p for p in helpers if alive(p)], "processes outlived the conversion"
     finally:  # whatever the outcome, leave nothing running (orphans are no descendants)
-        for pid in {proc.pid, *helpers, *_descendants(proc.pid)}:
+        for pid in {proc.pid, *helpers, *descendants(proc.pid)}:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
 

@@ -231,3 +231,18 @@ def test_resume_after_sigkill_of_the_cli(reference, tmp_path):
     assert not root.exists()
     assert subprocess.run(args, capture_output=True).returncode == 0
     _assert_same_dataset(ref_root, root)
+
+
+def test_resume_on_a_contact_task_gives_identical_dataset(tmp_path):
+    """push-v3 (contacts) killed after its first attempt: the resumed attempt 1 runs first in its
+    process, yet equals the uninterrupted run's attempt 1 (found by benchmarks/fault_injection.py:
+    a reused Meta-World env carries physics state from one attempt into the next)."""
+    collect(_cfg(tmp_path / "ref", tasks="push-v3"))
+
+    def kill_after_first_attempt(kind, info):
+        raise Kill
+
+    with pytest.raises(Kill):
+        collect(_cfg(tmp_path / "ds", tasks="push-v3"), on_event=kill_after_first_attempt)
+    assert collect(_cfg(tmp_path / "ds", tasks="push-v3")).attempts_resumed == 1
+    _assert_same_dataset(tmp_path / "ref", tmp_path / "ds")

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kill import Kill, kill_after
 
 from lerobot_arvrm.job import JobConfig, JobError, ResumableJob, parse_config
 from lerobot_arvrm.resumable import (
@@ -138,10 +139,6 @@ class ToyJob(ResumableJob[int]):
         print(f"toy: {result} units")
 
 
-class Kill(Exception):
-    pass
-
-
 def _inputs(tmp_path, n=3):
     files = []
     for i in range(n):
@@ -156,22 +153,11 @@ def _toy(files, output, on_event=None, **kw):
     return ToyJob(cfg, on_event=on_event)
 
 
-def _kill_after(n):
-    seen = []
-
-    def hook(kind, info):
-        seen.append(info)
-        if len(seen) == n:
-            raise Kill
-
-    return hook
-
-
 def test_resume_redoes_units_whose_input_changed(tmp_path):
     files = _inputs(tmp_path)
     out = tmp_path / "out"
     with pytest.raises(Kill):
-        _toy(files, out, on_event=_kill_after(2)).run()
+        _toy(files, out, on_event=kill_after(2)).run()
     files[0].write_text("line 0, re-rendered at another resolution\n")  # same name, new content
     redone = []
     _toy(files, out, on_event=lambda kind, info: redone.append(Path(info["unit"]).name)).run()
@@ -195,7 +181,7 @@ def test_overwrite_discards_the_journal(tmp_path):
     files = _inputs(tmp_path)
     out = tmp_path / "out"
     with pytest.raises(Kill):
-        _toy(files, out, on_event=_kill_after(2)).run()
+        _toy(files, out, on_event=kill_after(2)).run()
     redone = []
     _toy(files, out, overwrite=True, on_event=lambda k, i: redone.append(i)).run()
     assert len(redone) == 3  # nothing reused from the interrupted run
@@ -205,7 +191,7 @@ def test_other_arguments_are_refused_then_overwrite_starts_afresh(tmp_path):
     files = _inputs(tmp_path)
     out = tmp_path / "out"
     with pytest.raises(Kill):
-        _toy(files, out, on_event=_kill_after(1)).run()
+        _toy(files, out, on_event=kill_after(1)).run()
     with pytest.raises(ToyError, match=r"interrupted toy job with other arguments \(upper: False"):
         _toy(files, out, upper=True).run()
     _toy(files, out, upper=True, overwrite=True).run()
@@ -295,3 +281,4 @@ def test_command_lines_keep_their_historical_spellings():
     )  # fmt: skip
     assert parse_config(Cfg, ["--video", "false", "--overwrite=true"], prog="t", aliases={}).video is False
     assert parse_config(Cfg, ["--video", "--ego4d_root=/y"], prog="t", aliases={}).video is True
+    assert parse_config(Cfg, ["--episodes-per-task", "-3"], prog="t", aliases={}).episodes_per_task == -3

@@ -35,6 +35,7 @@ import abc
 import contextlib
 import json
 import os
+import re
 import select
 import shutil
 import signal
@@ -56,6 +57,7 @@ from .resumable import (
     fingerprint_diff,
     output_lock,
     publish_dir,
+    quiet_dataset_writing,
     quiet_video_encoders,
 )
 
@@ -92,6 +94,8 @@ class ResumableJob(abc.ABC, Generic[Result]):
     work_suffix: ClassVar[str]  # <parent>/.<root name>.<work_suffix>
     format_version: ClassVar[int]
     flag_aliases: ClassVar[dict[str, str]] = {}  # legacy flag name -> field name
+    # a file that marks an output of an older version without info_path (replaceable, stale)
+    legacy_marker: ClassVar[str | None] = None
 
     def __init__(
         self, cfg: JobConfig, *, on_event: Callable[[str, dict], None] | None = None
@@ -162,6 +166,16 @@ class ResumableJob(abc.ABC, Generic[Result]):
         """Tell the ``on_event`` hook (tests raise from it to simulate a kill)."""
         if self.on_event is not None:
             self.on_event(kind, dict(info))
+
+    @contextlib.contextmanager
+    def dataset_build(self, work: Path) -> Iterator[Path]:
+        """``<work>/dataset``, empty, for a LeRobotDataset the base then publishes (a build a kill
+        interrupted is started over; ``datasets``' per-episode bars are hidden meanwhile)."""
+        build = work / "dataset"
+        if build.exists():
+            shutil.rmtree(build)
+        with quiet_dataset_writing(build):
+            yield build
 
     def bar(self, **kwargs):
         """A progress bar on stderr, hidden with ``--no-progress``."""
@@ -243,7 +257,8 @@ class ResumableJob(abc.ABC, Generic[Result]):
         info = None
         with contextlib.suppress(ValueError, OSError):
             info = json.loads((root / self.info_path).read_text())
-        if not (isinstance(info, dict) and isinstance(info.get("fingerprint"), dict)):
+        legacy = self.legacy_marker is not None and (root / self.legacy_marker).is_file()
+        if not (isinstance(info, dict) and isinstance(info.get("fingerprint"), dict) or legacy):
             raise self.error(
                 f"output {root} already exists and is not an {self.tool} output (no "
                 f"{self.info_path}); {self.tool} replaces only its own output, even with "
@@ -251,7 +266,9 @@ class ResumableJob(abc.ABC, Generic[Result]):
             )
         if self.cfg.overwrite:
             return None
-        if info["fingerprint"] != fingerprint:
+        if not isinstance(info, dict):
+            why = f"made by an older {self.tool} (it has no {self.info_path})"
+        elif info["fingerprint"] != fingerprint:
             why = f"made with other arguments ({fingerprint_diff(info['fingerprint'], fingerprint)})"
         elif changed := changed_inputs(info.get("inputs", {})):
             shown = "; ".join(changed[:_SHOWN]) + (
@@ -309,6 +326,7 @@ class ResumableJob(abc.ABC, Generic[Result]):
 
 
 _BOOL_WORDS = {"true", "false", "yes", "no", "1", "0", "on", "off"}
+_FLAG = re.compile(r"^--?[A-Za-z]")
 
 
 def parse_config(config_class: type, argv: list[str], *, prog: str, aliases: dict[str, str]):
@@ -324,7 +342,7 @@ def parse_config(config_class: type, argv: list[str], *, prog: str, aliases: dic
     bools = {f.name for f in fields(config_class) if hints[f.name] is bool}
     out = []
     for i, arg in enumerate(argv):
-        if not arg.startswith("-") or arg in ("-h", "--help"):
+        if not _FLAG.match(arg) or arg in ("-h", "--help"):  # a value, "-1" included
             out.append(arg)
             continue
         name, eq, value = arg.lstrip("-").partition("=")

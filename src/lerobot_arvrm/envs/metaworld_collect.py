@@ -44,10 +44,13 @@ Episodes, success and seeds
 
 Resumability
 ------------
-Everything happens in a work directory next to the output, ``<root>/../.<root name>.collect-work``:
+The collector is a :class:`lerobot_arvrm.job.ResumableJob`, as the other dataset tools. Everything
+happens in a work directory next to the output, ``<root>/../.<root name>.collect-work``, under the
+output's one lock (``<root>/../.<root name>.lock``, whichever tool writes that output):
 
 1. ``config.json`` holds the fingerprint of every argument that affects the output. A rerun with
-   the same arguments resumes; different arguments are refused (or wiped with ``--overwrite``).
+   the same arguments resumes; different arguments are refused (or, with ``--overwrite``, the
+   work directory is discarded).
 2. Each successful attempt is written to ``episodes/<task>/attempt_<a>.npz`` (temp file, fsync,
    atomic rename) and then committed by one fsynced line in ``journal.jsonl`` (failed attempts get a
    line too). A kill loses at most the attempt in flight; a torn last journal line is dropped on
@@ -59,16 +62,15 @@ Everything happens in a work directory next to the output, ``<root>/../.<root na
    directory is then deleted.
 
 So ``<root>`` either does not exist or is a complete, finalized dataset. Rerunning a finished
-collection with the same arguments only reports it. An existing ``<root>`` that was not made with
-the same arguments is an error (``--overwrite`` replaces it, but only once the new dataset is
-complete).
+collection with the same arguments only reports it. An existing ``<root>`` made with other
+arguments is an error (``--overwrite`` replaces it, but only once the new dataset is complete);
+a ``<root>`` the collector did not make is never replaced, even with ``--overwrite``.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import shutil
 import sys
 import time
 import warnings
@@ -80,9 +82,9 @@ from typing import Any
 import numpy as np
 
 from ..job import JobConfig, JobError, ResumableJob
-from ..resumable import Journal, atomic_write_npz, quiet_dataset_writing
+from ..resumable import Journal, atomic_write_npz
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: every attempt in a fresh env (attempts no longer depend on the one before)
 FPS = 80  # LeRobot's Meta-World fps (lerobot.envs.configs.MetaworldEnv.fps)
 ROBOT_TYPE = "sawyer"
 MAX_EPISODE_STEPS = 500  # Meta-World's max_path_length, LeRobot's _max_episode_steps
@@ -91,7 +93,15 @@ STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper"]
 INFO_FILE = "arvrm_collect.json"  # written to <root>/meta/
 
-__all__ = ["CollectConfig", "CollectResult", "TaskStats", "collect", "dataset_features", "main"]
+__all__ = [
+    "CollectConfig",
+    "CollectJob",
+    "CollectResult",
+    "TaskStats",
+    "collect",
+    "dataset_features",
+    "main",
+]
 
 
 class CollectError(JobError):
@@ -354,10 +364,7 @@ class CollectJob(ResumableJob[CollectResult]):
 
         # ---- build the dataset from the journal (the base publishes it with one rename)
         t1 = time.perf_counter()
-        build = work / "dataset"
-        if build.exists():
-            shutil.rmtree(build)  # a build interrupted by a kill
-        with quiet_dataset_writing(build):
+        with self.dataset_build(work) as build:
             self._build_dataset(kept, stats, work, build)
         info = {
             "tasks": {t: _stats_json(s) for t, s in stats.items()},
@@ -385,63 +392,63 @@ class CollectJob(ResumableJob[CollectResult]):
         from .metaworld_sim import make_gym_env
 
         cfg = self.cfg
-        env = expert = None
-        try:
-            for attempt in range(self.max_attempts):
-                if st.episodes >= cfg.episodes_per_task:
-                    break
-                seed = cfg.seed + attempt
-                entry = journal.entries.get((task, attempt))
-                ep_path = _episode_path(work, task, attempt)
-                if entry is not None and entry["success"]:
-                    try:  # a journaled success must have its (atomically written) file
-                        _load_episode_npz(ep_path, entry["n_frames"])
-                    except Exception:  # noqa: BLE001 - lost/corrupt file: redo this attempt
-                        journal.drop((task, attempt))
-                        entry = None
-                if entry is None:
-                    if env is None:
-                        env = make_gym_env(
-                            task,
-                            camera_name=CAMERA_NAME,
-                            obs_type="pixels_agent_pos",
-                            observation_width=cfg.resolution,
-                            observation_height=cfg.resolution,
-                            shadows=cfg.shadows,
-                            reset_on_success=False,
-                        )
-                        expert = TASK_POLICY_MAPPING[task]()
-                    noise_rng = np.random.default_rng([seed, TASK_NAME_TO_ID[task]])
+        for attempt in range(self.max_attempts):
+            if st.episodes >= cfg.episodes_per_task:
+                break
+            seed = cfg.seed + attempt
+            entry = journal.entries.get((task, attempt))
+            ep_path = _episode_path(work, task, attempt)
+            if entry is not None and entry["success"]:
+                try:  # a journaled success must have its (atomically written) file
+                    _load_episode_npz(ep_path, entry["n_frames"])
+                except Exception:  # noqa: BLE001 - lost/corrupt file: redo this attempt
+                    journal.drop((task, attempt))
+                    entry = None
+            if entry is None:
+                # A fresh env per attempt: a Meta-World env carries physics state across
+                # resets, so an attempt run after another differed from the same attempt
+                # run first, as a resumed collection runs it.
+                env = make_gym_env(
+                    task,
+                    camera_name=CAMERA_NAME,
+                    obs_type="pixels_agent_pos",
+                    observation_width=cfg.resolution,
+                    observation_height=cfg.resolution,
+                    shadows=cfg.shadows,
+                    reset_on_success=False,
+                )
+                noise_rng = np.random.default_rng([seed, TASK_NAME_TO_ID[task]])
+                try:
                     success, first, ep = _rollout(
-                        env, expert, seed, noise_rng, cfg.action_noise, cfg.post_success_steps
+                        env, TASK_POLICY_MAPPING[task](), seed, noise_rng, cfg.action_noise,
+                        cfg.post_success_steps,
                     )
-                    if success:
-                        atomic_write_npz(ep_path, ep)
-                    entry = {
-                        "task": task,
-                        "attempt": attempt,
-                        "seed": seed,
-                        "success": success,
-                        "first_success_step": first,
-                        "n_frames": 0 if ep is None else len(ep["action"]),
-                    }
-                    journal.append(entry)
-                    self.attempts_run += 1
-                else:
-                    self.attempts_resumed += 1
-                st.attempts += 1
-                if entry["success"]:
-                    st.successes += 1
-                    st.episodes += 1
-                    st.frames += entry["n_frames"]
-                    st.seeds.append(entry["seed"])
-                    kept.append(entry)
-                    bar.update(1)
-                bar.set_postfix(task=task, attempt=attempt, ok=f"{st.successes}/{st.attempts}")
-                self.event("attempt", entry)
-        finally:
-            if env is not None:
-                env.close()
+                finally:
+                    env.close()
+                if success:
+                    atomic_write_npz(ep_path, ep)
+                entry = {
+                    "task": task,
+                    "attempt": attempt,
+                    "seed": seed,
+                    "success": success,
+                    "first_success_step": first,
+                    "n_frames": 0 if ep is None else len(ep["action"]),
+                }
+                journal.append(entry)
+                self.attempts_run += 1
+            else:
+                self.attempts_resumed += 1
+            st.attempts += 1
+            if entry["success"]:
+                st.successes += 1
+                st.episodes += 1
+                st.frames += entry["n_frames"]
+                st.seeds.append(entry["seed"])
+                kept.append(entry)
+                bar.update(1)
+            bar.set_postfix(task=task, attempt=attempt, ok=f"{st.successes}/{st.attempts}")
+            self.event("attempt", entry)
 
     def _build_dataset(self, kept, stats, work, build) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset

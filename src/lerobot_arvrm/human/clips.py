@@ -10,7 +10,10 @@ Two readers, both returning ``(clips, SkipReport)``:
   "video_metadata": {"fps", ...}}, ...]}``); a video without metadata, or without its file, is a
   skip reason, not an error. Default paths under ``root`` follow the Ego4D CLI's download:
   ``v2/annotations/narration.json`` (or ``narration.json``), ``ego4d.json`` (or
-  ``v2/ego4d.json``) and ``v2/full_scale/<video_uid>.mp4``; each can be given explicitly.
+  ``v2/ego4d.json``) and ``v2/full_scale/<video_uid>.mp4``; each can be given explicitly. A file
+  that is not JSON, repeats a key, or does not have this structure is a ValueError naming the
+  file and the place; a ``video_uid`` that is not file-name safe (``../x``, spaces) is skipped as
+  ``unsafe_video_uid``, since it names the video and every clip file.
 * :func:`read_manifest`: any other corpus, as CSV (header row) or JSONL (one object per line) with
   ``video_path``, ``start_sec``, ``end_sec``, ``text`` and optionally ``clip_id``. Relative video
   paths are relative to the manifest's directory, so a corpus directory can move.

@@ -22,8 +22,9 @@ task                            string                      the clip's task stri
 fps and resolution, episode -> clip (clip id, video, start, end), and the skip report.
 
 Per clip (:func:`convert_clip`): the timestamps ``start + k / fps`` (``video.sample_timestamps``)
-are decoded from the video with one seek, the keypoint estimator runs on the frames at their
-original resolution, and the clip is kept if at least ``--min-detection-rate`` of its frames have
+are decoded from the video with one seek and streamed, frame by frame, through the keypoint
+estimator (at their original resolution) and the resizing and encoding of the staged frames, so a
+long clip is never held in memory; the clip is kept if at least ``--min-detection-rate`` of its frames have
 a hand. Every clip that is dropped is counted with a reason, never an error: the readers' reasons
 (``video_missing``, ``metadata_missing``, narration reasons, ...) and the conversion's:
 ``video_unreadable`` (not a video, or decoding fails), ``window_past_video_end`` (the video is
@@ -43,16 +44,22 @@ storage every node sees). Workers write their clip's result file themselves; the
 journals, then writes the dataset. Workers, backend and Ray address do not change the dataset, so
 a run may be resumed with others.
 
-Resumability (as ``arvrm-collect-metaworld``, with :mod:`lerobot_arvrm.resumable`)
-----------------------------------------------------------------------------------
-Work happens in ``<output>/../.<output name>.convert-work``: ``config.json`` (the fingerprint of
-every argument that affects the dataset; a rerun with other ones is refused, naming them, unless
-``--overwrite``), ``clips/<2 hex>/<clip_id>.npz`` (one file per converted clip, written
-atomically) and ``journal.jsonl`` (one fsynced line per finished clip, converted or skipped).
-After a kill, a rerun continues with the clips that are not journaled; the dataset is then built
-from the journal in clip order into ``<work>/dataset`` and renamed to the output, so it is
-identical to an uninterrupted run's. A journaled clip is reused only if its video and window are
-unchanged. A kill during the build only restarts the build.
+Resumability (:class:`lerobot_arvrm.job.ResumableJob`, as the other dataset tools)
+---------------------------------------------------------------------------------
+Work happens in ``<output>/../.<output name>.convert-work``, under the output's one lock
+(``<output>/../.<output name>.lock``, whichever tool writes that output): ``config.json`` (the
+fingerprint of every argument that affects the dataset; a rerun with other ones is refused,
+naming them, unless ``--overwrite``, which discards the work directory),
+``clips/<2 hex>/<clip_id>.npz`` (one file per converted clip, written atomically) and
+``journal.jsonl`` (one fsynced line per finished clip, converted or skipped, with the size and
+mtime of its video and keypoint file). After a kill, a rerun continues with the clips that are not
+journaled, or whose window or input files changed since; the dataset is then built from the
+journal in clip order into ``<work>/dataset`` and renamed to the output, so it is identical to an
+uninterrupted run's. A kill during the build only restarts the build. The stamps of every input
+(the manifest or narration and metadata files included) go into ``meta/arvrm_human.json``, so a
+finished output whose inputs changed since is refused rather than reported complete
+(``--overwrite`` rebuilds it). The output may not be a symbolic link or hold an input, and
+``--overwrite`` never replaces a directory the converter did not make.
 
 Cost per frame in the work directory: the S x S frame as JPEG, quality 95, plus 0.5 KB of
 keypoints. A 224 x 224 photograph takes 23 KB as JPEG against 78 KB as PNG and 147 KB raw, so
@@ -69,7 +76,6 @@ import itertools
 import json
 import math
 import os
-import shutil
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -79,7 +85,7 @@ from pathlib import Path
 import numpy as np
 
 from ..job import JobConfig, JobError, ResumableJob, die_with
-from ..resumable import Journal, atomic_write_npz, file_stamps, quiet_dataset_writing
+from ..resumable import Journal, atomic_write_npz, file_stamps
 from .clips import (
     ClipWindowRule,
     HumanClip,
@@ -98,6 +104,7 @@ __all__ = [
     "ClipSettings",
     "ConvertConfig",
     "ConvertError",
+    "ConvertJob",
     "ConvertResult",
     "convert",
     "convert_clip",
@@ -538,6 +545,11 @@ def _check_config(cfg: ConvertConfig) -> None:
             cfg.estimator in ESTIMATORS,
             f"--estimator must be one of {ESTIMATORS}, got {cfg.estimator!r}",
         ),
+        (
+            cfg.keypoints_joint_order in JOINT_ORDERS,
+            f"--keypoints-joint-order must be one of {JOINT_ORDERS}, "
+            f"got {cfg.keypoints_joint_order!r}",
+        ),
     ]
     for ok, message in checks:
         if not ok:
@@ -721,10 +733,7 @@ class ConvertJob(ResumableJob[ConvertResult]):
             )
 
         t1 = time.perf_counter()
-        build = work / "dataset"
-        if build.exists():
-            shutil.rmtree(build)  # a build interrupted by a kill
-        with quiet_dataset_writing(build):
+        with self.dataset_build(work) as build:
             self._write_dataset(kept, entries, clips_dir, build)
         fp = _settings(cfg)
         info = {

@@ -15,8 +15,10 @@ ground truth of a generated corpus), one file per clip, ``<directory>/<clip_id>.
 
 ``T`` must equal the number of frames the clip is sampled to, and coordinates must already be
 A3's (``x = u/W``, ``y = v/H``, ``z`` = wrist-relative depth / 0.4 m; see
-``keypoints.pixels_to_canonical``). Absent hands may hold anything, NaN included: they are zeroed
-on load.
+``keypoints.pixels_to_canonical``). Present hands are checked: finite, x/y in [-0.5, 1.5] (image
+fractions, not pixels), |z| <= 2 (not millimetres), confidence in [0, 1]; a file that fails is
+refused naming the file and the field. Absent hands may hold anything, NaN included: they are
+zeroed on load.
 """
 
 from __future__ import annotations

@@ -71,7 +71,15 @@ from .scenes import (
     resolve_tasks,
 )
 
-__all__ = ["CorpusConfig", "CorpusError", "CorpusResult", "main", "make_corpus", "parse_resolution"]
+__all__ = [
+    "CorpusConfig",
+    "CorpusError",
+    "CorpusJob",
+    "CorpusResult",
+    "main",
+    "make_corpus",
+    "parse_resolution",
+]
 
 FORMAT_VERSION = 1
 NARRATION_FILE = "v2/annotations/narration.json"
@@ -296,6 +304,7 @@ class CorpusJob(ResumableJob[CorpusResult]):
     error = CorpusError
     config_class = CorpusConfig
     info_path = INFO_FILE
+    legacy_marker = ".arvrm-corpus/config.json"  # before the job framework
     work_suffix = "corpus-work"
     format_version = FORMAT_VERSION
 
