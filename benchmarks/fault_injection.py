@@ -37,7 +37,9 @@ from pathlib import Path
 import numpy as np
 
 TESTS = Path(__file__).resolve().parents[1] / "tests"
-sys.path.insert(0, str(TESTS))  # the tests' corpus generator and dataset comparison
+sys.path.insert(0, str(TESTS))  # the tests' corpus generator, dataset comparison, /proc helpers
+
+from processes import alive, descendants  # noqa: E402
 
 BIN = Path(sys.executable).parent
 REPO_ID = "local/faults"
@@ -147,29 +149,6 @@ def _same_corpus(a: Path, b: Path) -> str | None:
 # processes
 
 
-def _parents() -> dict[int, int]:
-    parents = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        with contextlib.suppress(OSError, IndexError):
-            parents[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-    return parents
-
-
-def _descendants(pid: int) -> set[int]:
-    parents, found, frontier = _parents(), set(), {pid}
-    while frontier:
-        frontier = {c for c, p in parents.items() if p in frontier} - found
-        found |= frontier
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 def _phase(job: dict, out: Path) -> str:
     """Where a job was when it was killed, from what it left on disk."""
     work = job["work"](out)
@@ -204,22 +183,22 @@ def _run_and_kill(command: list[str], delay: float, sig: int, job: dict, out: Pa
         proc = subprocess.Popen(command, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
     helpers = set()
     while not _started(job, out) and proc.poll() is None:
-        helpers |= _descendants(proc.pid)
+        helpers |= descendants(proc.pid)
         time.sleep(0.02)
     deadline = time.monotonic() + delay
     while time.monotonic() < deadline and proc.poll() is None:
-        helpers |= _descendants(proc.pid)  # gathered while it runs: orphans are nobody's descendants
+        helpers |= descendants(proc.pid)  # gathered while it runs: orphans are nobody's descendants
         time.sleep(0.05)
     if proc.poll() is not None:
         return {"killed": False, "rc": proc.returncode}
-    helpers |= _descendants(proc.pid)
+    helpers |= descendants(proc.pid)
     phase = _phase(job, out)
     os.kill(proc.pid, sig)
     rc = proc.wait()
     deadline = time.monotonic() + 60  # a bound: they end as soon as they notice
-    while any(_alive(p) for p in helpers) and time.monotonic() < deadline:
+    while any(alive(p) for p in helpers) and time.monotonic() < deadline:
         time.sleep(0.1)
-    survivors = [p for p in helpers if _alive(p)]
+    survivors = [p for p in helpers if alive(p)]
     for p in survivors:
         with contextlib.suppress(ProcessLookupError):
             os.kill(p, signal.SIGKILL)
