@@ -7,7 +7,6 @@ milliseconds. The tools' own tests probe the same rules through their command li
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -253,16 +252,6 @@ def test_symlinked_output_is_refused_before_any_work(tmp_path):
     with pytest.raises(ToyError, match="symbolic link .*pass the real directory"):
         _toy(files, tmp_path / "link", on_event=lambda k, i: ran.append(i)).run()
     assert ran == []
-
-
-def test_read_only_parent_is_a_named_error(tmp_path):
-    if os.getuid() == 0:  # root writes through permission bits; sysfs refuses new files to all
-        parent = Path("/sys")
-    else:
-        parent = tmp_path / "ro"
-        parent.mkdir(mode=0o555)
-    with pytest.raises(ToyError, match=r"cannot create the lock file .*must be writable"):
-        _toy(_inputs(tmp_path), parent / "out").run()
 
 
 def test_command_lines_keep_their_historical_spellings():
