@@ -242,7 +242,12 @@ def publish_dir(build: Path, root: Path, *, replaces: tuple[int, int] | None = N
     ``root`` must not exist, be an empty directory, or be the very directory ``replaces``
     identifies (:func:`dir_identity`, taken when its owner was checked): anything else at
     ``root`` was put there by someone else since, and is never deleted (``FileExistsError``).
+    A replaced ``root`` is first renamed aside and deleted only once ``build`` is in its place,
+    so a kill never leaves a half-deleted output.
     """
+    aside = root.with_name(f".{root.name}.replaced")
+    if aside.exists():
+        shutil.rmtree(aside)  # left by a kill between the two renames below
     now = dir_identity(root)
     if now is not None:
         if root.is_dir() and not root.is_symlink() and not any(root.iterdir()):
@@ -253,9 +258,11 @@ def publish_dir(build: Path, root: Path, *, replaces: tuple[int, int] | None = N
                 f"finished result is in {build}"
             )
         else:
-            shutil.rmtree(root)
+            os.rename(root, aside)
     os.rename(build, root)
     fsync_dir(root.parent)
+    if aside.exists():
+        shutil.rmtree(aside)
 
 
 @contextlib.contextmanager
