@@ -92,21 +92,16 @@ def make_manifest_corpus(root: Path) -> dict:
     }
 
 
-def manifest_config(corpus: dict, output: Path, repo_id: str, **overrides):
-    """The ``ConvertConfig`` of the manifest corpus with its precomputed keypoints, no progress bars."""
-    import dataclasses
-
+def convert_config(corpus: dict, output: Path, **overrides):
+    """The ``ConvertConfig`` of a test conversion of ``corpus``'s clips with their precomputed
+    keypoints: PNG frames (lossless, so runs compare pixel for pixel), no progress bars. The
+    manifest's clips unless ``corpus`` has an Ego4D ``root``."""
     from lerobot_arvrm.human.convert import ConvertConfig
 
-    base = ConvertConfig(
-        manifest=corpus["manifest"],
-        estimator="precomputed",
-        keypoints_dir=corpus["keypoints_dir"],
-        output=output,
-        repo_id=repo_id,
-        progress=False,
-    )
-    return dataclasses.replace(base, **overrides)
+    source = {"ego4d_root": corpus["root"]} if "root" in corpus else {"manifest": corpus["manifest"]}
+    fields = dict(estimator="precomputed", keypoints_dir=corpus["keypoints_dir"], output=output,
+                  video=False, progress=False)  # fmt: skip
+    return ConvertConfig(**{**source, **fields, **overrides})
 
 
 def make_ego4d_corpus(root: Path) -> dict:

@@ -6,7 +6,8 @@ import shutil
 import numpy as np
 import pytest
 from cli import run_cli
-from human_synthetic import CONVERTED, TASKS, make_manifest_corpus, manifest_config
+from human_synthetic import CONVERTED, TASKS, make_manifest_corpus
+from human_synthetic import convert_config as corpus_convert_config
 from lerobot.datasets import dataset_tools
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -23,7 +24,7 @@ def corpus(tmp_path_factory):
 
 
 def convert_config(corpus, output):
-    return manifest_config(corpus, output, REPO, resolution=32, video=False)
+    return corpus_convert_config(corpus, output, repo_id=REPO, resolution=32)
 
 
 @pytest.fixture(scope="module")

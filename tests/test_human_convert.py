@@ -10,9 +10,9 @@ from human_synthetic import (
     TASKS,
     VIDEO_FPS,
     assert_same_dataset,
+    convert_config,
     make_ego4d_corpus,
     make_manifest_corpus,
-    manifest_config,
 )
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -31,8 +31,7 @@ def corpus(tmp_path_factory):
 
 
 def _cfg(corpus, output, **overrides) -> ConvertConfig:
-    # PNG frames: lossless, so runs can be compared pixel for pixel
-    return manifest_config(corpus, output, REPO, **{"resolution": RES, "video": False, **overrides})
+    return convert_config(corpus, output, **{"repo_id": REPO, "resolution": RES, **overrides})
 
 
 @pytest.fixture(scope="module")
@@ -169,17 +168,7 @@ def test_existing_output(corpus, reference):
 def test_ego4d_layout(tmp_path):
     ego = make_ego4d_corpus(tmp_path / "ego4d")
     root = tmp_path / "ds"
-    cfg = ConvertConfig(
-        ego4d_root=ego["root"],
-        estimator="precomputed",
-        keypoints_dir=ego["keypoints_dir"],
-        output=root,
-        repo_id=REPO,
-        resolution=32,
-        video=False,
-        progress=False,
-    )
-    result = convert(cfg)
+    result = convert(convert_config(ego, root, repo_id=REPO, resolution=32))
     assert result.num_episodes == 2
     info = json.loads((root / "meta" / "arvrm_human.json").read_text())
     assert [

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from human_synthetic import make_manifest_corpus, manifest_config
+from human_synthetic import convert_config, make_manifest_corpus
 
 from lerobot_arvrm.human.convert import convert
 from lerobot_arvrm.human.view import main
@@ -18,7 +18,7 @@ REPO = "local/human_view_test"
 def dataset(tmp_path_factory):
     corpus = make_manifest_corpus(tmp_path_factory.mktemp("corpus"))
     root = tmp_path_factory.mktemp("converted") / "ds"
-    convert(manifest_config(corpus, root, REPO, resolution=32))
+    convert(convert_config(corpus, root, repo_id=REPO, resolution=32, video=True))
     return root
 
 

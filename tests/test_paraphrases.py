@@ -119,7 +119,7 @@ def test_lerobot_eval_sees_paraphrases_through_the_vector_env():
         vec.close()
 
 
-def test_collector_writes_training_instructions_even_from_a_paraphrasing_env(tmp_path, monkeypatch):
+def test_collector_writes_training_instructions_even_from_a_paraphrasing_env(tmp_path, monkeypatch, capsys):
     """The dataset's task text is LeRobot's TASK_DESCRIPTIONS, never the env's task_description.
 
     The collector has no instruction option at all; even if its env were switched to paraphrases,
@@ -128,10 +128,13 @@ def test_collector_writes_training_instructions_even_from_a_paraphrasing_env(tmp
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     import lerobot_arvrm.envs.metaworld_sim as sim
-    from lerobot_arvrm.envs.metaworld_collect import CollectConfig, build_parser, collect
+    from lerobot_arvrm.envs.metaworld_collect import CollectConfig, collect, main
 
     assert not [f for f in vars(CollectConfig()) if "instruction" in f or "paraphrase" in f]
-    assert "instruction" not in build_parser().format_help() and "paraphrase" not in build_parser().format_help()
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    help_text = capsys.readouterr().out
+    assert "--episodes" in help_text and "instruction" not in help_text and "paraphrase" not in help_text
 
     built = []
 

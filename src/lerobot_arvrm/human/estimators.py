@@ -15,14 +15,17 @@ ground truth of a generated corpus), one file per clip, ``<directory>/<clip_id>.
 
 ``T`` must equal the number of frames the clip is sampled to, and coordinates must already be
 A3's (``x = u/W``, ``y = v/H``, ``z`` = wrist-relative depth / 0.4 m; see
-``keypoints.pixels_to_canonical``). Absent hands may hold anything, NaN included: they are zeroed
-on load.
+``keypoints.pixels_to_canonical``). Present hands are checked: finite, x/y in [-0.5, 1.5] (image
+fractions, not pixels), |z| <= 2 (not millimetres), confidence in [0, 1]; a file that fails is
+refused naming the file and the field. Absent hands may hold anything, NaN included: they are
+zeroed on load.
 """
 
 from __future__ import annotations
 
 import abc
 import zipfile
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +40,9 @@ JOINT_ORDERS = ("mediapipe", "interhand")
 # Present-hand x/y outside this range cannot be A3's [0, 1] image fractions (a hand may reach a
 # little past the frame edge); it almost surely means pixel coordinates.
 _XY_PLAUSIBLE = (-0.5, 1.5)
+# Present-hand z is depth relative to the wrist in units of 0.4 m; no joint of a hand is 0.8 m
+# from its wrist, so a larger |z| means other units (millimetres, metres not divided by 0.4).
+_Z_PLAUSIBLE = 2.0
 
 
 @dataclass(frozen=True)
@@ -78,13 +84,15 @@ class KeypointEstimator(abc.ABC):
 
     @abc.abstractmethod
     def estimate(
-        self, frames: np.ndarray, fps: float, *, clip_id: str | None = None
+        self, frames: Iterable[np.ndarray], fps: float, *, clip_id: str | None = None
     ) -> HandKeypoints:
         """Keypoints for each frame.
 
         Args:
-            frames: uint8 ``(T, H, W, 3)`` RGB frames of one clip, in time order, at their original
-                resolution (A3 coordinates are fractions of the original frame).
+            frames: the uint8 ``(H, W, 3)`` RGB frames of one clip, in time order, at their
+                original resolution (A3 coordinates are fractions of the original frame): a
+                ``(T, H, W, 3)`` array, or an iterator (the converter streams them, so that a
+                long clip is never held in memory), consumed once, frame by frame.
             fps: the rate the frames were sampled at (trackers use it for timestamps).
             clip_id: the clip's ``HumanClip.clip_id``; estimators that look results up per clip
                 need it, image-based ones ignore it.
@@ -106,15 +114,18 @@ class PrecomputedKeypoints(KeypointEstimator):
         return self.directory / f"{clip_id}.npz"
 
     def estimate(
-        self, frames: np.ndarray, fps: float, *, clip_id: str | None = None
+        self, frames: Iterable[np.ndarray], fps: float, *, clip_id: str | None = None
     ) -> HandKeypoints:
         if clip_id is None:
             raise ValueError("PrecomputedKeypoints.estimate needs clip_id= to find the clip's file")
+        # The frames are only counted, but all of them: a video that cannot be decoded fails
+        # here, before the file is looked at, as with an estimator that reads the pixels.
+        count = sum(1 for _ in frames)
         result = self.load(clip_id)
-        if result.num_frames != len(frames):
+        if result.num_frames != count:
             raise ValueError(
                 f"{self.path_for(clip_id)}: holds {result.num_frames} frames but the clip was "
-                f"sampled to {len(frames)} frames at {fps} fps; recompute the file at the same "
+                f"sampled to {count} frames at {fps} fps; recompute the file at the same "
                 f"sampling (same clip window and fps)"
             )
         return result
@@ -155,6 +166,13 @@ class PrecomputedKeypoints(KeypointEstimator):
                 path, "confidence", fields["confidence"], (t, NUM_HANDS), "hands (left, right)"
             )
             confidence = confidence.astype(np.float32)
+            shown = confidence[present]
+            if not (np.isfinite(shown).all() and ((shown >= 0) & (shown <= 1)).all()):
+                raise ValueError(
+                    f"{path}: field 'confidence' must be in [0, 1] for the hands marked present, "
+                    f"got values in [{np.nanmin(shown):.3g}, {np.nanmax(shown):.3g}]"
+                    f"{' and NaN/inf' if not np.isfinite(shown).all() else ''}"
+                )
         else:
             confidence = present.astype(np.float32)
 
@@ -170,6 +188,13 @@ class PrecomputedKeypoints(KeypointEstimator):
                 f"{path}: field 'keypoints' x/y range [{visible[..., :2].min():.3g}, "
                 f"{visible[..., :2].max():.3g}] is not image fractions; divide pixel positions by "
                 f"the frame width/height (keypoints.pixels_to_canonical)"
+            )
+        if visible.size and np.abs(visible[..., 2]).max() > _Z_PLAUSIBLE:
+            raise ValueError(
+                f"{path}: field 'keypoints' z range [{visible[..., 2].min():.3g}, "
+                f"{visible[..., 2].max():.3g}] is not wrist-relative depth in units of 0.4 m "
+                f"(|z| <= {_Z_PLAUSIBLE}); subtract the wrist's depth and divide metres by 0.4 "
+                "(keypoints.pixels_to_canonical)"
             )
         keypoints = np.where(present[..., None, None], keypoints, 0.0).astype(np.float32)
         confidence = np.where(present, confidence, 0.0).astype(np.float32)
