@@ -5,7 +5,7 @@ mean/std; images stay in [0, 1]). Out: unnormalise actions -> CPU. The normalise
 are written next to the checkpoint (``policy_preprocessor_step_*_normalizer_processor.safetensors``)
 and read back by ``--policy.path``, so a loaded policy uses exactly the statistics it trained with.
 
-Hand keypoints (stage 1) are not normalised: they are already in the canonical A3 units (image
+Hand keypoints (stage 1) are not normalised: they are already in the canonical units (image
 fractions and wrist-relative depth / 0.4 m), and a mean/std over zero-filled absent hands would
 shift the present ones; the presence mask must stay 0/1.
 """

@@ -14,7 +14,7 @@ dataset key                     dtype / shape               content
                                 names left_wrist_x, ...     x (x, y, z), flattened (1-D, so that
                                                             ``lerobot-edit-dataset`` handles it;
                                                             ``keypoints.keypoints_from_feature``
-                                                            gives (2, 21, 3)), A3 coordinates of
+                                                            gives (2, 21, 3)), canonical coordinates of
                                                             the original frame; 0 when absent
 ``observation.hand_present``    float32 (2,)                1.0 where the hand was found
                                 names left, right

@@ -1,7 +1,7 @@
 """Hand-keypoint estimators: frames of one clip -> both hands' 21 keypoints per frame.
 
 Every estimator returns :class:`HandKeypoints` in the canonical convention of
-:mod:`lerobot_arvrm.human.keypoints` (hands ``(left, right)``, MediaPipe joint order, A3
+:mod:`lerobot_arvrm.human.keypoints` (hands ``(left, right)``, MediaPipe joint order, canonical
 coordinates, absent hands zero-filled).
 
 :class:`PrecomputedKeypoints` reads keypoints computed elsewhere (HaMeR, an InterHand2.6M model,
@@ -14,7 +14,7 @@ ground truth of a generated corpus), one file per clip, ``<directory>/<clip_id>.
 * ``confidence`` (optional), float ``(T, 2)``, hands (left, right); defaults to ``present`` as 0/1.
 
 ``T`` must equal the number of frames the clip is sampled to, and coordinates must already be
-A3's (``x = u/W``, ``y = v/H``, ``z`` = wrist-relative depth / 0.4 m; see
+the canonical ones (``x = u/W``, ``y = v/H``, ``z`` = wrist-relative depth / 0.4 m; see
 ``keypoints.pixels_to_canonical``). Present hands are checked: finite, x/y in [-0.5, 1.5] (image
 fractions, not pixels), |z| <= 2 (not millimetres), confidence in [0, 1]; a file that fails is
 refused naming the file and the field. Absent hands may hold anything, NaN included: they are
@@ -37,7 +37,7 @@ __all__ = ["HandKeypoints", "KeypointEstimator", "PrecomputedKeypoints"]
 
 JOINT_ORDERS = ("mediapipe", "interhand")
 
-# Present-hand x/y outside this range cannot be A3's [0, 1] image fractions (a hand may reach a
+# Present-hand x/y outside this range cannot be the canonical [0, 1] image fractions (a hand may reach a
 # little past the frame edge); it almost surely means pixel coordinates.
 _XY_PLAUSIBLE = (-0.5, 1.5)
 # Present-hand z is depth relative to the wrist in units of 0.4 m; no joint of a hand is 0.8 m
@@ -90,7 +90,7 @@ class KeypointEstimator(abc.ABC):
 
         Args:
             frames: the uint8 ``(H, W, 3)`` RGB frames of one clip, in time order, at their
-                original resolution (A3 coordinates are fractions of the original frame): a
+                original resolution (canonical coordinates are fractions of the original frame): a
                 ``(T, H, W, 3)`` array, or an iterator (the converter streams them, so that a
                 long clip is never held in memory), consumed once, frame by frame.
             fps: the rate the frames were sampled at (trackers use it for timestamps).

@@ -141,7 +141,7 @@ def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
 def resize_frame(frame: np.ndarray, size: int) -> np.ndarray:
     """uint8 ``(H, W, 3)`` -> ``(size, size, 3)``: the whole frame, squeezed (no crop).
 
-    Keypoint fractions of the frame (A3's ``x = u / W``, ``y = v / H``) therefore hold on the
+    Keypoint fractions of the frame (``x = u / W``, ``y = v / H``) therefore hold on the
     resized frame too. Antialiased bilinear (PIL), so downscaling by 5x or more does not alias.
     """
     from PIL import Image

@@ -4,7 +4,7 @@ Writes ``<output>/episode_<N>_sheet.png`` (a grid of the episode's frames, at mo
 ``--sheet-frames`` of them, evenly spaced) and ``<output>/episode_<N>.mp4`` (every frame, at the
 dataset's fps, H.264), each frame with both hands' 21 keypoints and bones (MediaPipe skeleton; left
 and right hand in different colours; an absent hand is not drawn) and the task string as title.
-Keypoints are fractions of the frame (A3), so ``x * width``, ``y * height`` places them on the
+Keypoints are fractions of the frame, so ``x * width``, ``y * height`` places them on the
 stored frame, which is the whole original frame resized (``arvrm-convert-human``).
 
 Needs matplotlib (``pip install 'lerobot_policy_arvrm[plots]'``).

@@ -18,7 +18,7 @@ Layout under ``--root``::
                                    "idle_hand"}}, ...]}
     v2/full_scale/<video_uid>.mp4  H.264 (yuv420p, CRF 18), ``--fps``, ``--resolution``
     ground_truth/<video_uid>.npz   per video frame i (time i / fps):
-                                     keypoints float32 (N, 2, 21, 3)  canonical (A3) coordinates
+                                     keypoints float32 (N, 2, 21, 3)  canonical coordinates
                                      present   bool    (N, 2)         hand in view
                                      pixels    float32 (N, 2, 21, 2)  (u, v) pixel positions
                                      fps, width, height               scalars

@@ -71,7 +71,7 @@ class FrameTruth:
     """Ground truth of one frame, hands ``(left, right)``.
 
     Attributes:
-        keypoints: float32 ``(2, 21, 3)`` canonical (A3) coordinates; zeros for absent hands.
+        keypoints: float32 ``(2, 21, 3)`` canonical coordinates; zeros for absent hands.
         present: bool ``(2,)``.
         pixels: float32 ``(2, 21, 2)`` pixel positions ``(u, v)``; zeros for absent hands.
     """
