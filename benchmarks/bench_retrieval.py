@@ -1,11 +1,13 @@
 """Retrieval of human windows: faiss (IVF-Flat) against exact search, on synthetic clustered corpora.
 
-For each scale (U texts, N frames) both backends of ``HumanWindowIndex`` are built on the same
-corpus and measured side by side:
+For each scale (U texts, N frames) three indexes are built on the same corpus and measured side
+by side: exact search with stage 1's scan in fp32 (the reference, and the path of CPUs without
+bf16 matmuls), exact search as this machine runs it (the bf16 scan with its fp32 re-scoring where
+the CPU has AMX / AVX-512-BF16, see ``text_index.ExactTexts``), and faiss:
   * build time, and the memory the index adds to its inputs (unit arrays, faiss index: the size
     of the saved index);
   * stage 1 alone (the language shortlist) and the whole search, per robot sample, batched;
-  * recall@J of the faiss pipeline against the exact one (the reference), J = 2 and 4.
+  * recall@J against the fp32 exact search, J = 2 and 4.
 At the larger scales faiss's ``nprobe`` is swept, and at one scale an HNSW32 index takes the
 IVF-Flat index's place in stage 1, to compare build time, speed and recall (the choice documented
 in ``lerobot_arvrm.retrieval.text_index``).
@@ -38,12 +40,14 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from lerobot_arvrm.retrieval import FAISS_MIN_TEXTS, HumanWindowIndex, measure_recall
-from lerobot_arvrm.retrieval.text_index import import_faiss
+from lerobot_arvrm.retrieval.text_index import ExactTexts, import_faiss
 
 VERBS, NOUNS = 100, 3000
 RECALL_J = (2, 4)
-NPROBES = (16, 32, 64, 128)
+NPROBES = (16, 32, 64, 128, 256)
 EF_SEARCH = (160, 640)
+# Indexes measured side by side; the first is the reference of every recall.
+BACKENDS = ("exact_fp32", "exact", "faiss")
 
 
 class SyntheticCorpus:
@@ -112,9 +116,15 @@ def saved_mib(index: HumanWindowIndex, directory: Path) -> float:
     return sum(f.stat().st_size for f in directory.iterdir()) / 2**20
 
 
-def measure_backend(index: HumanWindowIndex, queries, batches: tuple[int, ...], build_s: float, workdir: Path) -> dict:
+def measure_backend(
+    name: str, index: HumanWindowIndex, queries, batches: tuple[int, ...], build_s: float, workdir: Path
+) -> dict:
     text, visual, valid = queries
-    row = {"backend": index.backend, "build_s": build_s, "index_mib": saved_mib(index, workdir / index.backend)}
+    row = {"backend": name, "build_s": build_s, "index_mib": saved_mib(index, workdir / name)}
+    if index.backend == "exact":
+        row["scan"] = "bf16" if index._texts.bf16 else "fp32"
+        # The matrix the scan reads (held in memory, not saved): the bf16 copy beside the fp32 texts.
+        row["scan_matrix_mib"] = index._texts.matrix.nbytes / 2**20
     if index.backend == "faiss":
         row.update(nlist=index._texts.nlist, nprobe=index.nprobe)
     for b in batches:
@@ -138,9 +148,9 @@ class HNSWTexts:
         self.hnsw.add_with_ids(np.ascontiguousarray(index.text_embeddings.numpy()[ids]), ids.astype(np.int64))
         self.size = len(ids)
 
-    def candidates(self, queries: torch.Tensor, k: int, nprobe: int) -> torch.Tensor:
+    def candidates(self, queries: torch.Tensor, k: int, nprobe: int) -> tuple[torch.Tensor, None]:
         params = import_faiss().SearchParametersHNSW(efSearch=max(k, nprobe))
-        return torch.from_numpy(self.hnsw.search(np.ascontiguousarray(queries.numpy()), k, params=params)[1])
+        return torch.from_numpy(self.hnsw.search(np.ascontiguousarray(queries.numpy()), k, params=params)[1]), None
 
     def is_exhaustive(self, nprobe: int) -> bool:
         return nprobe >= self.size
@@ -172,16 +182,21 @@ def run_scale(source: SyntheticCorpus, num_texts: int, num_frames: int, args, wo
     }
     settings = dict(window=args.window, shortlist=args.shortlist, progress=False)
     built = {}
-    for backend in ("exact", "faiss"):
+    for name in BACKENDS:
         start = time.perf_counter()
-        built[backend] = HumanWindowIndex(**inputs, backend=backend, **settings)
-        built[backend].fingerprint  # hashed once here, outside the recall measurement
+        built[name] = HumanWindowIndex(**inputs, backend="faiss" if name == "faiss" else "exact", **settings)
+        if name == "exact_fp32":
+            built[name]._texts = ExactTexts(built[name].text_embeddings, built[name].text_unit_offsets.diff() > 0, bf16=False)
+        built[name].fingerprint  # hashed once here, outside the recall measurement
         build_s = time.perf_counter() - start
-        scale[backend] = measure_backend(built[backend], queries, tuple(args.batches), build_s, workdir)
-    scale["units"] = built["exact"].num_units
-    scale["recall"] = {f"@{j}": measure_recall(built["faiss"], built["exact"], queries, j) for j in RECALL_J}
+        scale[name] = measure_backend(name, built[name], queries, tuple(args.batches), build_s, workdir)
+    reference = built["exact_fp32"]
+    scale["units"] = reference.num_units
+    scale["recall"] = {
+        name: {f"@{j}": measure_recall(built[name], reference, queries, j) for j in RECALL_J} for name in BACKENDS[1:]
+    }
     if num_texts in args.sweep_scales:
-        scale["nprobe_sweep"] = sweep(built["faiss"], built["exact"], queries, NPROBES)
+        scale["nprobe_sweep"] = sweep(built["faiss"], reference, queries, NPROBES)
     if num_texts == args.hnsw_scale:
         start = time.perf_counter()
         hnsw = HumanWindowIndex(**inputs, backend="exact", **settings)
@@ -201,7 +216,9 @@ def markdown(report: dict) -> str:
         f"D_l={report['args']['dim_text']}, D_v={report['args']['dim_visual']} (float16 frames), "
         f"T={report['args']['window']}, {report['args']['frames_per_episode']} frames per episode, "
         f"shortlist={report['args']['shortlist']} units, {max(report['args']['batches'])} robot queries "
-        "with up to T/2 padded steps. Times are medians of 3 runs after a warm-up, per robot sample.",
+        "with up to T/2 padded steps. Times are medians of 3 runs after a warm-up, per robot sample. "
+        "Index MiB: what an index holds beyond its inputs (its saved arrays; for a bf16 scan also its "
+        "bf16 copy of the texts, kept in memory).",
         "",
     ]
     batches = report["args"]["batches"]
@@ -210,13 +227,19 @@ def markdown(report: dict) -> str:
     )
     lines += [head + " | recall@2 | recall@4 |", "|" + "---:|" * (5 + 2 * len(batches) + 2)]
     for s in report["scales"]:
-        for backend in ("exact", "faiss"):
+        for backend in BACKENDS:
             r = s[backend]
-            name = backend if backend == "exact" else f"faiss (nlist {r['nlist']}, nprobe {r['nprobe']})"
-            cells = [f"{s['texts']:,}", f"{s['frames']:,}", name, f"{r['build_s']:.1f}", f"{r['index_mib']:.0f}"]
+            if backend == "faiss":
+                name, memory = f"faiss (nlist {r['nlist']}, nprobe {r['nprobe']})", f"{r['index_mib']:.0f}"
+            else:
+                name, memory = f"exact, {r['scan']} scan", f"{r['index_mib'] + r['scan_matrix_mib']:.0f}"
+            cells = [f"{s['texts']:,}", f"{s['frames']:,}", name, f"{r['build_s']:.1f}", memory]
             for b in batches:
                 cells += [f"{r[f'stage1_ms_b{b}']:.2f}", f"{r[f'search_ms_b{b}']:.2f}"]
-            cells += ["1 (reference)"] * 2 if backend == "exact" else [f"{s['recall'][f'@{j}']:.3f}" for j in RECALL_J]
+            if backend == "exact_fp32":
+                cells += ["1 (reference)"] * 2
+            else:
+                cells += [f"{s['recall'][backend][f'@{j}']:.3f}" for j in RECALL_J]
             lines.append("| " + " | ".join(cells) + " |")
     sweep_head = ["| nprobe | stage 1 ms | search ms | recall@2 | recall@4 |", "|---:|---:|---:|---:|---:|"]
     sweep_row = "| {nprobe} | {stage1_ms:.2f} | {search_ms:.2f} | {recall@2:.3f} | {recall@4:.3f} |"
@@ -231,6 +254,7 @@ def markdown(report: dict) -> str:
             lines += [sweep_head[0].replace("nprobe", "efSearch"), sweep_head[1]]
             lines += [sweep_row.format(**p) for p in s["hnsw"]["sweep"]]
     lines += ["", f"Peak resident memory of the run: {report['peak_rss_mib']:.0f} MiB.", ""]
+    lines += [f"Load average (1, 5, 15 min) at the start: {report['load_start']}, at the end: {report['load_end']}.", ""]
     return "\n".join(lines)
 
 
@@ -250,6 +274,7 @@ def main():
     args = parser.parse_args()
 
     torch.manual_seed(0)
+    load_start = os.getloadavg()
     source = SyntheticCorpus(args.dim_text, args.dim_visual)
     scales = []
     with tempfile.TemporaryDirectory() as workdir:
@@ -265,6 +290,8 @@ def main():
         "faiss_min_texts": FAISS_MIN_TEXTS,
         "scales": scales,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "load_start": [round(x, 2) for x in load_start],
+        "load_end": [round(x, 2) for x in os.getloadavg()],
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "retrieval.json").write_text(json.dumps(report, indent=2) + "\n")

@@ -15,7 +15,8 @@ import torch.nn.functional as F
 
 from lerobot_arvrm.retrieval import HumanWindowIndex, IndexMismatchError, measure_recall
 from lerobot_arvrm.retrieval import search as search_module
-from lerobot_arvrm.retrieval.text_index import FaissTexts
+from lerobot_arvrm.retrieval import text_index as text_index_module
+from lerobot_arvrm.retrieval.text_index import ExactTexts, FaissTexts
 
 D_TEXT, D_VISUAL = 8, 16
 BACKENDS = ("exact", "faiss")
@@ -358,3 +359,38 @@ def test_bad_inputs_name_the_field():
         index.search(text, visual[:, :2], valid, k=1)
     with pytest.raises(ValueError, match="k must be"):
         index.search(text, visual, valid, k=index.num_units + 1)
+
+
+@pytest.mark.parametrize("normalize", [False, True])
+def test_bf16_text_scan_returns_the_fp32_scan_results_among_near_ties(monkeypatch, normalize):
+    """Texts closer than bf16 resolves: the bf16 scan's ceiling must widen the scan until its
+    shortlist is the fp32 one, so every result equals the fp32 scan's."""
+    inputs = random_corpus(seed=6, texts=400, episodes=900, clusters=4)
+    centres = F.normalize(inputs["text_embeddings"][::100], dim=-1)
+    # Four clusters of texts a few 1e-4 apart: their bf16 scores tie or swap.
+    g = torch.Generator().manual_seed(7)
+    inputs["text_embeddings"] = F.normalize(centres.repeat_interleave(100, 0) + 3e-4 * torch.randn(400, D_TEXT, generator=g), dim=-1)
+    queries = random_queries(seed=8, batch=12, window=4, text_embeddings=inputs["text_embeddings"])
+    settings = dict(window=4, shortlist=40, backend="exact", vis_sum_normalize=normalize)
+    scans = {}
+    for bf16 in (False, True):
+        index = HumanWindowIndex(**inputs, **settings)
+        index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, bf16=bf16)
+        scans[bf16] = index
+    calls = []
+    candidates = scans[True]._texts.candidates
+    monkeypatch.setattr(scans[True]._texts, "candidates", lambda q, k, n: calls.append(len(q)) or candidates(q, k, n))
+    fp32, bf16 = scans[False].search(*queries, k=6), scans[True].search(*queries, k=6)
+    assert len(calls) > 1  # some queries fell within the bf16 error and were scanned again
+    assert torch.equal(fp32.frame_indices, bf16.frame_indices)
+    assert torch.equal(fp32.paired_steps, bf16.paired_steps)
+    for name in ("scores", "language", "visual"):  # fp32 both, rounded in another order
+        torch.testing.assert_close(getattr(fp32, name), getattr(bf16, name), rtol=0, atol=1e-6)
+
+
+def test_exact_scan_is_bf16_where_the_cpu_has_bf16_matmuls(monkeypatch):
+    inputs = random_corpus(seed=9)
+    for has_bf16 in (False, True):
+        monkeypatch.setattr(text_index_module, "bf16_is_fast", lambda device, has=has_bf16: has)
+        index = HumanWindowIndex(**inputs, window=3, backend="exact")
+        assert index._texts.matrix.dtype == (torch.bfloat16 if has_bf16 else torch.float32)

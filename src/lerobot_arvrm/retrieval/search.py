@@ -69,6 +69,11 @@ QUERY_SETTINGS = ("window", "shortlist", "vis_sum_normalize", "nprobe")
 # Rows of frame_visual hashed into the fingerprint: hashing all of an Ego4D-sized store (tens of
 # GB, memory-mapped) at every load would cost minutes, and nothing saved depends on its values.
 VISUAL_SAMPLE_ROWS = 1024
+# Queries re-ranked together in stage 2. Their gathered frames (about 1.5k float32 rows of D_v per
+# query at the default shortlist: ~24 MB for 8) stay under glibc's 32 MB mmap threshold, so the
+# buffers are reused from the heap; at 16 queries each batch paid fresh page faults and converting
+# the float16 rows took 4x longer.
+RERANK_QUERIES = 8
 
 
 class SearchResult(NamedTuple):
@@ -253,14 +258,16 @@ class HumanWindowIndex:
             raise ValueError(f"query_valid must be bool (False at padded steps), got {valid.dtype}")
         if not 1 <= k <= self.num_units:
             raise ValueError(f"k must be in [1, {self.num_units}] (the number of retrievable units), got {k}")
-        rows = [
-            self._rerank(texts, language, visual[i], valid[i], k)
-            for i, (texts, language) in enumerate(self._shortlist(text, max(self.shortlist, k)))
-        ]
-        if not rows:
+        if b == 0:
             empty = torch.empty(0, k)
             return SearchResult(empty.long(), empty, empty, empty, empty.long())
-        return SearchResult(*(torch.stack(column) for column in zip(*rows, strict=True)))
+        chosen = self._shortlist(text, max(self.shortlist, k))
+        parts = [
+            self._rerank(chosen[start : start + RERANK_QUERIES], visual[start : start + RERANK_QUERIES],
+                         valid[start : start + RERANK_QUERIES], k)
+            for start in range(0, b, RERANK_QUERIES)
+        ]  # fmt: skip
+        return SearchResult(*(torch.cat(column) for column in zip(*parts, strict=True)))
 
     def _shortlist(self, text: Tensor, need: int) -> list[tuple[Tensor, Tensor]]:
         """Stage 1: per query, the texts (m,) in rank order whose units first add up to ``need``,
@@ -277,14 +284,17 @@ class HumanWindowIndex:
         chosen: list[tuple[Tensor, Tensor] | None] = [None] * len(text)
         pending = torch.arange(len(text))
         while len(pending):
-            ids, language = self._rank_texts(text[pending], self._texts.candidates(text[pending], k, nprobe))
+            ids, ceiling = self._texts.candidates(text[pending], k, nprobe)
+            ids, language = self._rank_texts(text[pending], ids)
             units = torch.where(ids >= 0, units_per_text[ids.clamp(min=0)], 0).cumsum(1)
+            taken = torch.minimum((ids >= 0).sum(1), torch.searchsorted(units, torch.full_like(units[:, :1], need)).squeeze(1) + 1)
             exhaustive = k == searchable and self._texts.is_exhaustive(nprobe)
             done = (units[:, -1] >= need) | exhaustive
+            if ceiling is not None and not exhaustive:
+                # Certified: no text left out can score as high as the last one taken.
+                done &= language.gather(1, (taken - 1).clamp(min=0)[:, None]).squeeze(1) > ceiling
             for row in done.nonzero().squeeze(1).tolist():
-                found = int((ids[row] >= 0).sum())
-                taken = min(found, int(torch.searchsorted(units[row], need)) + 1)
-                chosen[int(pending[row])] = (ids[row, :taken], language[row, :taken])
+                chosen[int(pending[row])] = (ids[row, : taken[row]], language[row, : taken[row]])
             pending = pending[~done]
             k, nprobe = min(searchable, 2 * k), 2 * nprobe
         return chosen
@@ -300,36 +310,69 @@ class HumanWindowIndex:
         language, by_score = language.gather(1, by_id).sort(dim=1, descending=True, stable=True)
         return ids.gather(1, by_score), language
 
-    def _rerank(self, texts: Tensor, language: Tensor, visual: Tensor, valid: Tensor, k: int) -> tuple[Tensor, ...]:
-        """Stage 2 for one query: the full score of every unit of ``texts``, top k.
+    @cached_property
+    def _frames_by_text(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Every frame grouped by text (CSR like the units: ``frames[offsets[u]:offsets[u+1]]`` are
+        text u's frames, ascending) and each frame's position in it. An episode has one text and
+        contiguous frames, so a window's frames are contiguous there too: the frame s steps before
+        frame i sits at ``position[i] - s``. Derived on first search (not saved with the index)."""
+        frames = torch.sort(self.frame_text, stable=True).indices
+        offsets = torch.cat([torch.zeros(1, dtype=torch.long), torch.bincount(self.frame_text, minlength=self.num_texts).cumsum(0)])
+        position = torch.empty_like(frames).scatter_(0, frames, torch.arange(len(frames)))
+        return frames, offsets, position
+
+    def _rerank(self, chosen: list[tuple[Tensor, Tensor]], visual: Tensor, valid: Tensor, k: int) -> tuple[Tensor, ...]:
+        """Stage 2 for a group of Q queries at once: the full score of every unit of each query's
+        shortlisted texts, top k per query.
+
+        Windows of one episode overlap, so a query's distinct frames are far fewer than its units
+        x T: the frames of its texts are gathered once (texts share no frame, so there is nothing
+        to deduplicate) and scored against its T steps with one matmul per query; each unit then
+        sums its window's entries of that table.
 
         Args:
-            texts, language: (m,) shortlisted texts and their language scores.
-            visual: (T, D_v) unit-norm query steps; valid: (T,) their mask.
+            chosen: per query, its shortlisted texts (m,) and their language scores (m,).
+            visual: (Q, T, D_v) unit-norm query steps; valid: (Q, T) their mask.
+        Returns:
+            (Q, k) frame indices, scores, language, visual and paired steps.
         """
+        q = len(chosen)
+        texts = torch.cat([texts for texts, _ in chosen])
+        texts_per_query = torch.tensor([len(texts) for texts, _ in chosen])
+        text_query = torch.arange(q).repeat_interleave(texts_per_query)
         starts = self.text_unit_offsets[texts]
         counts = self.text_unit_offsets[texts + 1] - starts
         units = self.units_by_text.index_select(0, _ragged_arange(starts, counts))  # (C,) last frames
-        unit_language = language.repeat_interleave(counts)
-        back = torch.arange(self.window)  # s: human frame i-s pairs with query step T-1-s
-        paired = (back <= self.step_in_episode[units][:, None]) & valid.flip(0)  # (C, T)
-        frames = units[:, None] - back  # (C, T)
-        # Windows of one episode overlap, so their distinct frames are far fewer than C * T:
-        # gather each once and score it against every query step in one matmul.
+        unit_language = torch.cat([language for _, language in chosen]).repeat_interleave(counts)
+        unit_query = text_query.repeat_interleave(counts)
+        # The frames of every shortlisted text, as rows of one table (F, D_v), grouped by query.
+        frames, frame_offsets, position = self._frames_by_text
+        frame_starts = frame_offsets[texts]
+        frame_counts = frame_offsets[texts + 1] - frame_starts
+        row_starts = frame_counts.cumsum(0) - frame_counts  # first row of each text in the table
         # (index_select: measured ~6x faster than fancy indexing on float16 rows.)
-        needed, row_of_pair = torch.unique(frames[paired], return_inverse=True)
-        rows = self.frame_visual.index_select(0, needed).float()  # (F, D_v)
-        step_cos = (rows @ visual.flip(0).T) / rows.norm(dim=1, keepdim=True).clamp(min=1e-12)  # (F, T)
-        unit_of_pair, step_of_pair = paired.nonzero(as_tuple=True)
-        unit_visual = torch.zeros(len(units)).index_add_(0, unit_of_pair, step_cos[row_of_pair, step_of_pair])
+        rows = self.frame_visual.index_select(0, frames[_ragged_arange(frame_starts, frame_counts)]).float()
+        per_query = torch.zeros(q, dtype=torch.long).index_add_(0, text_query, frame_counts).tolist()
+        steps = visual.flip(1)  # (Q, T, D_v): step s pairs with human frame i - s
+        step_cos = torch.cat([part @ steps[i].T for i, part in enumerate(rows.split(per_query))])  # (F, T)
+        step_cos /= rows.norm(dim=1, keepdim=True).clamp(min=1e-12)
+        back = torch.arange(self.window)
+        paired = (back <= self.step_in_episode[units][:, None]) & valid.flip(1)[unit_query]  # (C, T)
+        unit_row = position[units] - frame_starts.repeat_interleave(counts) + row_starts.repeat_interleave(counts)
+        window_rows = (unit_row[:, None] - back).clamp(min=0)  # (C, T); clamped entries are unpaired
+        unit_visual = (step_cos[window_rows, back] * paired).sum(1)
         paired_steps = paired.sum(1)
         if self.vis_sum_normalize:
             unit_visual = unit_visual / paired_steps.clamp(min=1)
         scores = unit_language + unit_visual
-        units, by_frame = units.sort()
-        top = scores[by_frame].sort(descending=True, stable=True).indices[:k]
-        pick = by_frame[top]
-        return units[top], scores[pick], unit_language[pick], unit_visual[pick], paired_steps[pick]
+        # Order by query, then score (descending), then frame: three stable sorts, last key first.
+        order = units.sort(stable=True).indices
+        order = order[scores[order].sort(descending=True, stable=True).indices]
+        order = order[unit_query[order].sort(stable=True).indices]
+        # Every query has at least k units (the shortlist holds max(shortlist, k), or all units).
+        first = torch.cat([torch.zeros(1, dtype=torch.long), torch.bincount(unit_query, minlength=q).cumsum(0)[:-1]])
+        pick = order[first[:, None] + torch.arange(k)]  # (Q, k)
+        return units[pick], scores[pick], unit_language[pick], unit_visual[pick], paired_steps[pick]
 
     # ------------------------------------------------------------------ save / load
     @cached_property

@@ -1,13 +1,14 @@
 """Stage 1 of retrieval: candidate human texts for a query text, exact or through faiss.
 
-Both backends answer ``candidates(queries (B, D_l), k, nprobe) -> (B, k) int64`` text ids (-1
-where fewer than k were found), over the *searchable* texts only (those with at least one
-retrieval unit). They only propose: :class:`~.search.HumanWindowIndex` re-scores the proposed
+Both backends answer ``candidates(queries (B, D_l), k, nprobe) -> ((B, k) int64, ceiling)``: text
+ids (-1 where fewer than k were found), over the *searchable* texts only (those with at least one
+retrieval unit), and either None or a (B,) bound on the score of every text not proposed. They only propose: :class:`~.search.HumanWindowIndex` re-scores the proposed
 texts itself and orders them, so both backends rank the texts they propose identically and break
 ties the same way.
 
-* :class:`ExactTexts`: one matmul against all U texts (torch). Exact top-k; among texts of equal
-  score the lower id is kept at the k-th place.
+* :class:`ExactTexts`: one matmul against the searchable texts (torch), in bf16 with a ceiling
+  where the CPU has bf16 matmuls, else in fp32: exact top-k, among texts of equal score the lower
+  id kept at the k-th place.
 * :class:`FaissTexts`: a faiss ``IndexIVFFlat`` over inner products (``faiss-cpu``, the extra
   ``lerobot_policy_arvrm[retrieval]``), approximate.
 
@@ -31,6 +32,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..precision import bf16_is_fast
+
 RETRIEVAL_EXTRA = "pip install 'lerobot_policy_arvrm[retrieval]'"
 # The text search of retrieval's first stage: "auto" picks one by corpus size (``search.resolve_backend``).
 BACKENDS = ("auto", "exact", "faiss")
@@ -38,6 +41,10 @@ FAISS_FILE = "texts.faiss"
 # faiss's k-means asks for at least 39 points per list; 40 keeps it quiet and training short.
 TRAIN_POINTS_PER_LIST = 40
 ADD_CHUNK = 65536
+# Bound on |bf16 score - fp32 score| for unit vectors: rounding both inputs to bf16 moves an inner
+# product by at most 2u + u^2 (u = 2^-8, Cauchy-Schwarz), rounding the result by u|s| <= u, and
+# oneDNN accumulates in fp32; 2^-6 covers all three with room.
+BF16_SCORE_ERROR = 2.0**-6
 
 
 def try_import_faiss():
@@ -62,28 +69,53 @@ def default_nlist(num_texts: int) -> int:
 
 
 class ExactTexts:
-    """Exact top-k over all texts: ``queries @ texts.T``."""
+    """Exact top-k over the searchable texts: one matmul ``queries @ texts.T``.
 
-    def __init__(self, text_embeddings: Tensor, searchable: Tensor):
-        self.text_embeddings = text_embeddings  # (U, D_l) float32, unit rows
-        # Texts without a unit can never be returned: -inf keeps them out of every top-k.
-        self.bias = None if bool(searchable.all()) else torch.where(searchable, 0.0, -math.inf)
+    Where bf16 matmuls are fast (``precision.bf16_is_fast``: AMX / AVX-512-BF16 here) the scan runs
+    in bf16, about 4x faster than fp32 on the benchmark's 100k texts, and only proposes: the caller
+    re-scores the proposals in fp32, and ``candidates`` also returns, per query, a ceiling on the
+    fp32 score of every text it did not propose (the k-th bf16 score plus ``BF16_SCORE_ERROR``). A
+    query whose last taken text does not clear the ceiling is widened, so the result is the exact
+    top of the fp32 ranking either way.
+    """
 
-    def candidates(self, queries: Tensor, k: int, nprobe: int) -> Tensor:
-        """queries (B, D_l) -> (B, k) text ids (``nprobe`` is faiss's; there is nothing to probe here)."""
-        scores = queries @ self.text_embeddings.T  # (B, U)
-        if self.bias is not None:
-            scores.add_(self.bias)
+    BF16_WIDEN = 2
+
+    def __init__(self, text_embeddings: Tensor, searchable: Tensor, bf16: bool | None = None):
+        # Texts without a unit can never be returned: they are left out of the matrix.
+        self.ids = torch.nonzero(searchable).squeeze(1)
+        self.bf16 = bf16_is_fast("cpu") if bf16 is None else bf16
+        matrix = text_embeddings[self.ids]
+        self.matrix = matrix.bfloat16() if self.bf16 else matrix  # (S, D_l), unit rows
+
+    @property
+    def size(self) -> int:
+        return len(self.ids)
+
+    def candidates(self, queries: Tensor, k: int, nprobe: int) -> tuple[Tensor, Tensor | None]:
+        """queries (B, D_l) unit rows -> (B, k') text ids and the (B,) ceiling on the score of the
+        texts left out (None: the ids are the exact fp32 top-k, k' = k). ``nprobe`` is faiss's.
+
+        In bf16 k' = ``BF16_WIDEN`` x k: on the benchmark's corpus (100k texts) the caller takes
+        about k/2 texts, and the ceiling at 2k clears them by 0.02 or more for every query, where
+        at k a third of the queries fell within the error bound and had to be scanned again."""
+        k = min(self.BF16_WIDEN * k if self.bf16 else k, self.size)
+        # (S, B) then transposed: about 2x faster than queries @ matrix.T at B = 8 (oneDNN).
+        scores = (self.matrix @ queries.to(self.matrix.dtype).T).T.contiguous()  # (B, S)
         # One more than asked: the (k+1)-th score is the best left out, so a tie across the k-th
         # place shows as the two being equal. topk leaves open which of equal scores it keeps;
         # there a stable sort of the row keeps the lowest ids, as the documented order says.
-        values, ids = scores.topk(min(k + 1, scores.shape[1]), dim=1)
+        values, rows = scores.topk(min(k + 1, scores.shape[1]), dim=1)
+        ceiling = None
         if values.shape[1] > k:
-            tied = values[:, k] == values[:, k - 1]
-            values, ids = values[:, :k], ids[:, :k]
-            if tied.any():
-                ids[tied] = scores[tied].sort(dim=1, descending=True, stable=True).indices[:, :k]
-        return torch.where(torch.isfinite(values), ids, -1)
+            if self.bf16:
+                ceiling = values[:, k].float() + BF16_SCORE_ERROR
+            else:
+                tied = values[:, k] == values[:, k - 1]
+                if tied.any():
+                    rows[tied] = scores[tied].sort(dim=1, descending=True, stable=True).indices[:, : k + 1]
+            rows = rows[:, :k]
+        return self.ids[rows], ceiling
 
     def is_exhaustive(self, nprobe: int) -> bool:
         return True
@@ -139,12 +171,13 @@ class FaissTexts:
     def nlist(self) -> int:
         return self.index.nlist
 
-    def candidates(self, queries: Tensor, k: int, nprobe: int) -> Tensor:
-        """queries (B, D_l) -> (B, k) text ids, -1 where the ``nprobe`` lists held fewer than k."""
+    def candidates(self, queries: Tensor, k: int, nprobe: int) -> tuple[Tensor, None]:
+        """queries (B, D_l) -> (B, k) text ids, -1 where the ``nprobe`` lists held fewer than k;
+        no ceiling (approximate: texts outside the probed lists are not bounded)."""
         faiss = import_faiss()
         params = faiss.SearchParametersIVF(nprobe=min(nprobe, self.nlist))
         _, ids = self.index.search(np.ascontiguousarray(queries.numpy()), k, params=params)
-        return torch.from_numpy(ids)
+        return torch.from_numpy(ids), None
 
     def is_exhaustive(self, nprobe: int) -> bool:
         return nprobe >= self.nlist
