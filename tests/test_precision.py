@@ -31,3 +31,29 @@ def test_auto_follows_the_hardware_and_explicit_settings_do_not(monkeypatch, has
 def test_unknown_precision_names_the_choices():
     with pytest.raises(ValueError, match="auto"):
         precision.resolve_precision("fp16", "cpu")
+
+
+def test_frozen_encoders_compute_in_the_configured_precision_and_return_float32():
+    from lerobot_arvrm.model.encoders import FrozenImageEncoder, FrozenTextEncoder
+
+    images = torch.rand(3, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    image = FrozenImageEncoder("offline:efficientnet_lite0", 64)
+    text = FrozenTextEncoder("offline:minilm")
+    tasks = ["pick up the red block", "open the drawer"]
+    out = {}
+    for setting in ("fp32", "bf16"):
+        image.precision = text.precision = setting
+        out[setting] = (*image(images), text._encode(tasks))
+    for fp32, bf16 in zip(out["fp32"], out["bf16"], strict=True):
+        assert bf16.dtype == torch.float32
+        assert not torch.equal(fp32, bf16)  # bf16 did run
+        cos = torch.nn.functional.cosine_similarity(fp32.flatten(0, -2), bf16.flatten(0, -2), dim=-1)
+        assert cos.min() > 0.99
+
+
+def test_policy_config_refuses_an_unknown_encoder_precision():
+    from lerobot_arvrm import ARVRMConfig
+
+    with pytest.raises(ValueError, match="frozen_encoder_precision"):
+        ARVRMConfig(frozen_encoder_precision="fp16")
+    assert ARVRMConfig().frozen_encoder_precision == "auto"

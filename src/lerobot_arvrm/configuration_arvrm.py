@@ -16,6 +16,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, KEYPOINT_FEATURE_SHAPE, NUM_HANDS
 from .retrieval.text_index import BACKENDS as RETRIEVAL_BACKENDS
+from .precision import PRECISIONS
 
 STAGES = ("pretrain", "finetune")
 # What stage 2 does with human clips: nothing (GR-1-style robot training), replay
@@ -61,6 +62,12 @@ class ARVRMConfig(PreTrainedConfig):
     image_encoder: str = "facebook/vit-mae-base"
     # Side of the square image fed to the image encoder (GR-1: 224, bicubic resize).
     image_encoder_size: int = 224
+    # What the frozen encoders compute in, at inference, in training and when the human feature
+    # store is built: "auto" (bf16 on CUDA and on CPUs with AMX or AVX-512-BF16, fp32 elsewhere,
+    # where bf16 is emulated and slower), "bf16" or "fp32". bf16 runs the encoders' matmuls under
+    # torch.autocast (weights stay fp32, outputs are fp32): MAE ViT-B/16 features keep a cosine of
+    # 0.9999+ to fp32 (benchmarks/results/bf16_encoders.md) at about half the CPU time.
+    frozen_encoder_precision: str = "auto"
     # Camera frames whose size differs from the dataset's are an error unless this is true,
     # in which case they are resized to the dataset's size first (e.g. a 480x480 env render
     # for a policy trained on 128x128 demos).
@@ -245,6 +252,7 @@ class ARVRMConfig(PreTrainedConfig):
             ("inference_head", INFERENCE_HEADS),
             ("retrieval_backend", RETRIEVAL_BACKENDS),
             ("ar_loss_steps", AR_LOSS_STEPS),
+            ("frozen_encoder_precision", PRECISIONS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")

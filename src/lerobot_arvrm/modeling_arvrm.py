@@ -61,8 +61,9 @@ class ARVRMPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self.text_encoder = FrozenTextEncoder(config.text_encoder)
-        self.image_encoder = FrozenImageEncoder(config.image_encoder, config.image_encoder_size)
+        precision = config.frozen_encoder_precision
+        self.text_encoder = FrozenTextEncoder(config.text_encoder, precision=precision)
+        self.image_encoder = FrozenImageEncoder(config.image_encoder, config.image_encoder_size, precision=precision)
         self.camera_keys = config.camera_keys
         robot = config.stage == "finetune"
         self.model = ARVRM(

@@ -57,11 +57,12 @@ from .text_index import BACKENDS, RETRIEVAL_EXTRA, ExactTexts, FaissTexts, try_i
 logger = logging.getLogger(__name__)
 
 # From benchmarks/results/retrieval.md (2 shared CPU cores; timings vary ~2x between runs there):
-# below this many texts the exact matmul costs at most ~8 ms per query at batch 64 (~17 ms at 8),
-# 1-2x what faiss at the default nprobe costs, and keeps the 10-20% of the top-2 windows that
-# faiss misses; at 500k faiss is 2-3x faster, and the exact cost keeps growing with U while
-# faiss's grows with about sqrt(U).
-FAISS_MIN_TEXTS = 500_000
+# exact search (bf16 scan) cost 2.5-4.8 ms per robot sample at 100k-250k texts and 9-13 ms at
+# 500k, where faiss at the default nprobe 64 cost 9-14 ms and kept only 0.85 of the top-2
+# windows; faiss reached recall 0.95 only at nprobe 256, at 63 ms. So exact search up to the
+# largest measured corpus and past it up to 1M texts (its cost grows with U, about 2.5 ms per
+# 100k texts, faiss's with about sqrt(U)).
+FAISS_MIN_TEXTS = 1_000_000
 FORMAT_VERSION = 1
 META_FILE = "index.json"
 DERIVED_ARRAYS = ("units_by_text", "text_unit_offsets", "step_in_episode")

@@ -133,6 +133,7 @@ class HumanFeatureStore:
             "image_encoder": image_encoder_spec,
             "image_encoder_size": image_encoder.image_size,
             "text_encoder": text_encoder_spec,
+            "encoder_dtype": str(image_encoder.compute_dtype),  # bf16 features differ from fp32 ones
         }
         digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
         base = Path(dataset.root) / "arvrm_features"
