@@ -12,6 +12,8 @@ Rows (same robot batches, same model size, one process):
 * the retrieval alone (search + gathering the windows from the store), per batch;
 * the reference for the store: producing the same windows without it, by decoding the human
   frames from the LeRobotDataset and running the frozen image encoder on them, per batch.
+* a profile of the AR step by phase: frozen encoder, retrieval search, gathering the windows,
+  the human branch's forward, the rest of the forward, backward, optimizer.
 
 Each row first runs its batches once (filling the frame-feature caches, as an epoch of training
 does), then times REPEATS more passes and keeps the fastest. Forward + backward + AdamW step;
@@ -130,6 +132,62 @@ def time_retrieval(policy, batches, args) -> tuple[float, float]:
     return retrieval / len(batches), without_store / len(batches)
 
 
+class PhaseTimer:
+    """Seconds spent inside wrapped callables, by phase (wrappers on the instances only)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def wrap(self, owner, name: str, phase: str) -> None:
+        fn = getattr(owner, name)
+
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[phase] = self.seconds.get(phase, 0.0) + time.perf_counter() - start
+
+        setattr(owner, name, timed)
+
+
+def profile_ar_step(policy, batches) -> dict:
+    """Milliseconds per stage-2 AR step by phase (after a warm-up pass that fills the caches):
+    frozen encoder (robot frames, cache lookups included), retrieval search, gathering the
+    windows from the store, the human branch's forward (``human_window``: keypoint tokens,
+    resampler, transformer over J windows), the rest of the forward (robot window, heads,
+    analogical map, losses), backward, optimizer step."""
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+
+    def step(batch, timer=None):
+        start = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        forward = time.perf_counter()
+        optimizer.zero_grad()
+        loss.backward()
+        backward = time.perf_counter()
+        optimizer.step()
+        if timer is not None:
+            for phase, seconds in (("forward", forward - start), ("backward", backward - forward),
+                                   ("optimizer (zero_grad + AdamW step)", time.perf_counter() - backward)):  # fmt: skip
+                timer.seconds[phase] = timer.seconds.get(phase, 0.0) + seconds
+
+    for batch in batches:
+        step(batch)  # warm-up: caches, store and index
+    timer = PhaseTimer()
+    source = policy.human_source()
+    timer.wrap(policy, "_encode_frames", "frozen image encoder")
+    timer.wrap(source.index, "search", "retrieval search")
+    timer.wrap(source.store, "windows", "gather windows from the store")
+    timer.wrap(policy.model, "human_window", "human branch forward")
+    for batch in batches:
+        step(batch, timer)
+    ms = {phase: 1e3 * seconds / len(batches) for phase, seconds in timer.seconds.items()}
+    inner = ("frozen image encoder", "retrieval search", "gather windows from the store", "human branch forward")
+    ms["rest of the forward"] = ms["forward"] - sum(ms.get(p, 0.0) for p in inner)
+    return ms
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--robot-repo-id", default="local/arvrm_demo")
@@ -160,6 +218,7 @@ def main() -> None:
         rows[branch] = throughput(time_training(policy, batches), batches, args)
         print(branch, rows[branch], flush=True)
         if branch == "ar":
+            rows["ar_step_profile_ms"] = profile_ar_step(policy, batches)
             rows["retrieval_s_per_batch"], rows["decode_encode_s_per_batch"] = time_retrieval(policy, batches, args)
             attached = [{**b, **policy.retrieve_human_windows(b).to_batch()} for b in batches]
             rows[ATTACHED] = throughput(time_training(make_policy(branch, meta, args), attached), batches, args)
@@ -181,6 +240,16 @@ def main() -> None:
         f"{rows['retrieval_s_per_batch'] * 1000:.1f} ms per batch.",
         f"The same windows without the store (decode the human frames + frozen image encoder): "
         f"{rows['decode_encode_s_per_batch'] * 1000:.0f} ms per batch.",
+        "",
+        "## Profile of a stage-2 AR step (ms per step, mean over a pass after a warm-up pass)",
+        "",
+        "| phase | ms |",
+        "|---|---:|",
+        *(f"| {phase} | {ms:.1f} |" for phase, ms in rows["ar_step_profile_ms"].items()),
+        "",
+        "forward = frozen image encoder + retrieval search + gather + human branch forward + rest of the forward.",
+        "",
+        f"Load average (1, 5, 15 min) at the end: {[round(x, 2) for x in os.getloadavg()]}.",
         "",
     ]
     RESULTS.mkdir(exist_ok=True)
