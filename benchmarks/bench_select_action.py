@@ -4,8 +4,19 @@ For each configuration and history length h = 1..H, one control step is timed wi
   * cached:    ``policy.select_action`` (encodes only the new frames; past steps' tokens are kept),
   * re-encode: ``policy.predict_window`` over the same h steps (what GR-1's reference does each step:
                all h frames of every camera through the frozen encoder again).
-Peak memory is the resident-set growth above the loaded model while the steps run (sampled by a
-psutil thread every millisecond), per variant, each in its own subprocess.
+Both variants are timed in one process, alternating repeat by repeat: timed in separate processes
+minutes apart (as this script did before), they saw different loads on a shared machine, which is
+how the committed results once showed the first step after reset() at 1,200 ms cached against
+586 ms re-encoded, though at h = 1 both run the same computation (encode the step's frames, one
+transformer pass over one step). Peak memory is the resident-set growth above the loaded model
+while the steps run (sampled by a psutil thread every millisecond), per variant, each in its own
+subprocess.
+
+For the paper configuration, at a full window, it also times side by side: the cached step, its
+parts (the frozen encoder on the new frames; one transformer pass over the window's cached
+tokens), GR-1's computation in fp32 (``predict_window`` with fp32 encoders: all 2 x 10 frames
+re-encoded) and an independent fp32 ViT-MAE over the same 20 frames. The encoders run in the
+config's ``frozen_encoder_precision`` ("auto": bf16 on this CPU's AMX) unless named fp32.
 
 Configurations:
   paper: GR-1/AR-VRM sizes: d=384, 12 layers, 2 cameras (static + gripper), MAE ViT-B/16 at 224.
@@ -85,15 +96,12 @@ class PeakRSS:
         return (self.peak - self.base) / 2**20
 
 
-def run_variant(config_name: str, variant: str, repeats: int, workdir: Path) -> dict:
-    """Runs in a subprocess: time one control step at each history length."""
+def batches(policy):
+    """Makers of one control step's batch and of a window of h steps' batch."""
     import torch
 
-    torch.manual_seed(0)
-    policy = build_policy(config_name, workdir)
     cameras = policy.camera_keys
     shape = policy.config.image_features[cameras[0]].shape
-    horizon = policy.config.history_length
     task = ["pick up the red block and place it in the drawer"]
 
     def step_batch():
@@ -106,53 +114,149 @@ def run_variant(config_name: str, variant: str, repeats: int, workdir: Path) -> 
         batch.update({cam: torch.rand(1, h, *shape) for cam in cameras})
         return batch
 
+    return step_batch, window_batch
+
+
+def time_cached(policy, step_batch, h: int) -> float:
+    """ms of the h-th select_action after reset() (the h-1 before it untimed)."""
+    policy.reset()
+    for _ in range(h - 1):
+        policy.select_action(step_batch())
+    batch = step_batch()
+    start = time.perf_counter()
+    policy.select_action(batch)
+    return (time.perf_counter() - start) * 1e3
+
+
+def time_call(fn, *args) -> float:
+    start = time.perf_counter()
+    fn(*args)
+    return (time.perf_counter() - start) * 1e3
+
+
+def median(times: list[float]) -> float:
+    return sorted(times)[len(times) // 2]
+
+
+def run_timing(config_name: str, repeats: int, workdir: Path) -> dict:
+    """Runs in a subprocess: both variants at each history length, interleaved repeat by repeat
+    (on a shared machine, variants timed minutes apart see different loads)."""
+    import torch
+
+    torch.manual_seed(0)
+    policy = build_policy(config_name, workdir)
+    step_batch, window_batch = batches(policy)
     policy.select_action(step_batch())  # warm-up (text cache, allocator)
-    latency_ms = {}
-    with PeakRSS() as mem:
-        for h in range(1, horizon + 1):
-            times = []
-            for _ in range(repeats):
-                if variant == "cached":
-                    policy.reset()
-                    for _ in range(h - 1):
-                        policy.select_action(step_batch())
-                    batch = step_batch()
-                    start = time.perf_counter()
-                    policy.select_action(batch)
-                else:
-                    batch = window_batch(h)
-                    start = time.perf_counter()
-                    policy.predict_window(batch)
-                times.append((time.perf_counter() - start) * 1e3)
-            latency_ms[h] = sorted(times)[len(times) // 2]
-    return {
+    policy.predict_window(window_batch(1))
+    latency = {"cached": {}, "re-encode": {}}
+    for h in range(1, policy.config.history_length + 1):
+        times = {"cached": [], "re-encode": []}
+        for _ in range(repeats):
+            times["cached"].append(time_cached(policy, step_batch, h))
+            batch = window_batch(h)
+            times["re-encode"].append(time_call(policy.predict_window, batch))
+        for variant, t in times.items():
+            latency[variant][h] = median(t)
+    out = {
         "config": config_name,
-        "variant": variant,
-        "cameras": len(cameras),
+        "cameras": len(policy.camera_keys),
         "trainable_params": sum(p.numel() for p in policy.model.parameters()),
-        "latency_ms": latency_ms,
-        "peak_rss_growth_mib": mem.growth_mib,
+        "encoder_dtype": str(policy.image_encoder.compute_dtype),
+        "latency_ms": latency,
         "threads": torch.get_num_threads(),
     }
+    if config_name == "paper":
+        out["full_window"] = full_window(policy, step_batch, window_batch, repeats, workdir)
+    return out
 
 
-def table(results: list[dict]) -> str:
+def full_window(policy, step_batch, window_batch, repeats: int, workdir: Path) -> dict:
+    """At a full window (h = history_length), interleaved: the cached step; its parts (the
+    encoder on the new frames, one transformer pass over the window); GR-1's computation in fp32
+    (``predict_window`` re-encoding all h steps' frames with fp32 encoders); and an independent
+    fp32 ViT-MAE over the same frames (the encoder floor of that reference)."""
+    import torch
+    from transformers import ViTMAEModel
+
+    h = policy.config.history_length
+    precision = policy.image_encoder.precision
+    mae = ViTMAEModel.from_pretrained(workdir / "vit_mae_base_random").eval()
+    frames = torch.rand(h * len(policy.camera_keys), 3, 224, 224)
+    new_frames = policy._camera_frames(step_batch(), has_time=False)
+    lang = policy._language(step_batch())
+    policy.reset()
+    for _ in range(h):
+        policy.select_action(step_batch())
+    window = torch.stack(policy._window_of(policy._history), dim=1)
+    valid = torch.ones(window.shape[:2], dtype=torch.bool)
+
+    def fp32_reencode(batch):
+        policy.image_encoder.precision = "fp32"
+        try:
+            policy.predict_window(batch)
+        finally:
+            policy.image_encoder.precision = precision
+
+    rows = {"cached step": [], "encoder on the new frames": [], "transformer pass over the window": [],
+            "fp32 re-encode (GR-1)": [], "independent fp32 ViT-MAE": []}  # fmt: skip
+    with torch.no_grad():
+        for _ in range(repeats):
+            rows["cached step"].append(time_cached(policy, step_batch, h))
+            rows["encoder on the new frames"].append(time_call(policy._encode_frames, new_frames))
+            rows["transformer pass over the window"].append(time_call(policy.model.act, lang, window, valid))
+            rows["fp32 re-encode (GR-1)"].append(time_call(fp32_reencode, window_batch(h)))
+            rows["independent fp32 ViT-MAE"].append(time_call(lambda: mae(pixel_values=frames)))
+    return {"history": h, "encoder_precision": precision, "ms": {k: median(v) for k, v in rows.items()}}
+
+
+def run_memory(config_name: str, variant: str, workdir: Path) -> dict:
+    """Runs in a subprocess: peak RSS growth of one variant over h = 1..H."""
+    import torch
+
+    torch.manual_seed(0)
+    policy = build_policy(config_name, workdir)
+    step_batch, window_batch = batches(policy)
+    policy.select_action(step_batch())
+    with PeakRSS() as mem:
+        for h in range(1, policy.config.history_length + 1):
+            if variant == "cached":
+                time_cached(policy, step_batch, h)
+            else:
+                policy.predict_window(window_batch(h))
+    return {"config": config_name, "variant": variant, "peak_rss_growth_mib": mem.growth_mib}
+
+
+def table(results: list[dict], memory: list[dict]) -> str:
     lines = []
-    for config_name in dict.fromkeys(r["config"] for r in results):
-        rows = {r["variant"]: r for r in results if r["config"] == config_name}
-        cached, full = rows["cached"], rows["re-encode"]
+    for r in results:
+        cached, full = r["latency_ms"]["cached"], r["latency_ms"]["re-encode"]
+        rss = {m["variant"]: m["peak_rss_growth_mib"] for m in memory if m["config"] == r["config"]}
         lines.append(
-            f"\n### {config_name}: {cached['cameras']} camera(s), {cached['trainable_params'] / 1e6:.2f}M trainable "
-            f"parameters, {cached['threads']} threads"
+            f"\n### {r['config']}: {r['cameras']} camera(s), {r['trainable_params'] / 1e6:.2f}M trainable "
+            f"parameters, {r['threads']} threads, encoders in {r['encoder_dtype'].replace('torch.', '')}"
         )
         lines.append("| history h | cached ms/step | re-encode ms/step | speed-up |")
         lines.append("|---:|---:|---:|---:|")
-        for h, t_cached in cached["latency_ms"].items():
-            t_full = full["latency_ms"][h]
-            lines.append(f"| {h} | {t_cached:.1f} | {t_full:.1f} | {t_full / t_cached:.2f}x |")
-        lines.append(
-            f"| peak RSS growth | {cached['peak_rss_growth_mib']:.0f} MiB | {full['peak_rss_growth_mib']:.0f} MiB | |"
-        )
+        for h, t_cached in cached.items():
+            lines.append(f"| {h} | {t_cached:.1f} | {full[h]:.1f} | {full[h] / t_cached:.2f}x |")
+        lines.append(f"| peak RSS growth | {rss['cached']:.0f} MiB | {rss['re-encode']:.0f} MiB | |")
+        if "full_window" in r:
+            fw = r["full_window"]
+            ms = fw["ms"]
+            parts = ms["encoder on the new frames"] + ms["transformer pass over the window"]
+            lines += [
+                "",
+                f"Full window (h = {fw['history']}), encoders in precision {fw['encoder_precision']!r}, interleaved:",
+                "",
+                "| computation | ms |",
+                "|---|---:|",
+                *(f"| {name} | {value:.1f} |" for name, value in ms.items()),
+                "",
+                f"Cached step vs GR-1's fp32 re-encode: {ms['fp32 re-encode (GR-1)'] / ms['cached step']:.1f}x faster; "
+                f"vs the independent fp32 ViT-MAE over the same {2 * fw['history']} frames: "
+                f"{ms['independent fp32 ViT-MAE'] / ms['cached step']:.1f}x. Cached step / (encoder on the new frames + "
+                f"one transformer pass): {ms['cached step'] / parts:.2f}x.",
+            ]
     return "\n".join(lines)
 
 
@@ -166,24 +270,30 @@ def main():
 
     if args._child:
         config_name, variant, workdir = args._child
-        print(json.dumps(run_variant(config_name, variant, args.repeats, Path(workdir))))
+        if variant == "timing":
+            print(json.dumps(run_timing(config_name, args.repeats, Path(workdir))))
+        else:
+            print(json.dumps(run_memory(config_name, variant, Path(workdir))))
         return
 
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    results = []
+    load_start = os.getloadavg()
+    results, memory = [], []
     with tempfile.TemporaryDirectory() as workdir:
         for config_name in args.configs:
-            for variant in ("cached", "re-encode"):
+            for variant in ("timing", "cached", "re-encode"):
                 print(f"running {config_name} / {variant} ...", file=sys.stderr, flush=True)
                 out = subprocess.run(
                     [sys.executable, __file__, "--repeats", str(args.repeats), "--_child", config_name, variant, workdir],
                     capture_output=True, text=True, check=True,
                 ).stdout
-                results.append(json.loads(out.strip().splitlines()[-1]))
-    report = table(results)
+                (results if variant == "timing" else memory).append(json.loads(out.strip().splitlines()[-1]))
+    report = table(results, memory)
+    report += f"\n\nLoad average (1, 5, 15 min) at the start: {[round(x, 2) for x in load_start]}, at the end: "
+    report += f"{[round(x, 2) for x in os.getloadavg()]}."
     print(report)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "select_action.json").write_text(json.dumps(results, indent=2))
+    (args.out / "select_action.json").write_text(json.dumps({"timing": results, "memory": memory}, indent=2))
     (args.out / "select_action.md").write_text(report + "\n")
 
 
