@@ -77,6 +77,16 @@ def test_store_is_built_once_and_reused(human_root, encoders, tiny_vit_dir, monk
     assert again.directory == first.directory
 
 
+def test_features_of_another_encoder_precision_get_their_own_store(human_root, tiny_vit_dir):
+    text = FrozenTextEncoder("offline:minilm")
+    stores = {}
+    for precision in ("fp32", "bf16"):
+        image = FrozenImageEncoder(tiny_vit_dir, IMAGE_SIZE, precision=precision)
+        stores[precision] = build(human_root, (text, image), tiny_vit_dir)
+    assert stores["fp32"].directory != stores["bf16"].directory
+    assert stores["bf16"].spec["encoder_dtype"] == "torch.bfloat16"
+
+
 def test_a_killed_build_resumes_from_its_finished_chunks(human_root, encoders, tiny_vit_dir, monkeypatch, tmp_path):
     monkeypatch.setattr(store_module, "CHUNK_FRAMES", 5)
     real_encode = store_module._encode_chunk
