@@ -85,7 +85,7 @@ class ExactTexts:
         # Texts without a unit can never be returned: they are left out of the matrix.
         self.ids = torch.nonzero(searchable).squeeze(1)
         self.bf16 = bf16_is_fast("cpu") if bf16 is None else bf16
-        matrix = text_embeddings[self.ids]
+        matrix = text_embeddings if len(self.ids) == len(text_embeddings) else text_embeddings[self.ids]
         self.matrix = matrix.bfloat16() if self.bf16 else matrix  # (S, D_l), unit rows
 
     @property
