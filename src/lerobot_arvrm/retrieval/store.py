@@ -143,6 +143,7 @@ class HumanFeatureStore:
             "image_encoder_size": image_encoder.image_size,
             "text_encoder": text_encoder_spec,
             "content": _content_digest(Path(dataset.root), _task_strings(dataset)),
+            "encoder_dtype": str(image_encoder.compute_dtype),  # bf16 features differ from fp32 ones
         }
         digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
         base = Path(dataset.root) / "arvrm_features"

@@ -1,0 +1,59 @@
+"""The bf16 choice: "auto" is bf16 on CUDA and on CPUs with bf16 matmul instructions, else fp32."""
+
+import pytest
+import torch
+
+from lerobot_arvrm import precision
+
+
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [("fpu avx512f amx_bf16 amx_tile", True), ("fpu avx512f avx512_bf16", True), ("fpu avx2 avx512f", False)],
+)
+def test_cpu_bf16_is_read_from_the_cpuinfo_flags(tmp_path, flags, expected):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(f"processor\t: 0\nflags\t\t: {flags}\n")
+    assert precision.cpu_has_bf16(str(cpuinfo)) is expected
+
+
+def test_no_cpuinfo_means_no_bf16(tmp_path):
+    assert precision.cpu_has_bf16(str(tmp_path / "missing")) is False
+
+
+@pytest.mark.parametrize("has_bf16", [False, True])
+def test_auto_follows_the_hardware_and_explicit_settings_do_not(monkeypatch, has_bf16):
+    monkeypatch.setattr(precision, "cpu_has_bf16", lambda: has_bf16)
+    assert precision.resolve_precision("auto", "cpu") == (torch.bfloat16 if has_bf16 else torch.float32)
+    assert precision.resolve_precision("bf16", "cpu") == torch.bfloat16
+    assert precision.resolve_precision("fp32", "cpu") == torch.float32
+
+
+def test_unknown_precision_names_the_choices():
+    with pytest.raises(ValueError, match="auto"):
+        precision.resolve_precision("fp16", "cpu")
+
+
+def test_frozen_encoders_compute_in_the_configured_precision_and_return_float32():
+    from lerobot_arvrm.model.encoders import FrozenImageEncoder, FrozenTextEncoder
+
+    images = torch.rand(3, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    image = FrozenImageEncoder("offline:efficientnet_lite0", 64)
+    text = FrozenTextEncoder("offline:minilm")
+    tasks = ["pick up the red block", "open the drawer"]
+    out = {}
+    for setting in ("fp32", "bf16"):
+        image.precision = text.precision = setting
+        out[setting] = (*image(images), text._encode(tasks))
+    for fp32, bf16 in zip(out["fp32"], out["bf16"], strict=True):
+        assert bf16.dtype == torch.float32
+        assert not torch.equal(fp32, bf16)  # bf16 did run
+        cos = torch.nn.functional.cosine_similarity(fp32.flatten(0, -2), bf16.flatten(0, -2), dim=-1)
+        assert cos.min() > 0.99
+
+
+def test_policy_config_refuses_an_unknown_encoder_precision():
+    from lerobot_arvrm import ARVRMConfig
+
+    with pytest.raises(ValueError, match="frozen_encoder_precision"):
+        ARVRMConfig(frozen_encoder_precision="fp16")
+    assert ARVRMConfig().frozen_encoder_precision == "auto"
