@@ -100,7 +100,7 @@ def write_report(out: Path, results: dict[str, dict], checkpoint: Path, robot: P
         "",
         "Human windows retrieved for the first full window of each robot task:",
         "",
-        *(f"![retrieval]({path.name})\n" for path in sorted(report.glob("retrieval_*.png"))),
+        *(f"![retrieval]({path.name})\n" for path in sorted(report.glob("retrieval_*.png"), key=_sample_of)),
         "Wall time per step (minutes): " + ", ".join(f"{k} {v / 60:.1f}" for k, v in timings.items()),
         "",
     ]
@@ -108,6 +108,11 @@ def write_report(out: Path, results: dict[str, dict], checkpoint: Path, robot: P
     path.write_text("\n".join(lines))
     (report / "eval_info.json").write_text(json.dumps(results, indent=2))
     return path
+
+
+def _sample_of(picture: Path) -> int:
+    """The robot sample of an ``arvrm-pictures`` retrieval figure, ``retrieval_<sample>.png``."""
+    return int(picture.stem.removeprefix("retrieval_"))
 
 
 def main(argv: list[str] | None = None) -> None:
