@@ -18,6 +18,7 @@ from lerobot.envs.configs import EnvConfig  # noqa: E402
 from lerobot.envs.factory import make_env  # noqa: E402
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation  # noqa: E402
 
+from lerobot_arvrm.envs.episode_caps import default_episode_cap  # noqa: E402
 from lerobot_arvrm.envs.metaworld_env import ArvrmMetaworldEnvConfig, expand_metaworld_tasks  # noqa: E402
 
 
@@ -98,7 +99,7 @@ def test_observations_match_lerobot_format():
         assert obs["pixels"].shape == (1, 128, 128, 3) and obs["pixels"].dtype == np.uint8
         assert obs["agent_pos"].shape == (1, 4)
         assert list(vec.call("task_description")) == ["Reach a goal position"]
-        assert vec.call("_max_episode_steps")[0] == 500
+        assert vec.call("_max_episode_steps")[0] == default_episode_cap("reach-v3")
         assert vec.single_action_space.shape == (4,) and vec.single_action_space.dtype == np.float32
         assert float(vec.single_action_space.low.min()) == -1 and float(vec.single_action_space.high.max()) == 1
         batch = preprocess_observation(obs)

@@ -19,6 +19,9 @@ from pathlib import Path
 from .config_files import config_path
 
 SMALL_CPU_CONFIG = config_path("arvrm_small_cpu")
+# Episodes of a task evaluated side by side: one policy call acts for all of them
+# (benchmarks/results/eval_speed.md measures the speed-up on a 2-core CPU).
+EVAL_BATCH_SIZE = 10
 _LOG_LINE = re.compile(r"step:(\S+) .*?loss:(\S+)(.*)")
 _METRIC = re.compile(r"(\w+):(-?[\d.]+(?:e-?\d+)?)")
 
@@ -58,9 +61,11 @@ def train(
     train_dir: Path,
     steps: int,
     args: list[str],
-    config: Path = SMALL_CPU_CONFIG,
+    config: Path | None = SMALL_CPU_CONFIG,
 ) -> Path:
     """``lerobot-train --config_path=config <args>`` into ``train_dir``, resumed if interrupted.
+
+    ``config`` None trains from ``args`` alone (a LeRobot policy with ``--policy.type=...``).
 
     Returns the last checkpoint's ``pretrained_model`` directory. The output is logged to
     ``train_dir/../<name>.log`` (outside ``train_dir``, which lerobot-train wants to create).
@@ -73,7 +78,7 @@ def train(
         shutil.rmtree(train_dir, ignore_errors=True)  # a run killed before its first checkpoint
         log.unlink(missing_ok=True)
         run(
-            [bin_path("lerobot-train"), f"--config_path={config}", f"--output_dir={train_dir}", f"--steps={steps}",
+            [bin_path("lerobot-train"), *([f"--config_path={config}"] if config else []), f"--output_dir={train_dir}", f"--steps={steps}",
              f"--save_freq={max(1, steps // 4)}", *args],
             log,
         )  # fmt: skip
@@ -84,12 +89,23 @@ def train(
 
 
 def evaluate(
-    checkpoint: Path, eval_dir: Path, tasks: str, episodes: int, resolution: int, seed: int = 1000, reuse: bool = False
+    checkpoint: Path,
+    eval_dir: Path,
+    tasks: str,
+    episodes: int,
+    resolution: int,
+    seed: int = 1000,
+    reuse: bool = False,
+    batch_size: int = EVAL_BATCH_SIZE,
+    episode_length: int | None = None,
 ) -> dict:
     """``lerobot-eval`` on ``arvrm_metaworld``; returns its eval_info.json.
 
-    With ``reuse``, an eval_info.json written after the checkpoint was saved is returned as it
-    is (a rerun of a long experiment does not evaluate finished rows again).
+    ``batch_size`` episodes of a task run side by side (``--eval.batch_size``, at most
+    ``episodes``); ``episode_length`` None keeps each task's expert-derived episode cap
+    (``envs/episode_caps.py``), 500 gives Meta-World's full episodes. With ``reuse``, an
+    eval_info.json written after the checkpoint was saved is returned as it is (a rerun of a
+    long experiment does not evaluate finished rows again).
     """
     info = eval_dir / "eval_info.json"
     if reuse and info.is_file() and info.stat().st_mtime > (checkpoint / "model.safetensors").stat().st_mtime:
@@ -99,8 +115,9 @@ def evaluate(
     run([
         bin_path("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
         f"--env.observation_height={resolution}", f"--env.observation_width={resolution}",
-        f"--eval.n_episodes={episodes}", "--eval.batch_size=1", "--policy.device=cpu", f"--seed={seed}",
-        f"--output_dir={eval_dir}",
+        f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}", "--policy.device=cpu",
+        f"--seed={seed}", f"--output_dir={eval_dir}",
+        *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),
     ])  # fmt: skip
     return json.loads((eval_dir / "eval_info.json").read_text())
 

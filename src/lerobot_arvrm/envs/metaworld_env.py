@@ -13,6 +13,11 @@ says ``pixels/top`` (or ``top``). ``lerobot-eval --eval.recording=true`` names t
 dataset's features after these keys, which must not contain ``/``, and finds a camera's frames
 under ``pixels``; with LeRobot's name it stops ("Feature names should not contain '/'").
 
+Episodes end at a per-task step cap (``episode_length``, below) instead of always at Meta-World's
+500 steps, and each sub-env of a batch stops simulating once its episode has ended (LeRobot's
+``FreezeAfterEpisodeEnd``; ``lerobot-eval`` keeps stepping finished sub-envs until the whole batch is
+done and ignores those steps), so ``--eval.batch_size=N`` costs what its episodes need.
+
 And one evaluation option, off by default: ``instruction_set=paraphrase`` replaces each task's
 instruction (``task_description``) by held-out paraphrases (``lerobot_arvrm.envs.paraphrases``) for
 the "unseen instruction" evaluation.
@@ -23,7 +28,7 @@ mapped by ``features_map`` to ``observation.image`` / ``observation.state``), th
 ``task_description`` text (``lerobot.envs.metaworld.TASK_DESCRIPTIONS``, except for the one task
 whose text LeRobot shares with another, ``paraphrases.TRAINING_OVERRIDES``, and unless
 ``instruction_set=paraphrase``), ``info["is_success"]``,
-termination on success, 500-step episodes (``_max_episode_steps``), seeded object positions
+termination on success, seeded object positions
 (``reset(seed=...)``), the ``Box(-1, 1, (4,), float32)`` action space and the vector-env layout
 ``{task_group: {task_id: VectorEnv}}``.
 
@@ -127,9 +132,11 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
     * ``task``: Meta-World task string: ``reach-v3`` (``metaworld-`` prefix allowed), a difficulty
       group ``easy``/``medium``/``hard``/``very_hard``, ``mt10``, ``mt50``, or a comma list of these.
     * ``fps``: 80, LeRobot's Meta-World fps (also the fps used for eval videos and datasets).
-    * ``episode_length``: informational only; like LeRobot's env, episodes are always Meta-World's
-      fixed 500 steps (``_max_episode_steps``). The default is therefore 500 (LeRobot says 400 but
-      does not use it either).
+    * ``episode_length``: the step cap of every episode (1..500), or ``None`` (default) for each
+      task's own cap: twice the 95th percentile of its scripted expert's successful episode
+      lengths (``episode_caps``). An episode that reaches its cap is truncated, and
+      ``_max_episode_steps`` (which ``lerobot-eval``'s rollout reads as its step limit) is the cap.
+      LeRobot's ``metaworld`` env ignores this field (always 500 steps); ``500`` here gives the same.
     * ``obs_type``: ``pixels_agent_pos`` (image + 4-d state, the default) or ``pixels``.
     * ``render_mode``: ``rgb_array`` (the only mode).
     * ``multitask_eval``: kept from LeRobot's config (unused there as well).
@@ -150,7 +157,7 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
 
     task: str = "reach-v3"
     fps: int = 80
-    episode_length: int = 500
+    episode_length: int | None = None
     obs_type: str = "pixels_agent_pos"
     render_mode: str = "rgb_array"
     multitask_eval: bool = True
@@ -165,6 +172,11 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
             raise ValueError(
                 f"--env.instruction_set={self.instruction_set!r} is not valid; use one of "
                 f"{', '.join(INSTRUCTION_SETS)} (train: LeRobot's instructions, paraphrase: held-out ones)."
+            )
+        if self.episode_length is not None and not 1 <= self.episode_length <= 500:
+            raise ValueError(
+                f"--env.episode_length={self.episode_length} must be in 1..500 (Meta-World ends every episode at "
+                "500 steps), or null for each task's expert-derived cap."
             )
         if self.observation_height <= 0 or self.observation_width <= 0:
             raise ValueError(
@@ -190,15 +202,22 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
             "instruction_set": self.instruction_set,
         }
 
+    def episode_cap(self, task: str) -> int:
+        """The step cap of ``task``'s episodes: ``episode_length``, else the task's expert-derived cap."""
+        from .episode_caps import default_episode_cap
+
+        return self.episode_length if self.episode_length is not None else default_episode_cap(task)
+
     def create_envs(self, n_envs: int, use_async_envs: bool = False):
         """``{task_group: {task_id: VectorEnv}}`` of ``n_envs`` envs per task, as LeRobot's.
 
         This mirrors ``lerobot.envs.metaworld.create_metaworld_envs`` (same grouping, task ids,
         Sync/lazy-Async vector envs), which cannot be called directly because it hard-codes its env
-        class in the env factories.
+        class in the env factories. Each sub-env has its task's episode cap and is wrapped in
+        LeRobot's ``FreezeAfterEpisodeEnd``.
         """
         import gymnasium as gym
-        from lerobot.envs.utils import _LazyAsyncVectorEnv
+        from lerobot.envs.utils import _LazyAsyncVectorEnv, freeze_after_episode_end
 
         from .metaworld_sim import ArvrmMetaworldGymEnv
 
@@ -220,8 +239,11 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
         for group, tasks in groups.items():
             out[group] = {}
             for tid, task_name in enumerate(tasks):
+                cap = self.episode_cap(task_name)
                 fns = [
-                    (lambda tn=task_name: ArvrmMetaworldGymEnv(task=tn, **gym_kwargs))
+                    freeze_after_episode_end(
+                        lambda tn=task_name, cap=cap: ArvrmMetaworldGymEnv(task=tn, max_episode_steps=cap, **gym_kwargs)
+                    )
                     for _ in range(n_envs)
                 ]
                 if is_async:

@@ -10,7 +10,11 @@ default so that the env behaves exactly like LeRobot's:
 * ``last_raw_obs``: the full 39-d Meta-World state vector behind the latest observation (what the
   scripted experts in ``metaworld.policies`` need; LeRobot only exposes its first 4 entries).
 
-One addition for evaluation, also off by default (``instruction_set="train"``):
+Two additions for evaluation, both off by default (Meta-World's 500 steps, ``instruction_set="train"``):
+
+* ``max_episode_steps``: the episode is truncated (``truncated=True``) after that many steps, and
+  ``_max_episode_steps`` (the step limit ``lerobot-eval``'s rollout reads) says the same. The
+  config ``--env.type=arvrm_metaworld`` passes each task's cap (``episode_caps``).
 
 * ``instruction_set="paraphrase"`` replaces ``task_description`` (LeRobot's instruction, which
   ``lerobot-eval`` feeds the policy as ``task``) by a held-out paraphrase from
@@ -53,6 +57,7 @@ def _build_class():
             instruction_set: ``train`` (``paraphrases.training_instruction``: LeRobot's
                 ``task_description`` unless two tasks share it) or ``paraphrase`` (a held-out
                 paraphrase chosen from the reset seed).
+            max_episode_steps: truncate episodes after this many steps (1..500; Meta-World: 500).
         """
 
         def __init__(
@@ -66,7 +71,13 @@ def _build_class():
             shadows: bool = False,
             reset_on_success: bool = True,
             instruction_set: str = "train",
+            max_episode_steps: int = 500,
         ):
+            if not 1 <= int(max_episode_steps) <= 500:
+                raise ValueError(
+                    f"max_episode_steps={max_episode_steps} (--env.episode_length of --env.type=arvrm_metaworld) "
+                    "must be in 1..500: Meta-World itself ends every episode at 500 steps."
+                )
             if instruction_set not in INSTRUCTION_SETS:
                 raise ValueError(
                     f"instruction_set={instruction_set!r} is not one of {INSTRUCTION_SETS} "
@@ -87,6 +98,9 @@ def _build_class():
             self.last_raw_obs: np.ndarray | None = None
             self._in_step = False
             self.instruction_set = instruction_set
+            self._last_frame: np.ndarray | None = None
+            self._max_episode_steps = int(max_episode_steps)
+            self._elapsed_steps = 0
             # Replace LeRobot's text right away: a paraphrase run must never show a training
             # instruction, and LeRobot's text is not distinct for every task.
             if instruction_set == "paraphrase":
@@ -124,19 +138,31 @@ def _build_class():
                     f"Meta-World rendered {img.shape}, expected "
                     f"{(self.observation_height, self.observation_width, 3)}"
                 )
+            self._last_frame = img
             return obs
+
+        def render(self):
+            # The observation's frame is this scene from the same camera at the same size (the
+            # visualization size is the observation size): lerobot-eval's video callback calls
+            # render() after every step, which would otherwise render each frame twice.
+            if self._last_frame is None:
+                return super().render()
+            return self._last_frame.copy()
 
         def step(self, action):
             self._in_step = True
+            self._elapsed_steps += 1
             try:
-                return super().step(action)
+                obs, reward, terminated, truncated, info = super().step(action)
             finally:
                 self._in_step = False
+            return obs, reward, terminated, truncated or self._elapsed_steps >= self._max_episode_steps, info
 
         def reset(self, seed: int | None = None, **kwargs):
             if self._in_step and not self.reset_on_success:
                 # LeRobot's step() calls self.reset() on success and ignores its return value.
                 return None
+            self._elapsed_steps = 0
             if self.instruction_set == "paraphrase" and seed is not None:
                 self.task_description = paraphrase_for_seed(self.task, seed)
             return super().reset(seed=seed, **kwargs)
