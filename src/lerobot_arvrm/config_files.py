@@ -1,7 +1,8 @@
 """``arvrm-config``: the path of a ``--config_path`` file that ships inside the package.
 
 The JSON configs live in the package (``lerobot_arvrm/configs/policy/*.json`` for
-``lerobot-train``, ``lerobot_arvrm/configs/env/*.json`` for ``lerobot-eval``), so a wheel install has
+``lerobot-train``, ``lerobot_arvrm/configs/env/*.json`` for ``lerobot-eval``,
+``lerobot_arvrm/configs/experiment/*.json`` for ``arvrm-experiment``), so a wheel install has
 them too; a source checkout links them at its root as ``configs/``. LeRobot's ``--config_path``
 takes a file path, so::
 
@@ -18,7 +19,7 @@ from pathlib import Path
 
 __all__ = ["config_names", "config_path", "main"]
 
-KINDS = ("policy", "env")
+KINDS = ("policy", "env", "experiment")
 
 
 def _configs_dir() -> Path:

@@ -1,0 +1,151 @@
+"""arvrm-experiment: the intervals against hand-computed values, resuming after a kill, the held-out split."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lerobot_arvrm import stats
+from lerobot_arvrm.experiment import ExperimentConfig, Row, cell_path, run_cells, split_episodes, summarize
+
+
+def test_wilson_by_hand():
+    # 3 of 10: p = 0.3, z = 1.96; centre (0.3 + z^2/20) / (1 + z^2/10), half-width
+    # z sqrt(0.3 * 0.7 / 10 + z^2 / 400) / (1 + z^2/10)
+    z = 1.959963984540054
+    centre = (0.3 + z * z / 20) / (1 + z * z / 10)
+    half = z * math.sqrt(0.021 + z * z / 400) / (1 + z * z / 10)
+    assert stats.wilson(3, 10) == pytest.approx((centre - half, centre + half))
+    assert stats.wilson(3, 10) == pytest.approx((0.1078, 0.6032), abs=1e-4)  # the textbook value
+    assert stats.wilson(0, 25)[0] == pytest.approx(0.0, abs=1e-12) and stats.wilson(25, 25)[1] == pytest.approx(1.0)
+
+
+def test_bootstrap_by_hand():
+    same = [[[1, 0, 1, 0]], [[1, 0, 1, 0]]]  # two seeds, one task
+    mean, low, high = stats.bootstrap_mean([[[1.0] * 5]] * 3)
+    assert (mean, low, high) == (1.0, 1.0, 1.0)  # nothing varies: a zero-width interval
+    assert stats.bootstrap_paired_difference(same, same) == (0.0, 0.0, 0.0)  # paired: identical rows cancel
+    # A row one success ahead on every cell: the paired difference is the same in every draw.
+    base = [[[1, 0, 0, 0]], [[0, 1, 0, 0]]]
+    ahead = [[[1, 1, 0, 0]], [[1, 1, 0, 0]]]
+    point, low, high = stats.bootstrap_paired_difference(ahead, base)
+    assert point == pytest.approx(0.25) and low <= 0.25 <= high
+    # Two seeds at 0.25 and 0.75 success: the row mean is 0.5, the interval inside [0, 1].
+    point, low, high = stats.bootstrap_mean([[[1, 0, 0, 0]], [[1, 1, 1, 0]]])
+    assert point == 0.5 and 0 <= low < 0.5 < high <= 1
+
+
+def test_detectable_difference_by_hand():
+    # 0.5 vs 0.6 at alpha 0.05 and 80% power needs n = (1.96 sqrt(2 * 0.55 * 0.45) + 0.8416 sqrt(0.25 + 0.24))^2
+    # / 0.1^2 = 387.3 episodes per group (the textbook sample size); with 388 the detectable gap is 0.1.
+    assert stats.detectable_difference(0.5, 388) == pytest.approx(0.1, abs=1e-3)
+    assert math.isnan(stats.detectable_difference(0.5, 3))  # too few episodes for any difference
+
+
+def _cfg(tmp_path, **kw):
+    rows = [Row("no pretraining"), Row("full AR-VRM")]
+    return ExperimentConfig(tasks="a-v3,b-v3", rows=rows, seeds=[0, 1], eval_episodes=4, results=tmp_path / "res", **kw)
+
+
+def fake_cell(cfg, row, seed, task):
+    # Deterministic: "full AR-VRM" succeeds on one more episode than the baseline in every cell.
+    k = 1 + (row.name == "full AR-VRM") + (task == "b-v3")
+    return {"successes": [i < k for i in range(cfg.eval_episodes)], "heldout_mse": [0.1 * (1 + seed), 0.2]}
+
+
+def test_summary_matches_hand_values(tmp_path):
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_cell)
+    result = summarize(cfg)
+    base, full = result["rows"]["no pretraining"], result["rows"]["full AR-VRM"]
+    # Baseline: cells 1/4 (a) and 2/4 (b) for both seeds -> mean 3/8; full AR-VRM: 2/4 and 3/4 -> 5/8.
+    assert base["success"][0] == pytest.approx(3 / 8) and full["success"][0] == pytest.approx(5 / 8)
+    assert base["cells"]["seed0/a-v3"] == pytest.approx([1, 4, *stats.wilson(1, 4)])
+    # Paired by eval seed: full AR-VRM succeeds wherever the baseline does, so no draw is negative.
+    point, low, high = full["difference_to_baseline"]
+    assert point == pytest.approx(0.25) and 0 <= low < 0.25 < high <= 0.5
+    assert base["heldout_mse"][0] == pytest.approx(np.mean([0.1, 0.2, 0.1, 0.2, 0.2, 0.2, 0.2, 0.2]))
+    assert result["detectable_difference"] == pytest.approx(stats.detectable_difference(3 / 8, 16))
+    assert (cfg.results / "success.png").stat().st_size > 0 and "full AR-VRM" in (cfg.results / "table.md").read_text()
+
+
+def test_resumes_after_kill_without_running_a_finished_cell_again(tmp_path):
+    log = tmp_path / "calls.log"
+    script = tmp_path / "run.py"
+    script.write_text(textwrap.dedent(f"""
+        import sys, time
+        from pathlib import Path
+        from lerobot_arvrm.experiment import ExperimentConfig, Row, run_cells
+
+        def cell(cfg, row, seed, task):
+            with open({str(log)!r}, "a") as f:
+                f.write(f"start {{row.name}}/{{seed}}/{{task}}\\n")
+            time.sleep(float(sys.argv[1]))
+            with open({str(log)!r}, "a") as f:
+                f.write(f"end {{row.name}}/{{seed}}/{{task}}\\n")
+            return {{"successes": [True, False, True, False], "heldout_mse": [0.5]}}
+
+        cfg = ExperimentConfig(tasks="a-v3,b-v3", rows=[Row("no pretraining"), Row("full AR-VRM")], seeds=[0, 1],
+                               eval_episodes=4, results=Path({str(tmp_path / "res")!r}))
+        run_cells(cfg, cell)
+    """))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen([sys.executable, str(script), "0.4"], env=env)
+    deadline = time.time() + 60
+    while len(list((tmp_path / "res").rglob("*.json"))) < 3 and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = len(list((tmp_path / "res").rglob("*.json")))
+    assert 3 <= done_before < 8
+    subprocess.run([sys.executable, str(script), "0"], env=env, check=True)
+    lines = log.read_text().splitlines()
+    ends = [line.split(" ", 1)[1] for line in lines if line.startswith("end")]
+    starts = [line.split(" ", 1)[1] for line in lines if line.startswith("start")]
+    assert sorted(ends) == sorted(set(ends)) and len(ends) == 8  # every cell finished exactly once
+    assert len(starts) - len(set(starts)) <= 1  # only the cell in flight at the kill started again
+    assert len(list((tmp_path / "res").rglob("*.json"))) == 8
+
+
+def test_split_keeps_heldout_episodes_out_of_training():
+    by_task = {"task a": [0, 1, 2, 3, 4], "task b": [5, 6, 7, 8, 9]}
+    train, held = split_episodes(by_task, demos=3, heldout=2)
+    assert train == [0, 1, 2, 5, 6, 7] and held == [3, 4, 8, 9]
+    with pytest.raises(ValueError, match="demos \\+ heldout"):
+        split_episodes(by_task, demos=4, heldout=2)
+
+
+def test_heldout_mse_reads_only_heldout_episodes(tmp_path):
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_arvrm.experiment import action_mse_by_episode
+
+    features = {"observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+                "action": {"dtype": "float32", "shape": (4,), "names": None}}  # fmt: skip
+    ds = LeRobotDataset.create(repo_id="local/heldout", fps=10, features=features, root=tmp_path / "ds", use_videos=False)
+    for ep in range(6):
+        for _ in range(3):
+            ds.add_frame({"observation.state": np.full(4, ep, np.float32), "action": np.full(4, ep, np.float32),
+                          "task": "task a" if ep < 3 else "task b"})  # fmt: skip
+        ds.save_episode()
+    ds.finalize()
+    train, held = split_episodes({"task a": [0, 1, 2], "task b": [3, 4, 5]}, demos=2, heldout=1)
+    seen = []
+
+    class Policy:  # acts 0: the MSE of an episode is its action value squared
+        def predict_action_chunk(self, batch):
+            seen.extend(batch["observation.state"][:, 0].tolist())
+            return torch.zeros(len(batch["action"]), 1, 4)
+
+    mse = action_mse_by_episode(Policy(), lambda b: b, LeRobotDataset("local/heldout", root=tmp_path / "ds", episodes=held))
+    assert set(seen) == {2.0, 5.0} and not set(seen) & set(map(float, train))
+    assert mse == pytest.approx({2: 4.0, 5: 25.0})
