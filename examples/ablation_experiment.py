@@ -18,6 +18,9 @@ The paper's second table (keypoint / VLM parameters frozen or trainable) is the 
 
     .venv/bin/python examples/ablation_experiment.py --out outputs/ablation
 
+(one training seed, no intervals: ``arvrm-experiment`` runs the same rows over seeds and tasks with
+confidence intervals, ``docs/evaluation.md``.)
+
 writes ``<out>/results.md`` (success table, per task, with the number of eval episodes),
 ``results.json`` and ``loss_curves.png``. Data and the stage-1 checkpoint come from the demo's
 steps (``lerobot_arvrm.demo``) with the demo's defaults, under ``<out>``; every step resumes if
@@ -31,16 +34,16 @@ import time
 from pathlib import Path
 
 from lerobot_arvrm.demo import collect_robot_dataset, finetune, make_human_dataset, pretrain
+from lerobot_arvrm.experiment import ladder_rows
 from lerobot_arvrm.pipeline import SMALL_CPU_CONFIG, evaluate, parse_train_log, plot_losses, success_table
 
 
 def variants(stage1: Path) -> dict[str, list[str]]:
-    init = f"--policy.stage1_checkpoint={stage1}"
+    # The rows of arvrm-experiment's ladder (which adds seeds, intervals and LeRobot's ACT).
     return {
-        "no pretraining": ["--policy.human_branch=none"],
-        "pretraining only": [init, "--policy.human_branch=none"],
-        "+ retrieval (replay)": [init, "--policy.human_branch=replay", "--policy.freeze_keypoint_modules=false"],
-        "full AR-VRM": [init, "--policy.human_branch=ar"],
+        row.name: [flag.replace("{stage1}", str(stage1)) for flag in row.flags]
+        for row in ladder_rows()
+        if row.policy == "arvrm"
     }
 
 

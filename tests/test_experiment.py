@@ -149,3 +149,16 @@ def test_heldout_mse_reads_only_heldout_episodes(tmp_path):
     mse = action_mse_by_episode(Policy(), lambda b: b, LeRobotDataset("local/heldout", root=tmp_path / "ds", episodes=held))
     assert set(seen) == {2.0, 5.0} and not set(seen) & set(map(float, train))
     assert mse == pytest.approx({2: 4.0, 5: 25.0})
+
+
+def test_cli_reads_the_shipped_configs_and_refuses_a_missing_baseline():
+    import draccus
+
+    from lerobot_arvrm.config_files import config_path
+    from lerobot_arvrm.experiment import main
+
+    ladder = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('ladder')}"])
+    assert [r.name for r in ladder.rows] == ["no pretraining", "pretraining only", "+ retrieval (replay)", "full AR-VRM", "ACT"]
+    assert len(ladder.seeds) >= 3 and ladder.eval_episodes >= 25
+    with pytest.raises(SystemExit, match="baseline='no pretraining'"):
+        main([f"--config_path={config_path('smoke')}", "--baseline=no pretraining", "--rows=[]"])

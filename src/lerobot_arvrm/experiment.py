@@ -35,7 +35,7 @@ import draccus
 from . import stats
 from .resumable import atomic_write_json
 
-__all__ = ["ExperimentConfig", "Row", "cell_path", "main", "run_cells", "split_episodes", "summarize"]
+__all__ = ["ExperimentConfig", "Row", "cell_path", "ladder_rows", "main", "run_cells", "split_episodes", "summarize"]
 
 
 @dataclass
@@ -48,7 +48,8 @@ class Row:
     """``arvrm`` (the small CPU config) or a LeRobot policy type trained with its defaults (``act``)."""
 
 
-def _ladder() -> list[Row]:
+def ladder_rows() -> list[Row]:
+    """The paper's ablation ladder and LeRobot's ACT on the same data and step budget."""
     init = "--policy.stage1_checkpoint={stage1}"
     return [
         Row("no pretraining", ["--policy.human_branch=none"]),
@@ -63,7 +64,7 @@ def _ladder() -> list[Row]:
 class ExperimentConfig:
     tasks: str = "button-press-topdown-v3,drawer-open-v3,drawer-close-v3,door-open-v3"
     """Meta-World tasks (comma list); every row trains one policy on all of them."""
-    rows: list[Row] = field(default_factory=_ladder)
+    rows: list[Row] = field(default_factory=ladder_rows)
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """Training seeds (``lerobot-train --seed``)."""
     eval_episodes: int = 25
@@ -234,7 +235,7 @@ def real_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str) -> dict:
     eval_dir = cfg.out.resolve() / "eval" / f"{_slug(row.name)}_seed{seed}_{task}"
     info = evaluate(checkpoint, eval_dir, task, cfg.eval_episodes, cfg.resolution, cfg.eval_seed, batch_size=cfg.eval_batch_size)
     return {
-        "successes": [bool(ep["success"]) for ep in info["per_episode"]],
+        "successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
         "heldout_episodes": task_held,
         "heldout_mse": [mse[e] for e in task_held],
     }
@@ -347,19 +348,16 @@ def _plot(rows: dict, path: Path, n_row: int) -> None:
     plt.close(fig)
 
 
-@draccus.wrap()
-def _main(cfg: ExperimentConfig) -> None:
+def main(argv: list[str] | None = None) -> None:
+    """``arvrm-experiment [--config_path=FILE] [--field=value ...]``: run the unfinished cells, write the table."""
+    cfg = draccus.parse(ExperimentConfig, args=argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
     names = [r.name for r in cfg.rows]
     if len(set(names)) != len(names) or cfg.baseline not in names:
-        raise SystemExit(f"rows {names}: names must be distinct and include baseline={cfg.baseline!r}")
+        raise SystemExit(f"rows {names}: names must be distinct and include baseline={cfg.baseline!r} (--baseline)")
     run_cells(cfg, real_cell)
     print((cfg.results / "table.md").read_text() if summarize(cfg)["rows"] else "no finished row yet")
-
-
-def main() -> None:
-    _main()
 
 
 if __name__ == "__main__":
