@@ -162,3 +162,11 @@ def test_cli_reads_the_shipped_configs_and_refuses_a_missing_baseline():
     assert len(ladder.seeds) >= 3 and ladder.eval_episodes >= 25
     with pytest.raises(SystemExit, match="baseline='no pretraining'"):
         main([f"--config_path={config_path('smoke')}", "--baseline=no pretraining", "--rows=[]"])
+
+
+def test_cells_of_another_budget_are_refused(tmp_path):
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_cell)
+    cfg.steps += 1
+    with pytest.raises(SystemExit, match="--results"):
+        run_cells(cfg, fake_cell)

@@ -99,6 +99,15 @@ def cell_path(results: Path, row: str, seed: int, task: str) -> Path:
 
 CellFn = Callable[[ExperimentConfig, Row, int, str], dict]
 
+# The settings a cell's result depends on (besides its row, seed and task): a cell file made with
+# other values is refused, so a continued run never mixes cells of two budgets.
+_CELL_SETTINGS = ("eval_episodes", "eval_seed", "demos", "heldout", "steps", "batch_size", "pretrain_steps",
+                  "human_variants", "resolution")  # fmt: skip
+
+
+def _settings(cfg: ExperimentConfig, row: Row) -> dict:
+    return {"row_flags": row.flags, "policy": row.policy, **{k: getattr(cfg, k) for k in _CELL_SETTINGS}}
+
 
 def run_cells(cfg: ExperimentConfig, cell_fn: CellFn) -> list[Path]:
     """Every (row, seed, task) cell without a result file, in order; returns all cell files.
@@ -114,12 +123,18 @@ def run_cells(cfg: ExperimentConfig, cell_fn: CellFn) -> list[Path]:
                 path = cell_path(cfg.results, row.name, seed, task)
                 paths.append(path)
                 if path.is_file():
+                    made_with = json.loads(path.read_text()).get("settings")
+                    if made_with != _settings(cfg, row):
+                        raise SystemExit(
+                            f"{path} was made with {made_with}, this run has {_settings(cfg, row)}; use another "
+                            "--results directory or delete the cell files to rerun them."
+                        )
                     continue
                 result = cell_fn(cfg, row, seed, task)
                 if len(result["successes"]) != cfg.eval_episodes:
                     raise RuntimeError(f"cell {row.name}/seed{seed}/{task}: {len(result['successes'])} episodes, expected {cfg.eval_episodes}")
                 path.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_json(path, {"row": row.name, "seed": seed, "task": task, "eval_seed": cfg.eval_seed, **result})
+                atomic_write_json(path, {"row": row.name, "seed": seed, "task": task, "settings": _settings(cfg, row), **result})
                 print(f"cell done: {path}", flush=True)
     return paths
 
