@@ -1,4 +1,6 @@
-"""The main job's helpers: lerobot-train log parsing, the success table, the loss plot."""
+"""The main job's helpers: lerobot-train log parsing, the success table, the loss plot, the eval command."""
+
+from pathlib import Path
 
 from lerobot_arvrm.pipeline import parse_train_log, plot_losses, success_table
 
@@ -38,3 +40,24 @@ def test_loss_plot_is_written(tmp_path):
     log.write_text(LOG)
     plot_losses({"AR": parse_train_log(log)}, tmp_path / "loss.png", ("l_state", "l_ar", "l_kpt"))
     assert (tmp_path / "loss.png").stat().st_size > 5000
+
+
+def test_evaluate_batches_episodes_and_passes_the_episode_cap(tmp_path, monkeypatch):
+    import json
+
+    from lerobot_arvrm import pipeline
+
+    commands = []
+
+    def fake_run(cmd, log=None):
+        commands.append(cmd)
+        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
+        out.mkdir(parents=True)
+        (out / "eval_info.json").write_text(json.dumps({"overall": {}}))
+
+    monkeypatch.setattr(pipeline, "run", fake_run)
+    pipeline.evaluate(tmp_path / "ckpt", tmp_path / "a", "reach-v3", episodes=25, resolution=64)
+    pipeline.evaluate(tmp_path / "ckpt", tmp_path / "b", "reach-v3", episodes=3, resolution=64, episode_length=500)
+    assert f"--eval.batch_size={pipeline.EVAL_BATCH_SIZE}" in commands[0]
+    assert not any(a.startswith("--env.episode_length") for a in commands[0])  # the task's own cap
+    assert "--eval.batch_size=3" in commands[1] and "--env.episode_length=500" in commands[1]
