@@ -61,3 +61,4 @@ def test_evaluate_batches_episodes_and_passes_the_episode_cap(tmp_path, monkeypa
     assert f"--eval.batch_size={pipeline.EVAL_BATCH_SIZE}" in commands[0]
     assert not any(a.startswith("--env.episode_length") for a in commands[0])  # the task's own cap
     assert "--eval.batch_size=3" in commands[1] and "--env.episode_length=500" in commands[1]
+    assert all("--eval.use_async_envs=false" in c for c in commands)

@@ -20,7 +20,8 @@ from .config_files import config_path
 
 SMALL_CPU_CONFIG = config_path("arvrm_small_cpu")
 # Episodes of a task evaluated side by side: one policy call acts for all of them
-# (benchmarks/results/eval_speed.md measures the speed-up on a 2-core CPU).
+# (benchmarks/results/eval_speed.md measures the speed-up on a 2-core CPU). In this process
+# (--eval.use_async_envs=false): a subprocess per env costs more to start than it saves on 2 cores.
 EVAL_BATCH_SIZE = 10
 _LOG_LINE = re.compile(r"step:(\S+) .*?loss:(\S+)(.*)")
 _METRIC = re.compile(r"(\w+):(-?[\d.]+(?:e-?\d+)?)")
@@ -115,7 +116,8 @@ def evaluate(
     run([
         bin_path("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
         f"--env.observation_height={resolution}", f"--env.observation_width={resolution}",
-        f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}", "--policy.device=cpu",
+        f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}",
+        "--eval.use_async_envs=false", "--policy.device=cpu",
         f"--seed={seed}", f"--output_dir={eval_dir}",
         *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),
     ])  # fmt: skip

@@ -1,0 +1,132 @@
+"""Evaluation speed on Meta-World: today's ``lerobot-eval --eval.batch_size=1`` vs batched and capped.
+
+Runs LeRobot's own ``lerobot-eval`` entry point (``eval_main``, with the CLI arguments below) in
+this process, once per path, on the same checkpoint, tasks and eval seeds, one after the other:
+
+* ``batch 1, 500 steps``: ``--eval.batch_size=1 --env.episode_length=500``, the demo's old
+  evaluation (every failed episode runs Meta-World's 500 steps);
+* ``batch N, task caps``: ``--eval.batch_size=N`` and each task's expert-derived episode cap
+  (``arvrm_metaworld``'s default).
+
+Both with ``--eval.use_async_envs=false`` (LeRobot's default is one subprocess per env of a batch:
+on this 2-core CPU each subprocess's start costs more than it saves, and the step counter below
+only sees envs in this process).
+
+It reports the wall time, the env steps run with the policy in the loop (calls of the env's own
+``step``; the sub-envs of a batch whose episode ended are frozen and not stepped), env steps/s,
+episodes/s and the success rate of each path.
+
+    python benchmarks/bench_eval_speed.py --checkpoint outputs/.../pretrained_model \
+        --tasks button-press-topdown-v3,drawer-open-v3 --episodes 4 --batch-size 4
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episode_length: int | None, seed: int) -> dict:
+    """One ``lerobot-eval`` run in this process; wall time, env steps and its eval_info."""
+    from lerobot.scripts import lerobot_eval
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    from lerobot_arvrm.envs import metaworld_sim
+
+    register_third_party_plugins()
+    env_cls = metaworld_sim.ArvrmMetaworldGymEnv
+    steps = [0]
+    original_step = env_cls.step
+
+    def counted_step(self, action):  # the benchmark's counter: lerobot-eval reports no episode lengths
+        steps[0] += 1
+        return original_step(self, action)
+
+    out = Path(tempfile.mkdtemp(prefix="bench_eval_"))
+    argv = [
+        "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
+        f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}", "--eval.use_async_envs=false", "--policy.device=cpu",
+        f"--seed={seed}", f"--output_dir={out / 'eval'}",
+        *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),
+    ]  # fmt: skip
+    env_cls.step = counted_step
+    saved_argv, sys.argv = sys.argv, argv
+    start = time.perf_counter()
+    try:
+        lerobot_eval.eval_main()
+    finally:
+        sys.argv = saved_argv
+        env_cls.step = original_step
+    wall = time.perf_counter() - start
+    info = json.loads((out / "eval" / "eval_info.json").read_text())
+    return {
+        "argv": argv[1:],
+        "wall_s": wall,
+        "env_steps": steps[0],
+        "env_steps_per_s": steps[0] / wall,
+        "episodes_per_s": info["overall"]["n_episodes"] / wall,
+        "success_pc": info["overall"]["pc_success"],
+        "per_task_success_pc": {t["task_group"]: 100.0 * sum(t["metrics"]["successes"]) / len(t["metrics"]["successes"]) for t in info["per_task"]},
+        "n_episodes": info["overall"]["n_episodes"],
+    }
+
+
+def uptime() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory")
+    parser.add_argument("--tasks", default="button-press-topdown-v3,drawer-open-v3")
+    parser.add_argument("--episodes", type=int, default=4, help="per task, the same seeds for both paths")
+    parser.add_argument("--batch-size", type=int, default=4, help="the new path's --eval.batch_size")
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results")
+    args = parser.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    paths = {"batch 1, 500 steps": (1, 500), f"batch {args.batch_size}, task caps": (args.batch_size, None)}
+    results = {}
+    for name, (batch, length) in paths.items():
+        before = uptime()
+        results[name] = run_path(args.checkpoint, args.tasks, args.episodes, batch, length, args.seed)
+        results[name]["uptime_before"], results[name]["uptime_after"] = before, uptime()
+    base, new = results.values()
+    lines = [
+        "# Meta-World evaluation speed: batch 1 and 500 steps vs batched with per-task episode caps",
+        "",
+        f"`benchmarks/bench_eval_speed.py --checkpoint {args.checkpoint.name} --tasks {args.tasks} --episodes "
+        f"{args.episodes} --batch-size {args.batch_size}`: LeRobot's `lerobot-eval` (`eval_main`) in one process, "
+        "one path after the other, same checkpoint and eval seeds, CPU.",
+        "",
+        "| path | wall s | env steps | env steps/s | episodes/s | success | load before / after |",
+        "|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for name, r in results.items():
+        load = lambda u: u.split("load average:")[-1].strip()  # noqa: E731
+        lines.append(
+            f"| {name} | {r['wall_s']:.0f} | {r['env_steps']} | {r['env_steps_per_s']:.1f} | {r['episodes_per_s']:.3f} | "
+            f"{r['success_pc']:.1f}% of {r['n_episodes']} | {load(r['uptime_before'])} / {load(r['uptime_after'])} |"
+        )
+    lines += [
+        "",
+        f"Speed-up: env steps/s x{new['env_steps_per_s'] / base['env_steps_per_s']:.2f}, "
+        f"episodes/s x{new['episodes_per_s'] / base['episodes_per_s']:.2f}.",
+        "Per task success: " + "; ".join(f"{n}: {r['per_task_success_pc']}" for n, r in results.items()),
+        "",
+    ]
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "eval_speed.md").write_text("\n".join(lines))
+    (args.out / "eval_speed.json").write_text(json.dumps({"args": vars(args), "paths": results}, indent=2, default=str))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
