@@ -1,6 +1,5 @@
 """arvrm-experiment: the intervals against hand-computed values, resuming after a kill, the held-out split."""
 
-import json
 import math
 import os
 import signal
@@ -8,13 +7,12 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from lerobot_arvrm import stats
-from lerobot_arvrm.experiment import ExperimentConfig, Row, cell_path, run_cells, split_episodes, summarize
+from lerobot_arvrm.experiment import ExperimentConfig, Row, run_cells, split_episodes, summarize
 
 
 def test_wilson_by_hand():

@@ -5,7 +5,6 @@ human hands are often missing, and a padded step or a missing hand must neither 
 dilute the mean. ``reduction="none"`` keeps the batch axis (LeRobot's per-sample losses).
 """
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor
 
