@@ -161,8 +161,9 @@ class ARVRMConfig(PreTrainedConfig):
     num_retrieved: int = 2
     # Retrieval's first stage keeps the human windows of the best-matching texts until at least
     # this many are shortlisted; the second stage re-ranks them by the full score.
-    # 1000 is the paper's ~0.1% of Ego4D; for a corpus of fewer windows than this, language
-    # barely counts (a warning says so) and a tenth of the windows is what the demo uses.
+    # 1000 is the paper's ~0.1% of Ego4D. With the paper's visual sum
+    # (retrieval_vis_sum_normalize=false) and a corpus of fewer windows than this, language barely
+    # counts (a warning says so); the demo passes a tenth of the windows.
     retrieval_shortlist: int = 1000
     # Text search of the first stage: "exact", "faiss" (approximate; extra `retrieval`), or
     # "auto" (faiss for large corpora, exact otherwise).
