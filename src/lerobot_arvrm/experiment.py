@@ -65,22 +65,29 @@ class ExperimentConfig:
     tasks: str = "button-press-topdown-v3,drawer-open-v3,drawer-close-v3,door-open-v3"
     """Meta-World tasks (comma list); every row trains one policy on all of them."""
     rows: list[Row] = field(default_factory=ladder_rows)
+    """The rows compared (default: ``ladder_rows``, the paper's ablation ladder and ACT)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """Training seeds (``lerobot-train --seed``)."""
     eval_episodes: int = 25
     """Eval episodes per task per seed; eval seeds ``eval_seed ..`` are the same for every row."""
     eval_seed: int = 1000
+    """First eval seed (lerobot-eval's default)."""
     demos: int = 10
     """Training demonstrations per task."""
     heldout: int = 2
     """Demonstrations per task kept out of training, for the held-out action MSE."""
     steps: int = 600
+    """Training steps of every row (stage 2 for the AR-VRM rows)."""
     batch_size: int = 8
+    """Training batch size of every row."""
     pretrain_steps: int = 300
+    """Stage-1 steps of the one keypoint-pretrained checkpoint the pretrained rows start from."""
     human_variants: int = 3
     """Human-corpus videos per task (the demo's generator)."""
     resolution: int = 128
+    """Camera resolution of the collected demonstrations and of evaluation."""
     eval_batch_size: int = 25
+    """Episodes evaluated side by side (``lerobot-eval --eval.batch_size``)."""
     baseline: str = "no pretraining"
     """The row every other row is compared with (paired difference)."""
     out: Path = Path("outputs/experiment")
