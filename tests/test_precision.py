@@ -57,3 +57,32 @@ def test_policy_config_refuses_an_unknown_encoder_precision():
     with pytest.raises(ValueError, match="frozen_encoder_precision"):
         ARVRMConfig(frozen_encoder_precision="fp16")
     assert ARVRMConfig().frozen_encoder_precision == "auto"
+
+
+def test_the_bf16_weight_copy_computes_what_autocast_computes_and_leaves_fp32_unrounded():
+    # The frozen encoders run bf16 from a copy with bf16 matmul weights (autocast would cast the
+    # frozen fp32 weights again at every call); results must equal autocast over the fp32 model,
+    # bit for bit, and "fp32" afterwards must still run the unrounded weights.
+    from lerobot_arvrm.model.encoders import FrozenImageEncoder, FrozenTextEncoder
+
+    images = torch.rand(2, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    image, text = FrozenImageEncoder("offline:efficientnet_lite0", 64), FrozenTextEncoder("offline:minilm")
+    tasks = ["open the drawer", "press the button"]
+    state_before = {k: v.clone() for k, v in image.state_dict().items()}
+    image.precision = text.precision = "fp32"
+    fp32 = (*image(images), text._encode(tasks))
+    image.precision = text.precision = "bf16"
+    copied = (*image(images), text._encode(tasks))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        fmap = image.backbone.forward_features((image.resize(images) - image.mean) / image.std).float()
+        autocast_text = text.model(**text.tokenizer(tasks, padding=True, return_tensors="pt"))
+    assert torch.equal(copied[1], fmap.flatten(2).transpose(1, 2))
+    mask = text.tokenizer(tasks, padding=True, return_tensors="pt")["attention_mask"].unsqueeze(-1).float()
+    pooled = (autocast_text.last_hidden_state.float() * mask).sum(1) / mask.sum(1)
+    assert torch.allclose(copied[2], torch.nn.functional.normalize(pooled, dim=-1), atol=0, rtol=0)
+    image.precision = text.precision = "fp32"
+    for before, after in zip(fp32, (*image(images), text._encode(tasks)), strict=True):
+        assert torch.equal(before, after)
+    assert image.state_dict().keys() == state_before.keys()
+    assert all(torch.equal(v, state_before[k]) and v.dtype == state_before[k].dtype for k, v in image.state_dict().items())
+    assert {v.dtype for v in image.backbone.parameters()} == {torch.float32}

@@ -9,11 +9,15 @@ the CLIP text embedding before its projection).
 Image: ``images: (N, 3, H, W) in [0, 1]  ->  cls (N, D_img), patches (N, P, D_img)``.
 
 Both compute in ``precision`` (``ARVRMConfig.frozen_encoder_precision``: "auto" is bf16 where the
-device has fast bf16 matmuls, see ``precision.py``) under ``torch.autocast``, which keeps the fp32
-weights and runs matmuls and convolutions in bf16 (normalisations and softmax stay fp32); outputs
-are always float32.
+device has fast bf16 matmuls, see ``precision.py``) under ``torch.autocast``, which runs matmuls and
+convolutions in bf16 (normalisations and softmax stay fp32); outputs are always float32. In bf16
+they run a copy of the model whose matmul and convolution weights are stored in bf16
+(:class:`Bf16MatmulCopy`): autocast would otherwise cast every fp32 weight again at every call (it
+caches casts only of weights that require grad, and frozen ones do not), which was a third of a
+ViT-B/16's time on two frames. The copy computes exactly what autocast computes on the fp32 model.
 """
 
+import copy
 import math
 import os
 from collections import OrderedDict
@@ -62,6 +66,37 @@ def _autocast(precision: str, device: torch.device):
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
 
 
+_MATMUL_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d)
+
+
+class Bf16MatmulCopy:
+    """A frozen module's copy whose Linear and Conv weights and biases are stored in bf16.
+
+    Under autocast those layers cast their inputs to bf16 anyway, so the copy's outputs equal the
+    fp32 module's under autocast, without casting the weights at every call. The fp32 module stays
+    the source of truth (``precision="fp32"`` keeps running it unrounded). One copy is kept, for
+    the device the module is on; moving the module drops it (built again on first use). It is a
+    plain attribute, not a submodule: not in the state dict, not moved by ``.to``.
+    """
+
+    def __init__(self):
+        self._copy: tuple[torch.device, nn.Module] | None = None
+
+    def get(self, module: nn.Module) -> nn.Module:
+        device = next(module.parameters()).device
+        if self._copy is None or self._copy[0] != device:
+            self._copy = None  # free the old copy before making the new one
+            bf16 = copy.deepcopy(module)
+            for layer in bf16.modules():
+                if isinstance(layer, _MATMUL_MODULES):
+                    layer.to(torch.bfloat16)
+            self._copy = (device, bf16)
+        return self._copy[1]
+
+    def clear(self) -> None:
+        self._copy = None
+
+
 def _frozen(module: nn.Module) -> nn.Module:
     module.eval()
     for param in module.parameters():
@@ -99,6 +134,7 @@ class FrozenTextEncoder(nn.Module):
         self.max_length = min(max_length, getattr(self.tokenizer, "model_max_length", max_length))
         self._cache: OrderedDict[str, torch.Tensor] = OrderedDict()
         self._cache_size = cache_size
+        self._bf16 = Bf16MatmulCopy()
 
     def train(self, mode: bool = True):
         # Frozen: stays in eval mode (dropout off) whatever the parent does.
@@ -110,8 +146,9 @@ class FrozenTextEncoder(nn.Module):
         tokens = self.tokenizer(
             texts, padding=True, truncation=True, max_length=self.max_length, return_tensors="pt"
         ).to(device)
+        bf16 = resolve_precision(self.precision, device) == torch.bfloat16
         with _autocast(self.precision, device):
-            output = self.model(**tokens)
+            output = (self._bf16.get(self.model) if bf16 else self.model)(**tokens)
         if self.is_clip:
             emb = output.text_embeds.float()
         else:
@@ -131,8 +168,10 @@ class FrozenTextEncoder(nn.Module):
         return torch.stack([self._cache[t] for t in texts])
 
     def _apply(self, fn, recurse=True):
-        # Moving the module (e.g. .to(device)) must not leave cached embeddings on the old device.
+        # Moving the module (e.g. .to(device)) must not leave cached embeddings (or the bf16
+        # copy) on the old device.
         self._cache.clear()
+        self._bf16.clear()
         return super()._apply(fn, recurse)
 
 
@@ -188,6 +227,7 @@ class FrozenImageEncoder(nn.Module):
                 )
             self.num_patches = (image_size // config.patch_size) ** 2
         _frozen(self.backbone)
+        self._bf16 = Bf16MatmulCopy()
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
@@ -209,18 +249,19 @@ class FrozenImageEncoder(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, 3, H, W) in [0, 1] -> cls (N, D), patches (N, P, D)."""
         x = (self.resize(images) - self.mean) / self.std
+        backbone = self._bf16.get(self.backbone) if self.compute_dtype == torch.bfloat16 else self.backbone
         with _autocast(self.precision, x.device):
             if self.kind == "efficientnet":
-                fmap = self.backbone.forward_features(x).float()  # (N, D, h, w)
+                fmap = backbone.forward_features(x).float()  # (N, D, h, w)
                 patches = fmap.flatten(2).transpose(1, 2)
                 return patches.mean(1), patches
             if self.kind == "vit_mae":
                 # mask_ratio is 0 and the "noise" is increasing, so MAE's random shuffle is the
                 # identity: every patch, in raster order, deterministic.
                 noise = torch.arange(self.num_patches, device=x.device, dtype=x.dtype).expand(x.shape[0], -1)
-                hidden = self.backbone(pixel_values=x, noise=noise).last_hidden_state
+                hidden = backbone(pixel_values=x, noise=noise).last_hidden_state
             else:
-                hidden = self.backbone(pixel_values=x).last_hidden_state
+                hidden = backbone(pixel_values=x).last_hidden_state
         hidden = hidden.float()
         return hidden[:, 0], hidden[:, 1:]
 
@@ -228,6 +269,10 @@ class FrozenImageEncoder(nn.Module):
     def compute_dtype(self) -> torch.dtype:
         """The dtype the backbone computes in, on the device it is on."""
         return resolve_precision(self.precision, self.mean.device)
+
+    def _apply(self, fn, recurse=True):
+        self._bf16.clear()  # the copy was made for the old device
+        return super()._apply(fn, recurse)
 
 
 def _load_vit(spec: str):
