@@ -14,9 +14,12 @@ subprocess.
 
 For the paper configuration, at a full window, it also times side by side: the cached step, its
 parts (the frozen encoder on the new frames; one transformer pass over the window's cached
-tokens), GR-1's computation in fp32 (``predict_window`` with fp32 encoders: all 2 x 10 frames
-re-encoded) and an independent fp32 ViT-MAE over the same 20 frames. The encoders run in the
-config's ``frozen_encoder_precision`` ("auto": bf16 on this CPU's AMX) unless named fp32.
+tokens), the cached step with the trainable core in fp32, GR-1's computation in fp32
+(``predict_window`` with fp32 encoders and core: all 2 x 10 frames re-encoded) and an
+independent fp32 ViT-MAE over the same 20 frames. The encoders run in the config's
+``frozen_encoder_precision`` and the core in its ``inference_precision`` (both "auto", as in
+``arvrm_paper.json``: bf16 on this CPU's AMX) unless named fp32. The largest action difference
+between the core in bf16 and in fp32 over the timed steps is reported too (random weights).
 
 Configurations:
   paper: GR-1/AR-VRM sizes: d=384, 12 layers, 2 cameras (static + gripper), MAE ViT-B/16 at 224.
@@ -53,7 +56,8 @@ def build_policy(name: str, workdir: Path):
         mae_dir = workdir / "vit_mae_base_random"
         if not mae_dir.exists():
             ViTMAEModel(ViTMAEConfig(mask_ratio=0.0)).save_pretrained(mae_dir)  # ViT-B/16 defaults
-        fields = {"text_encoder": "offline:minilm", "image_encoder": str(mae_dir)}
+        # inference_precision as configs/policy/arvrm_paper.json sets it
+        fields = {"text_encoder": "offline:minilm", "image_encoder": str(mae_dir), "inference_precision": "auto"}
         cameras, size = ("observation.images.static", "observation.images.gripper"), (200, 200)
     elif name == "demo":
         fields = json.loads((ROOT / "configs/policy/arvrm_small_cpu.json").read_text())["policy"]
@@ -179,7 +183,7 @@ def full_window(policy, step_batch, window_batch, repeats: int, workdir: Path) -
     from transformers import ViTMAEModel
 
     h = policy.config.history_length
-    precision = policy.image_encoder.precision
+    precision, core_precision = policy.image_encoder.precision, policy.config.inference_precision
     mae = ViTMAEModel.from_pretrained(workdir / "vit_mae_base_random").eval()
     frames = torch.rand(h * len(policy.camera_keys), 3, 224, 224)
     new_frames = policy._camera_frames(step_batch(), has_time=False)
@@ -190,23 +194,33 @@ def full_window(policy, step_batch, window_batch, repeats: int, workdir: Path) -
     window = torch.stack(policy._window_of(policy._history), dim=1)
     valid = torch.ones(window.shape[:2], dtype=torch.bool)
 
-    def fp32_reencode(batch):
-        policy.image_encoder.precision = "fp32"
+    def with_precision(encoders: str, core: str, fn, *args):
+        policy.image_encoder.precision, policy.config.inference_precision = encoders, core
         try:
-            policy.predict_window(batch)
+            return fn(*args)
         finally:
-            policy.image_encoder.precision = precision
+            policy.image_encoder.precision, policy.config.inference_precision = precision, core_precision
+
+    def transformer_pass():
+        with policy._acting_core() as core:
+            core.act(lang, window, valid)
 
     rows = {"cached step": [], "encoder on the new frames": [], "transformer pass over the window": [],
-            "fp32 re-encode (GR-1)": [], "independent fp32 ViT-MAE": []}  # fmt: skip
+            "cached step, core in fp32": [], "fp32 re-encode (GR-1)": [], "independent fp32 ViT-MAE": []}  # fmt: skip
+    drift = 0.0
     with torch.no_grad():
         for _ in range(repeats):
             rows["cached step"].append(time_cached(policy, step_batch, h))
             rows["encoder on the new frames"].append(time_call(policy._encode_frames, new_frames))
-            rows["transformer pass over the window"].append(time_call(policy.model.act, lang, window, valid))
-            rows["fp32 re-encode (GR-1)"].append(time_call(fp32_reencode, window_batch(h)))
+            rows["transformer pass over the window"].append(time_call(transformer_pass))
+            rows["cached step, core in fp32"].append(with_precision(precision, "fp32", time_cached, policy, step_batch, h))
+            batch = window_batch(h)
+            rows["fp32 re-encode (GR-1)"].append(time_call(with_precision, "fp32", "fp32", policy.predict_window, batch))
             rows["independent fp32 ViT-MAE"].append(time_call(lambda: mae(pixel_values=frames)))
-    return {"history": h, "encoder_precision": precision, "ms": {k: median(v) for k, v in rows.items()}}
+            fp32_core = with_precision(precision, "fp32", policy.predict_window, batch)[:, -1]
+            drift = max(drift, (policy.predict_window(batch)[:, -1] - fp32_core).abs().max().item())
+    return {"history": h, "encoder_precision": precision, "core_precision": core_precision,
+            "max_action_drift_core_bf16": drift, "ms": {k: median(v) for k, v in rows.items()}}  # fmt: skip
 
 
 def run_memory(config_name: str, variant: str, workdir: Path) -> dict:
@@ -246,7 +260,8 @@ def table(results: list[dict], memory: list[dict]) -> str:
             parts = ms["encoder on the new frames"] + ms["transformer pass over the window"]
             lines += [
                 "",
-                f"Full window (h = {fw['history']}), encoders in precision {fw['encoder_precision']!r}, interleaved:",
+                f"Full window (h = {fw['history']}), encoders in precision {fw['encoder_precision']!r}, core in "
+                f"{fw['core_precision']!r}, interleaved:",
                 "",
                 "| computation | ms |",
                 "|---|---:|",
@@ -255,7 +270,10 @@ def table(results: list[dict], memory: list[dict]) -> str:
                 f"Cached step vs GR-1's fp32 re-encode: {ms['fp32 re-encode (GR-1)'] / ms['cached step']:.1f}x faster; "
                 f"vs the independent fp32 ViT-MAE over the same {2 * fw['history']} frames: "
                 f"{ms['independent fp32 ViT-MAE'] / ms['cached step']:.1f}x. Cached step / (encoder on the new frames + "
-                f"one transformer pass): {ms['cached step'] / parts:.2f}x.",
+                f"one transformer pass): {ms['cached step'] / parts:.2f}x. Core in fp32 instead: "
+                f"{ms['fp32 re-encode (GR-1)'] / ms['cached step, core in fp32']:.1f}x faster than GR-1's fp32 "
+                f"re-encode. Largest action difference, core in bf16 vs fp32 (same windows, random weights): "
+                f"{fw['max_action_drift_core_bf16']:.4f}.",
             ]
     return "\n".join(lines)
 

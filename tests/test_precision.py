@@ -86,3 +86,46 @@ def test_the_bf16_weight_copy_computes_what_autocast_computes_and_leaves_fp32_un
     assert image.state_dict().keys() == state_before.keys()
     assert all(torch.equal(v, state_before[k]) and v.dtype == state_before[k].dtype for k, v in image.state_dict().items())
     assert {v.dtype for v in image.backbone.parameters()} == {torch.float32}
+
+
+def test_bf16_inference_acts_close_to_fp32_and_follows_every_weight_update(make_policy):
+    # inference_precision="bf16" acts from a bf16 copy of the core's matmul weights; the copy
+    # must be made again after the weights change (a training step, a loaded checkpoint), or a
+    # policy evaluated between training steps would act with stale weights.
+    from conftest import random_batch
+
+    policy = make_policy(inference_precision="bf16")
+    window = random_batch(policy.config, batch_size=2)
+
+    def last_actions(precision: str) -> torch.Tensor:
+        policy.config.inference_precision = precision
+        return policy.eval().predict_window(window)[:, -1]
+
+    fp32, bf16 = last_actions("fp32"), last_actions("bf16")
+    assert bf16.dtype == torch.float32 and not torch.equal(fp32, bf16)
+    assert torch.allclose(fp32, bf16, atol=0.05 * fp32.abs().max().item())
+
+    trained = {k: v.clone() for k, v in policy.model.state_dict().items()}
+    with torch.no_grad():  # what an optimizer step does: every weight changed in place
+        for param in policy.model.parameters():
+            param.add_(torch.randn_like(param), alpha=0.2)
+    moved_fp32, moved_bf16 = last_actions("fp32"), last_actions("bf16")
+    scale = moved_fp32.abs().max().item()
+    assert (moved_fp32 - fp32).abs().max() > 0.2 * scale  # the update moved the actions
+    assert torch.allclose(moved_fp32, moved_bf16, atol=0.05 * scale)  # and bf16 followed
+    policy.model.load_state_dict(trained)
+    assert torch.equal(last_actions("bf16"), bf16)
+
+
+def test_bf16_inference_keeps_the_cached_rollout_equal_to_the_window(make_policy):
+    from conftest import random_batch
+
+    policy = make_policy(inference_precision="bf16").eval()
+    window = random_batch(policy.config, batch_size=2)
+    policy.reset()
+    with torch.no_grad():
+        for t in range(policy.config.history_length):
+            step = {k: v[:, t] for k, v in window.items() if isinstance(v, torch.Tensor) and not k.endswith("_is_pad")}
+            action = policy.select_action({**step, "task": window["task"]})
+    assert action.dtype == torch.float32
+    torch.testing.assert_close(action, policy.predict_window(window)[:, -1], atol=2e-2, rtol=0)

@@ -65,9 +65,17 @@ class ARVRMConfig(PreTrainedConfig):
     # What the frozen encoders compute in, at inference, in training and when the human feature
     # store is built: "auto" (bf16 on CUDA and on CPUs with AMX or AVX-512-BF16, fp32 elsewhere,
     # where bf16 is emulated and slower), "bf16" or "fp32". bf16 runs the encoders' matmuls under
-    # torch.autocast (weights stay fp32, outputs are fp32): MAE ViT-B/16 features keep a cosine of
-    # 0.9999+ to fp32 (benchmarks/results/bf16_encoders.md) at about half the CPU time.
+    # torch.autocast (outputs are fp32; the fp32 weights stay, a bf16 copy of the matmul weights
+    # runs): MAE ViT-B/16 features keep a cosine of 0.9999+ to fp32
+    # (benchmarks/results/bf16_encoders.md) at about 40% of the CPU time.
     frozen_encoder_precision: str = "auto"
+    # What the trainable transformer, resampler and heads compute in when the policy acts
+    # (select_action, predict_window): "fp32" (the default: the weights as trained), "bf16" or
+    # "auto" (as above). bf16 runs a bf16 copy of their matmul weights under autocast, made
+    # again whenever the weights change; training is not affected. At the paper's size it cuts
+    # the control step's transformer pass by about 2.5x (benchmarks/results/select_action.md,
+    # which also gives the action drift); at the small CPU size the matmuls are too small to gain.
+    inference_precision: str = "fp32"
     # Camera frames whose size differs from the dataset's are an error unless this is true,
     # in which case they are resized to the dataset's size first (e.g. a 480x480 env render
     # for a policy trained on 128x128 demos).
@@ -254,6 +262,7 @@ class ARVRMConfig(PreTrainedConfig):
             ("retrieval_backend", RETRIEVAL_BACKENDS),
             ("ar_loss_steps", AR_LOSS_STEPS),
             ("frozen_encoder_precision", PRECISIONS),
+            ("inference_precision", PRECISIONS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")

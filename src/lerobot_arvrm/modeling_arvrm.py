@@ -23,6 +23,7 @@ layout, reshaped to (B, T+1, 2, 21, 3) by ``human.keypoints.keypoints_from_featu
 t predicts the keypoints of step t+1.
 """
 
+import contextlib
 import contextvars
 from collections import deque
 from pathlib import Path
@@ -40,6 +41,7 @@ from .model import losses
 from .model.arvrm import ARVRM
 from .model.encoders import FrameFeatureCache, FrozenImageEncoder, FrozenTextEncoder
 from .checkpoint import check_checkpoint_files, refuse_non_finite
+from .precision import Bf16MatmulCopy, resolve_precision
 from .retrieval.windows import HumanWindows
 from .stage1 import load_stage1_weights
 
@@ -83,6 +85,7 @@ class ARVRMPolicy(PreTrainedPolicy):
                 load_stage1_weights(self.model, config)
         self.model.freeze(self._frozen_groups())
         self._human_source = None  # retrieval over the human dataset, opened on first use
+        self._bf16_core = Bf16MatmulCopy()  # inference_precision bf16: made on first use
         self.reset()
 
     @classmethod
@@ -218,18 +221,19 @@ class ARVRMPolicy(PreTrainedPolicy):
                     "act on them. Check the sensor or the env's observation."
                 )
         cls, patches = self._encode_frames(frames)
-        tokens = self.model.embed_observations(state[:, None], cls, patches)
-        if self._history and self._history[-1].shape[0] != tokens.shape[0]:
-            raise ValueError(
-                f"batch size changed from {self._history[-1].shape[0]} to {tokens.shape[0]} within an "
-                "episode; call policy.reset() between episodes."
-            )
-        self._history.append(tokens[:, 0])
-        self._history_cls.append(cls[:, 0, 0])
-        window = torch.stack(self._window_of(self._history), dim=1)
-        step_valid = torch.ones(window.shape[:2], dtype=torch.bool, device=window.device)
-        lang = self._language(batch)
-        actions, state_nodes = self.model.act(lang, window, step_valid)
+        with self._acting_core() as core:
+            tokens = core.embed_observations(state[:, None], cls, patches).float()
+            if self._history and self._history[-1].shape[0] != tokens.shape[0]:
+                raise ValueError(
+                    f"batch size changed from {self._history[-1].shape[0]} to {tokens.shape[0]} within an "
+                    "episode; call policy.reset() between episodes."
+                )
+            self._history.append(tokens[:, 0])
+            self._history_cls.append(cls[:, 0, 0])
+            window = torch.stack(self._window_of(self._history), dim=1)
+            step_valid = torch.ones(window.shape[:2], dtype=torch.bool, device=window.device)
+            lang = self._language(batch)
+            actions, state_nodes = (out.float() for out in core.act(lang, window, step_valid))
         if self.config.inference_head == "state":
             return actions[:, None]
         ar_actions = self._analogical_actions(lang, state_nodes)
@@ -269,7 +273,19 @@ class ARVRMPolicy(PreTrainedPolicy):
         last-step actions.
         """
         lang, state, cls, patches, step_valid = self._robot_inputs(batch, augment=False)
-        return self.model(lang, state, cls, patches, step_valid).actions
+        with self._acting_core() as core:
+            return core(lang, state, cls, patches, step_valid).actions.float()
+
+    @contextlib.contextmanager
+    def _acting_core(self):
+        """The core to act with, in ``config.inference_precision``: the trained module, or in bf16
+        its copy with bf16 matmul weights, under autocast (outputs may be bf16)."""
+        device = self.model.embed_lang.weight.device
+        if resolve_precision(self.config.inference_precision, device) != torch.bfloat16:
+            yield self.model
+            return
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            yield self._bf16_core.get(self.model)
 
     # ------------------------------------------------------------------ internals
     def _robot_inputs(self, batch: dict, augment: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

@@ -7,10 +7,12 @@ PyTorch emulates bf16 on the CPU, which is slower than fp32, so "auto" keeps fp3
 
 from __future__ import annotations
 
+import copy
 import functools
 from pathlib import Path
 
 import torch
+from torch import nn
 
 PRECISIONS = ("auto", "bf16", "fp32")
 # /proc/cpuinfo flags of the x86 instructions oneDNN runs bf16 matmuls on.
@@ -42,3 +44,41 @@ def resolve_precision(setting: str, device: torch.device | str) -> torch.dtype:
     if setting == "auto":
         return torch.bfloat16 if bf16_is_fast(device) else torch.float32
     return torch.bfloat16 if setting == "bf16" else torch.float32
+
+
+_MATMUL_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d)
+
+
+class Bf16MatmulCopy:
+    """A module's copy whose Linear and Conv weights and biases are stored in bf16, for running
+    it under bf16 autocast without casting the weights at every call.
+
+    Autocast casts a weight to bf16 every time it is used, unless the weight requires grad (then
+    it caches the cast, but only until the autocast region ends): for a frozen encoder, or a
+    policy called once per control step, every call paid for casting all its weights (a third of
+    a ViT-B/16's time on two frames). Those layers cast their inputs to bf16 under autocast anyway,
+    so the copy's outputs equal the fp32 module's under autocast, bit for bit. The fp32 module
+    stays the source of truth: "fp32" keeps running it unrounded, and the copy is made again when
+    any of its parameters changed (an optimizer step, ``load_state_dict``, a move to another
+    device; their version counters and storage tell). One copy is kept. It is a plain attribute of
+    its owner, not a submodule: not in the state dict, not moved by ``.to``.
+    """
+
+    def __init__(self):
+        self._copy: tuple[tuple, nn.Module] | None = None
+
+    @staticmethod
+    def _stamp(module: nn.Module) -> tuple:
+        return tuple((p.device, p.data_ptr(), p._version) for p in module.parameters())
+
+    def get(self, module: nn.Module) -> nn.Module:
+        """The bf16 copy of ``module`` as it is now."""
+        stamp = self._stamp(module)
+        if self._copy is None or self._copy[0] != stamp:
+            self._copy = None  # free the old copy before making the new one
+            bf16 = copy.deepcopy(module)
+            for layer in bf16.modules():
+                if isinstance(layer, _MATMUL_MODULES):
+                    layer.to(torch.bfloat16)
+            self._copy = (stamp, bf16.requires_grad_(False))
+        return self._copy[1]

@@ -12,12 +12,11 @@ Both compute in ``precision`` (``ARVRMConfig.frozen_encoder_precision``: "auto" 
 device has fast bf16 matmuls, see ``precision.py``) under ``torch.autocast``, which runs matmuls and
 convolutions in bf16 (normalisations and softmax stay fp32); outputs are always float32. In bf16
 they run a copy of the model whose matmul and convolution weights are stored in bf16
-(:class:`Bf16MatmulCopy`): autocast would otherwise cast every fp32 weight again at every call (it
+(``precision.Bf16MatmulCopy``): autocast would otherwise cast every fp32 weight again at every call (it
 caches casts only of weights that require grad, and frozen ones do not), which was a third of a
 ViT-B/16's time on two frames. The copy computes exactly what autocast computes on the fp32 model.
 """
 
-import copy
 import math
 import os
 from collections import OrderedDict
@@ -26,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..precision import resolve_precision
+from ..precision import Bf16MatmulCopy, resolve_precision
 
 OFFLINE_TEXT = "offline:minilm"
 OFFLINE_IMAGE = "offline:efficientnet_lite0"
@@ -64,37 +63,6 @@ def _autocast(precision: str, device: torch.device):
     """The autocast context of a frozen encoder's forward on ``device``."""
     bf16 = resolve_precision(precision, device) == torch.bfloat16
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
-
-
-_MATMUL_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d)
-
-
-class Bf16MatmulCopy:
-    """A frozen module's copy whose Linear and Conv weights and biases are stored in bf16.
-
-    Under autocast those layers cast their inputs to bf16 anyway, so the copy's outputs equal the
-    fp32 module's under autocast, without casting the weights at every call. The fp32 module stays
-    the source of truth (``precision="fp32"`` keeps running it unrounded). One copy is kept, for
-    the device the module is on; moving the module drops it (built again on first use). It is a
-    plain attribute, not a submodule: not in the state dict, not moved by ``.to``.
-    """
-
-    def __init__(self):
-        self._copy: tuple[torch.device, nn.Module] | None = None
-
-    def get(self, module: nn.Module) -> nn.Module:
-        device = next(module.parameters()).device
-        if self._copy is None or self._copy[0] != device:
-            self._copy = None  # free the old copy before making the new one
-            bf16 = copy.deepcopy(module)
-            for layer in bf16.modules():
-                if isinstance(layer, _MATMUL_MODULES):
-                    layer.to(torch.bfloat16)
-            self._copy = (device, bf16)
-        return self._copy[1]
-
-    def clear(self) -> None:
-        self._copy = None
 
 
 def _frozen(module: nn.Module) -> nn.Module:
@@ -168,10 +136,8 @@ class FrozenTextEncoder(nn.Module):
         return torch.stack([self._cache[t] for t in texts])
 
     def _apply(self, fn, recurse=True):
-        # Moving the module (e.g. .to(device)) must not leave cached embeddings (or the bf16
-        # copy) on the old device.
+        # Moving the module (e.g. .to(device)) must not leave cached embeddings on the old device.
         self._cache.clear()
-        self._bf16.clear()
         return super()._apply(fn, recurse)
 
 
@@ -270,9 +236,6 @@ class FrozenImageEncoder(nn.Module):
         """The dtype the backbone computes in, on the device it is on."""
         return resolve_precision(self.precision, self.mean.device)
 
-    def _apply(self, fn, recurse=True):
-        self._bf16.clear()  # the copy was made for the old device
-        return super()._apply(fn, recurse)
 
 
 def _load_vit(spec: str):
