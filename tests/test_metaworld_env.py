@@ -145,7 +145,9 @@ def test_same_images_as_lerobot_at_480_with_shadows():
 
     from lerobot_arvrm.envs.metaworld_sim import ArvrmMetaworldGymEnv
 
-    ours = ArvrmMetaworldGymEnv("push-v3", observation_width=480, observation_height=480, shadows=True)
+    ours = ArvrmMetaworldGymEnv(
+        "push-v3", observation_width=480, observation_height=480, shadows=True, multisamples=4, reflections=True
+    )
     ref = MetaworldEnv("push-v3", obs_type="pixels_agent_pos")
     try:
         a, _ = ours.reset(seed=11)
@@ -182,3 +184,36 @@ def test_low_res_is_a_rendering_of_the_same_scene():
         big.close()
         small.close()
 
+
+
+def test_render_settings_reach_mujoco_and_reflections_change_no_corner2_pixel():
+    """The fast defaults (no anti-aliasing, no reflections, a viewport-sized framebuffer) are what
+    MuJoCo renders with; reflections off gives the same pixels from corner2, anti-aliasing off
+    changes only object edges."""
+    from lerobot_arvrm.envs.metaworld_sim import ArvrmMetaworldGymEnv
+
+    frames = {}
+    for samples, reflections in ((0, False), (0, True), (4, True)):
+        env = ArvrmMetaworldGymEnv("drawer-open-v3", observation_width=96, observation_height=96,
+                                   multisamples=samples, reflections=reflections)  # fmt: skip
+        try:
+            obs, _ = env.reset(seed=5)
+            shots = [obs["pixels"]]
+            for _ in range(3):
+                shots.append(env.step(np.array([0.3, 0.5, -0.2, 1.0], dtype=np.float32))[0]["pixels"])
+            model = env._env.model
+            assert model.vis.quality.offsamples == samples
+            assert (model.vis.global_.offwidth, model.vis.global_.offheight) == (96, 96)
+            frames[samples, reflections] = np.stack(shots).astype(int)
+        finally:
+            env.close()
+    assert np.array_equal(frames[0, False], frames[0, True])
+    edges = np.abs(frames[4, True] - frames[0, True])
+    assert 0 < edges.mean() < 4 and (edges.sum(-1) > 0).mean() < 0.25
+
+
+def test_negative_multisamples_is_refused_with_the_flag_name():
+    from lerobot_arvrm.envs.metaworld_sim import ArvrmMetaworldGymEnv
+
+    with pytest.raises(ValueError, match="--env.multisamples"):
+        ArvrmMetaworldGymEnv("reach-v3", multisamples=-1)

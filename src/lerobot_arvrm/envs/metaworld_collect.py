@@ -134,6 +134,10 @@ class CollectConfig(JobConfig):
     """Steps recorded after the first successful step."""
     shadows: bool = False
     """Render shadows (LeRobot's look; ~3x slower on CPU)."""
+    multisamples: int = 0
+    """MuJoCo's multisample anti-aliasing (LeRobot's look: 4); 0 halves the render time."""
+    reflections: bool = False
+    """Render reflections (LeRobot's look); from ``corner2`` the frames are the same pixels."""
 
 
 @dataclass
@@ -212,6 +216,8 @@ def _settings(cfg: CollectConfig, tasks: list[str]) -> dict[str, Any]:
         "max_attempts_factor": float(cfg.max_attempts_factor),
         "post_success_steps": int(cfg.post_success_steps),
         "shadows": bool(cfg.shadows),
+        "multisamples": int(cfg.multisamples),
+        "reflections": bool(cfg.reflections),
         "video": bool(cfg.video),
         "camera": CAMERA_NAME,
         "fps": FPS,
@@ -415,6 +421,8 @@ class CollectJob(ResumableJob[CollectResult]):
                     observation_width=cfg.resolution,
                     observation_height=cfg.resolution,
                     shadows=cfg.shadows,
+                    multisamples=cfg.multisamples,
+                    reflections=cfg.reflections,
                     reset_on_success=False,
                 )
                 noise_rng = np.random.default_rng([seed, TASK_NAME_TO_ID[task]])

@@ -6,7 +6,8 @@ This is LeRobot 0.6.1's own Meta-World environment (``lerobot.envs.metaworld.Met
 * the camera image is rendered at ``observation_height x observation_width`` (default 128x128)
   instead of MuJoCo's 480x480, directly by MuJoCo (no resize, so no interpolation artefacts);
 * shadows are switched off by default (``shadows=False``), which is ~3-4x faster on a CPU (Mesa
-  llvmpipe) renderer.
+  llvmpipe) renderer, and so are multisample anti-aliasing (``multisamples=0``; MuJoCo's is 4) and
+  reflections (``reflections=False``): together a third of the render time at 128 px.
 
 one change of naming: the camera's feature is ``pixels``, the observation's own key, where LeRobot
 says ``pixels/top`` (or ``top``). ``lerobot-eval --eval.recording=true`` names the recorded
@@ -145,6 +146,11 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
     * ``camera_name``: Meta-World camera, ``corner2`` as in LeRobot (its position patch and the
       image flip only apply to ``corner2``, as in LeRobot).
     * ``shadows``: render shadows (LeRobot: on). Off by default: ~3-4x faster CPU rendering.
+    * ``multisamples``: MuJoCo's multisample anti-aliasing (LeRobot: 4). 0 by default: half the
+      render time; object edges change a little (mean |difference| 1.7 of 255 at 128 px). A policy
+      trained on data collected before this default should be evaluated with ``4``.
+    * ``reflections``: render reflections (LeRobot: on). Off by default: a third less render time;
+      from ``corner2`` the frames are the same pixels (no reflective surface is in view).
     * ``instruction_set``: ``train`` (default) gives ``paraphrases.training_instruction``, the text
       of the collected training data (LeRobot's ``task_description``, with push-back-v3 told apart
       from push-v3). ``paraphrase`` gives a held-out paraphrase instead, chosen from each
@@ -165,6 +171,8 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
     observation_width: int = 128
     camera_name: str = "corner2"
     shadows: bool = False
+    multisamples: int = 0
+    reflections: bool = False
     instruction_set: str = "train"
 
     def __post_init__(self):
@@ -199,6 +207,8 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
             "observation_height": self.observation_height,
             "observation_width": self.observation_width,
             "shadows": self.shadows,
+            "multisamples": self.multisamples,
+            "reflections": self.reflections,
             "instruction_set": self.instruction_set,
         }
 
@@ -232,6 +242,7 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
         print(
             f"Creating Meta-World envs | task_groups={list(groups)} | n_envs(per task)={n_envs} | "
             f"{self.observation_height}x{self.observation_width} shadows={self.shadows} "
+            f"multisamples={self.multisamples} reflections={self.reflections} "
             f"instructions={self.instruction_set}"
         )
         out: dict[str, dict[int, Any]] = {}

@@ -1,7 +1,7 @@
 """The gymnasium env behind ``--env.type=arvrm_metaworld``: LeRobot's ``MetaworldEnv``, re-rendered.
 
 ``ArvrmMetaworldGymEnv`` subclasses ``lerobot.envs.metaworld.MetaworldEnv`` and only changes how the
-underlying Meta-World env renders (resolution, shadows); observation formatting, reset/seeding, step,
+underlying Meta-World env renders (resolution, shadows, anti-aliasing, reflections); observation formatting, reset/seeding, step,
 success and termination are LeRobot's own code. Two additions for data collection, both off by
 default so that the env behaves exactly like LeRobot's:
 
@@ -38,6 +38,7 @@ __all__ = ["ArvrmMetaworldGymEnv", "make_gym_env"]
 
 
 def _build_class():
+    import mujoco
     import numpy as np
     from lerobot.envs import metaworld as lerobot_metaworld
 
@@ -53,6 +54,12 @@ def _build_class():
             render_mode: ``rgb_array``.
             observation_width, observation_height: rendered image size (default 128x128).
             shadows: keep MuJoCo shadows (LeRobot's look, ~3-4x slower on CPU). Default off.
+            multisamples: MuJoCo's multisample anti-aliasing (``vis.quality.offsamples``; 4 is
+                MuJoCo's default and LeRobot's look). Default 0: half the CPU render time; only
+                object edges change (mean |difference| 1.7 of 255 at 128 px).
+            reflections: render reflective materials' reflections (LeRobot's look). Default off:
+                a third less render time, and from the ``corner2`` camera the frames are the same
+                pixels (no reflection is in view).
             reset_on_success: LeRobot resets the env inside ``step`` on success (default True).
             instruction_set: ``train`` (``paraphrases.training_instruction``: LeRobot's
                 ``task_description`` unless two tasks share it) or ``paraphrase`` (a held-out
@@ -69,6 +76,8 @@ def _build_class():
             observation_width: int = 128,
             observation_height: int = 128,
             shadows: bool = False,
+            multisamples: int = 0,
+            reflections: bool = False,
             reset_on_success: bool = True,
             instruction_set: str = "train",
             max_episode_steps: int = 500,
@@ -93,7 +102,11 @@ def _build_class():
                 visualization_width=observation_width,
                 visualization_height=observation_height,
             )
+            if int(multisamples) < 0:
+                raise ValueError(f"multisamples={multisamples} must be >= 0 (--env.multisamples of --env.type=arvrm_metaworld)")
             self.shadows = bool(shadows)
+            self.multisamples = int(multisamples)
+            self.reflections = bool(reflections)
             self.reset_on_success = bool(reset_on_success)
             self.last_raw_obs: np.ndarray | None = None
             self._in_step = False
@@ -115,19 +128,21 @@ def _build_class():
             env = self._env
             w, h = int(self.observation_width), int(self.observation_height)
             model = env.model
-            # The offscreen framebuffer must be at least as large as the viewport.
-            model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), w)
-            model.vis.global_.offheight = max(int(model.vis.global_.offheight), h)
+            # Read by MjrContext when the offscreen viewer is created (below). The offscreen
+            # framebuffer is the viewport's size: Meta-World's 640x480 would be cleared and
+            # resolved at full size for every 128 px frame.
+            model.vis.global_.offwidth, model.vis.global_.offheight = w, h
+            model.vis.quality.offsamples = self.multisamples
             if not self.shadows:
-                # Read by MjrContext when the offscreen viewer is created, i.e. at the first render.
                 model.vis.quality.shadowsize = 0
                 model.light_castshadow[:] = 0
             renderer = env.mujoco_renderer
             if renderer._viewers:  # pragma: no cover - LeRobot's _ensure_env does not render
                 raise RuntimeError("Meta-World env was rendered before its resolution could be set")
-            # The viewer is created lazily from these at the first render().
             renderer.width, renderer.height = w, h
             env.width, env.height = w, h
+            viewer = renderer._get_viewer(self.render_mode)
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.reflections)
 
         def _format_raw_obs(self, raw_obs):
             self.last_raw_obs = np.array(raw_obs, dtype=np.float64, copy=True)

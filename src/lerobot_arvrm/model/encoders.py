@@ -176,6 +176,9 @@ class FrozenImageEncoder(nn.Module):
             except ImportError as err:
                 raise EncoderLoadError(str(err)) from None
             self.kind = "efficientnet"
+            # oneDNN's convolutions run channels-last without reordering every layer's input:
+            # half the time of the bf16 forward at 128 px (same values).
+            self.backbone.to(memory_format=torch.channels_last)
             mean, std = INPUT_MEAN, INPUT_STD
             self.out_dim = NUM_FEATURES
             self.num_patches = math.ceil(image_size / 32) ** 2  # the final feature map is /32
@@ -218,7 +221,7 @@ class FrozenImageEncoder(nn.Module):
         backbone = self._bf16.get(self.backbone) if self.compute_dtype == torch.bfloat16 else self.backbone
         with _autocast(self.precision, x.device):
             if self.kind == "efficientnet":
-                fmap = backbone.forward_features(x).float()  # (N, D, h, w)
+                fmap = backbone.forward_features(x.contiguous(memory_format=torch.channels_last)).float()  # (N, D, h, w)
                 patches = fmap.flatten(2).transpose(1, 2)
                 return patches.mean(1), patches
             if self.kind == "vit_mae":
