@@ -168,3 +168,25 @@ def test_cells_of_another_budget_are_refused(tmp_path):
     cfg.steps += 1
     with pytest.raises(SystemExit, match="--results"):
         run_cells(cfg, fake_cell)
+
+
+def test_cells_run_seed_by_seed_and_a_stopped_run_is_summarised_on_its_finished_seeds(tmp_path):
+    from lerobot_arvrm.experiment import ExperimentConfig, Row, run_cells, summarize
+
+    order = []
+
+    def cell(cfg, row, seed, task):
+        order.append((seed, row.name, task))
+        if len(order) > 6:
+            raise KeyboardInterrupt  # the session ends in seed 1
+        return {"successes": [row.name == "full AR-VRM", True], "heldout_mse": [0.1]}
+
+    cfg = ExperimentConfig(tasks="a-v3,b-v3", rows=[Row("no pretraining"), Row("full AR-VRM")], seeds=[0, 1],
+                           eval_episodes=2, results=tmp_path / "res")  # fmt: skip
+    with pytest.raises(KeyboardInterrupt):
+        run_cells(cfg, cell)
+    assert [seed for seed, _, _ in order] == [0, 0, 0, 0, 1, 1, 1]  # every row of seed 0 first
+    table = summarize(cfg)
+    assert table["finished_seeds"] == [0] and table["episodes_per_row"] == 4
+    assert table["rows"]["full AR-VRM"]["success"][0] == 1.0 and table["rows"]["no pretraining"]["success"][0] == 0.5
+    assert "seed1" not in " ".join(table["rows"]["no pretraining"]["cells"])

@@ -119,13 +119,15 @@ def _settings(cfg: ExperimentConfig, row: Row) -> dict:
 def run_cells(cfg: ExperimentConfig, cell_fn: CellFn) -> list[Path]:
     """Every (row, seed, task) cell without a result file, in order; returns all cell files.
 
+    Seed by seed, every row of a seed before the next seed: a run stopped part-way (a session
+    ends) leaves whole seeds of the full table, which ``summarize`` compares row against row.
     ``cell_fn`` returns ``{"successes": [bool, ...], "heldout_mse": [float, ...]}``; the file is
     written atomically once it returns, so a cell is either complete on disk or run again.
     """
     tasks = [t.strip() for t in cfg.tasks.split(",") if t.strip()]
     paths = []
-    for row in cfg.rows:
-        for seed in cfg.seeds:
+    for seed in cfg.seeds:
+        for row in cfg.rows:
             for task in tasks:
                 path = cell_path(cfg.results, row.name, seed, task)
                 paths.append(path)
@@ -264,21 +266,27 @@ def real_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str) -> dict:
 
 
 # --------------------------------------------------------------------------------- the table
-def _load_cells(cfg: ExperimentConfig, tasks: list[str], key: str) -> dict[str, list[list[list[float]]]]:
-    """row -> [seed][task] -> per-episode values, for the rows whose cells are all finished."""
-    out = {}
-    for row in cfg.rows:
-        paths = [[cell_path(cfg.results, row.name, s, t) for t in tasks] for s in cfg.seeds]
-        if all(p.is_file() for per_seed in paths for p in per_seed):
-            out[row.name] = [[[float(v) for v in json.loads(p.read_text())[key]] for p in per_seed] for per_seed in paths]
-    return out
+def finished_seeds(cfg: ExperimentConfig, tasks: list[str]) -> list[int]:
+    """The seeds whose cells are finished for every row and task (the table compares rows on these)."""
+    return [s for s in cfg.seeds if all(cell_path(cfg.results, r.name, s, t).is_file() for r in cfg.rows for t in tasks)]
+
+
+def _load_cells(cfg: ExperimentConfig, tasks: list[str], seeds: list[int], key: str) -> dict[str, list[list[list[float]]]]:
+    """row -> [seed][task] -> per-episode values over ``seeds``."""
+    return {
+        row.name: [[[float(v) for v in json.loads(cell_path(cfg.results, row.name, s, t).read_text())[key]] for t in tasks] for s in seeds]
+        for row in cfg.rows
+    }  # fmt: skip
 
 
 def summarize(cfg: ExperimentConfig) -> dict:
-    """table.md, table.json and success.png under ``cfg.results`` from the finished cells."""
+    """table.md, table.json and success.png under ``cfg.results`` from the seeds finished for
+    every row (``finished_seeds``; a run stopped part-way is summarised on those)."""
     tasks = [t.strip() for t in cfg.tasks.split(",") if t.strip()]
-    success, mse = _load_cells(cfg, tasks, "successes"), _load_cells(cfg, tasks, "heldout_mse")
-    n_row = len(cfg.seeds) * len(tasks) * cfg.eval_episodes
+    seeds = finished_seeds(cfg, tasks)
+    success = _load_cells(cfg, tasks, seeds, "successes") if seeds else {}
+    mse = _load_cells(cfg, tasks, seeds, "heldout_mse") if seeds else {}
+    n_row = len(seeds) * len(tasks) * cfg.eval_episodes
     base = success.get(cfg.baseline)
     rows = {}
     for name, cells in success.items():
@@ -286,14 +294,14 @@ def summarize(cfg: ExperimentConfig) -> dict:
         entry = {
             "success": [mean, low, high],
             "cells": {f"seed{s}/{t}": [sum(c), len(c), *stats.wilson(int(sum(c)), len(c))]
-                      for s, per_seed in zip(cfg.seeds, cells) for t, c in zip(tasks, per_seed)},  # fmt: skip
+                      for s, per_seed in zip(seeds, cells) for t, c in zip(tasks, per_seed)},  # fmt: skip
             "heldout_mse": list(stats.bootstrap_mean(mse[name])) if name in mse and all(c for s in mse[name] for c in s) else None,
         }
         if base is not None and name != cfg.baseline:
             entry["difference_to_baseline"] = list(stats.bootstrap_paired_difference(cells, base))
         rows[name] = entry
     detectable = stats.detectable_difference(rows[cfg.baseline]["success"][0], n_row) if cfg.baseline in rows else None
-    result = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "episodes_per_row": n_row,
+    result = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "finished_seeds": seeds, "episodes_per_row": n_row,
               "detectable_difference": detectable, "rows": rows}  # fmt: skip
     cfg.results.mkdir(parents=True, exist_ok=True)
     (cfg.results / "table.json").write_text(json.dumps(result, indent=1) + "\n")
@@ -313,7 +321,8 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
         "# Ablation ladder, few-shot Meta-World",
         "",
         f"Tasks {', '.join(tasks)}; {cfg.demos} training demos per task ({cfg.heldout} more held out), "
-        f"{cfg.steps} training steps x batch {cfg.batch_size}, training seeds {cfg.seeds}, {cfg.eval_episodes} eval "
+        f"{cfg.steps} training steps x batch {cfg.batch_size}, training seeds {result['finished_seeds']} (finished for "
+        f"every row, of {cfg.seeds}), {cfg.eval_episodes} eval "
         f"episodes per task per seed (eval seeds {cfg.eval_seed}+, the same for every row): "
         f"{result['episodes_per_row']} episodes per row.",
         "",
@@ -339,11 +348,11 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
         "",
         "Per cell (successes / episodes, Wilson 95% CI):",
         "",
-        "| row | " + " | ".join(f"seed{s}/{t}" for s in cfg.seeds for t in tasks) + " |",
-        "|---|" + "---:|" * (len(cfg.seeds) * len(tasks)),
+        "| row | " + " | ".join(f"seed{s}/{t}" for s in result["finished_seeds"] for t in tasks) + " |",
+        "|---|" + "---:|" * (len(result["finished_seeds"]) * len(tasks)),
     ]
     for name, r in result["rows"].items():
-        cells = [r["cells"][f"seed{s}/{t}"] for s in cfg.seeds for t in tasks]
+        cells = [r["cells"][f"seed{s}/{t}"] for s in result["finished_seeds"] for t in tasks]
         lines.append(f"| {name} | " + " | ".join(f"{int(k)}/{n} [{100 * lo:.0f}, {100 * hi:.0f}]" for k, n, lo, hi in cells) + " |")
     lines += ["", "![success](success.png)", ""]
     return "\n".join(lines)
