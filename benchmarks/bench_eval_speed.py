@@ -1,12 +1,13 @@
-"""Evaluation speed on Meta-World: today's ``lerobot-eval --eval.batch_size=1`` vs batched and capped.
+"""Evaluation speed on Meta-World: the first wave's ``lerobot-eval --eval.batch_size=1`` vs today's.
 
 Runs LeRobot's own ``lerobot-eval`` entry point (``eval_main``, with the CLI arguments below) in
 this process, once per path, on the same checkpoint, tasks and eval seeds, one after the other:
 
-* ``batch 1, 500 steps``: ``--eval.batch_size=1 --env.episode_length=500``, the demo's old
-  evaluation (every failed episode runs Meta-World's 500 steps);
-* ``batch N, task caps``: ``--eval.batch_size=N`` and each task's expert-derived episode cap
-  (``arvrm_metaworld``'s default).
+* ``batch 1, 500 steps, MSAA + reflections``: ``--eval.batch_size=1 --env.episode_length=500
+  --env.multisamples=4 --env.reflections=true``, the demo's old evaluation (every failed episode
+  runs Meta-World's 500 steps, rendered as MuJoCo's defaults render);
+* ``batch N, task caps``: ``--eval.batch_size=N``, each task's expert-derived episode cap and
+  the fast render defaults (``arvrm_metaworld``'s defaults).
 
 Both with ``--eval.use_async_envs=false`` (LeRobot's default is one subprocess per env of a batch:
 on this 2-core CPU each subprocess's start costs more than it saves, and the step counter below
@@ -32,7 +33,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episode_length: int | None, seed: int) -> dict:
+def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episode_length: int | None, seed: int,
+             extra: tuple[str, ...] = ()) -> dict:  # fmt: skip
     """One ``lerobot-eval`` run in this process; wall time, env steps and its eval_info."""
     from lerobot.scripts import lerobot_eval
     from lerobot.utils.import_utils import register_third_party_plugins
@@ -53,7 +55,7 @@ def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episo
         "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
         f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}", "--eval.use_async_envs=false", "--policy.device=cpu",
         f"--seed={seed}", f"--output_dir={out / 'eval'}",
-        *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),
+        *([f"--env.episode_length={episode_length}"] if episode_length is not None else []), *extra,
     ]  # fmt: skip
     env_cls.step = counted_step
     saved_argv, sys.argv = sys.argv, argv
@@ -92,15 +94,16 @@ def main() -> None:
     args = parser.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
-    paths = {"batch 1, 500 steps": (1, 500), f"batch {args.batch_size}, task caps": (args.batch_size, None)}
+    old_render = ("--env.multisamples=4", "--env.reflections=true")
+    paths = {"batch 1, 500 steps, MSAA + reflections": (1, 500, old_render), f"batch {args.batch_size}, task caps": (args.batch_size, None, ())}
     results = {}
-    for name, (batch, length) in paths.items():
+    for name, (batch, length, extra) in paths.items():
         before = uptime()
-        results[name] = run_path(args.checkpoint, args.tasks, args.episodes, batch, length, args.seed)
+        results[name] = run_path(args.checkpoint, args.tasks, args.episodes, batch, length, args.seed, extra)
         results[name]["uptime_before"], results[name]["uptime_after"] = before, uptime()
     base, new = results.values()
     lines = [
-        "# Meta-World evaluation speed: batch 1 and 500 steps vs batched with per-task episode caps",
+        "# Meta-World evaluation speed: batch 1, 500 steps, MuJoCo's render defaults vs batched, capped, fast render",
         "",
         f"`benchmarks/bench_eval_speed.py --checkpoint {args.checkpoint.name} --tasks {args.tasks} --episodes "
         f"{args.episodes} --batch-size {args.batch_size}`: LeRobot's `lerobot-eval` (`eval_main`) in one process, "

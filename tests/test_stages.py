@@ -229,3 +229,28 @@ def test_stage_one_refuses_the_old_keypoint_layout(tiny_vit_dir):
     config.input_features["observation.hand_keypoints"] = PolicyFeature(FeatureType.STATE, (2, 21, 3))
     with pytest.raises(ValueError, match=r"must have shape \(126,\), got \(2, 21, 3\).*arvrm-convert-human"):
         ARVRMPolicy(config)
+
+
+def test_repeated_retrieved_windows_give_what_running_every_copy_gives(tiny_vit_dir, stage1_dir, tiny_human_root):
+    # Samples of one task retrieve the same clips; each distinct window runs once and is shared.
+    # Outputs and gradients must equal those of running every copy (copies told apart by index).
+    from lerobot_arvrm.retrieval.windows import HumanWindows
+
+    policy = stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root, freeze_keypoint_modules=False).eval()
+    windows = random_human_windows(policy, 3, 2, seed=4)
+    rows = torch.tensor([0, 1, 0, 1, 4, 0])  # sample 1 retrieved sample 0's pair, sample 2 one of them again
+    shared = HumanWindows(**{k: v.view(3, 2, *v.shape[1:]) for k, v in vars(windows.flatten().select(rows)).items()})
+    apart = HumanWindows(**{**vars(shared), "frame_index": torch.arange(6).view(3, 2) * 100 + 7})
+
+    def out_and_grads(w):
+        policy.zero_grad()
+        out = policy.model.human_window(w)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        return out.detach(), {n: p.grad.clone() for n, p in policy.model.named_parameters() if p.grad is not None}
+
+    (out_shared, grads_shared), (out_apart, grads_apart) = out_and_grads(shared), out_and_grads(apart)
+    torch.testing.assert_close(out_shared, out_apart, rtol=1e-5, atol=1e-5)
+    assert grads_shared.keys() == grads_apart.keys() and grads_shared
+    for name, grad in grads_shared.items():
+        torch.testing.assert_close(grad, grads_apart[name], rtol=1e-4, atol=1e-5, msg=name)
+    assert not torch.allclose(out_shared[2, 0], out_shared[0, 0])  # distinct windows stay distinct

@@ -189,16 +189,22 @@ class ARVRM(nn.Module):
         return self.predict_keypoints(self.run(lang, tokens, step_valid, self.keypoint_query))[0]
 
     def human_window(self, human: HumanWindows) -> torch.Tensor:
-        """KPT query outputs (B, J, T, d) of retrieved human windows."""
+        """KPT query outputs (B, J, T, d) of retrieved human windows.
+
+        Robot samples of one task retrieve the same clips, so a batch's B x J windows repeat: each
+        distinct window runs through the transformer once and its output is shared by its copies
+        (autograd sums their gradients, as it would over the copies). In training, copies then
+        share one dropout mask.
+        """
         b, j, t = human.step_valid.shape
-        flat = human.flatten()
+        flat, copies = human.flatten().distinct()
         if self.keypoint_token_cache is not None:
             keypoint_tokens = self.keypoint_token_cache.tokens(self.keypoint_encoder, flat)
         else:
             keypoint_tokens = self.encode_keypoints(flat.keypoints, flat.present)
         tokens = self.embed_human_observations(keypoint_tokens, flat.cls, flat.patches)
         lang = flat.text_embedding.to(self.embed_lang.weight.dtype)
-        return self.run(lang, tokens, flat.step_valid, self.keypoint_query).view(b, j, t, -1)
+        return self.run(lang, tokens, flat.step_valid, self.keypoint_query)[copies].view(b, j, t, -1)
 
     # ------------------------------------------------------------------ observation tokens
     def embed_cameras(self, cls: torch.Tensor, patches: torch.Tensor) -> torch.Tensor:

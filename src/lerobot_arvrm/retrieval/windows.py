@@ -64,5 +64,19 @@ class HumanWindows:
         """Merge B and J: every (B, J, ...) field becomes (B * J, ...)."""
         return HumanWindows(**{f.name: getattr(self, f.name).flatten(0, 1) for f in fields(self)})
 
+    def select(self, rows: Tensor) -> HumanWindows:
+        """The windows at ``rows`` of a flattened (N, ...) set: every field indexed on dim 0."""
+        return HumanWindows(**{f.name: getattr(self, f.name)[rows] for f in fields(self)})
+
+    def distinct(self) -> tuple[HumanWindows, Tensor]:
+        """A flattened set's distinct windows and, per window, its row among them: ``(unique,
+        inverse)`` with ``unique.select(inverse)`` equal to ``self``. A window is named by its
+        last frame's dataset index (``frame_index``), which fixes all its fields."""
+        _, inverse = torch.unique(self.frame_index, return_inverse=True)
+        rows = torch.arange(len(inverse), device=inverse.device)
+        first = torch.full((int(inverse.max()) + 1,), len(inverse), device=inverse.device, dtype=rows.dtype)
+        first = first.scatter_reduce(0, inverse, rows, reduce="amin")
+        return self.select(first), inverse
+
     def to(self, device: torch.device | str) -> HumanWindows:
         return HumanWindows(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
