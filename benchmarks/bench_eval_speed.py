@@ -6,8 +6,13 @@ this process, once per path, on the same checkpoint, tasks and eval seeds, one a
 * ``batch 1, 500 steps, MSAA + reflections``: ``--eval.batch_size=1 --env.episode_length=500
   --env.multisamples=4 --env.reflections=true``, the demo's old evaluation (every failed episode
   runs Meta-World's 500 steps, rendered as MuJoCo's defaults render);
-* ``batch N, task caps``: ``--eval.batch_size=N``, each task's expert-derived episode cap and
-  the fast render defaults (``arvrm_metaworld``'s defaults).
+* ``batch N, task caps, MSAA``: ``--eval.batch_size=N``, each task's expert-derived episode cap,
+  reflections off (the same pixels from corner2) and ``--env.multisamples=4``: the frames the old
+  path renders, so a checkpoint trained on data collected with MuJoCo's anti-aliasing sees the
+  same images and the success rates must agree episode by episode;
+* ``batch N, task caps, fast render``: ``arvrm_metaworld``'s defaults (anti-aliasing off too): the
+  speed of evaluating a checkpoint trained on data collected with the same defaults. Its success
+  rate is reported, but only counts for such a checkpoint.
 
 Both with ``--eval.use_async_envs=false`` (LeRobot's default is one subprocess per env of a batch:
 on this 2-core CPU each subprocess's start costs more than it saves, and the step counter below
@@ -75,6 +80,7 @@ def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episo
         "episodes_per_s": info["overall"]["n_episodes"] / wall,
         "success_pc": info["overall"]["pc_success"],
         "per_task_success_pc": {t["task_group"]: 100.0 * sum(t["metrics"]["successes"]) / len(t["metrics"]["successes"]) for t in info["per_task"]},
+        "successes": {t["task_group"]: [bool(x) for x in t["metrics"]["successes"]] for t in info["per_task"]},
         "n_episodes": info["overall"]["n_episodes"],
     }
 
@@ -95,13 +101,17 @@ def main() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
     old_render = ("--env.multisamples=4", "--env.reflections=true")
-    paths = {"batch 1, 500 steps, MSAA + reflections": (1, 500, old_render), f"batch {args.batch_size}, task caps": (args.batch_size, None, ())}
+    paths = {
+        "batch 1, 500 steps, MSAA + reflections": (1, 500, old_render),
+        f"batch {args.batch_size}, task caps, MSAA": (args.batch_size, None, ("--env.multisamples=4",)),
+        f"batch {args.batch_size}, task caps, fast render": (args.batch_size, None, ()),
+    }
     results = {}
     for name, (batch, length, extra) in paths.items():
         before = uptime()
         results[name] = run_path(args.checkpoint, args.tasks, args.episodes, batch, length, args.seed, extra)
         results[name]["uptime_before"], results[name]["uptime_after"] = before, uptime()
-    base, new = results.values()
+    base, *_ = results.values()
     lines = [
         "# Meta-World evaluation speed: batch 1, 500 steps, MuJoCo's render defaults vs batched, capped, fast render",
         "",
@@ -118,13 +128,14 @@ def main() -> None:
             f"| {name} | {r['wall_s']:.0f} | {r['env_steps']} | {r['env_steps_per_s']:.1f} | {r['episodes_per_s']:.3f} | "
             f"{r['success_pc']:.1f}% of {r['n_episodes']} | {load(r['uptime_before'])} / {load(r['uptime_after'])} |"
         )
-    lines += [
-        "",
-        f"Speed-up: env steps/s x{new['env_steps_per_s'] / base['env_steps_per_s']:.2f}, "
-        f"episodes/s x{new['episodes_per_s'] / base['episodes_per_s']:.2f}.",
-        "Per task success: " + "; ".join(f"{n}: {r['per_task_success_pc']}" for n, r in results.items()),
-        "",
-    ]
+    lines.append("")
+    for name, r in list(results.items())[1:]:
+        lines.append(f"{name} vs {next(iter(results))}: env steps/s x{r['env_steps_per_s'] / base['env_steps_per_s']:.2f}, "
+                     f"episodes/s x{r['episodes_per_s'] / base['episodes_per_s']:.2f}.")  # fmt: skip
+    lines += ["", "Successes per eval episode (seeds in order; 1 = success):", ""]
+    lines += [f"- {name}: " + "; ".join(f"{t} {''.join('1' if x else '0' for x in s)}" for t, s in r["successes"].items())
+              for name, r in results.items()]  # fmt: skip
+    lines.append("")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "eval_speed.md").write_text("\n".join(lines))
     (args.out / "eval_speed.json").write_text(json.dumps({"args": vars(args), "paths": results}, indent=2, default=str))
