@@ -19,7 +19,10 @@ tokens), the cached step with the trainable core in fp32, GR-1's computation in 
 independent fp32 ViT-MAE over the same 20 frames. The encoders run in the config's
 ``frozen_encoder_precision`` and the core in its ``inference_precision`` (both "auto", as in
 ``arvrm_paper.json``: bf16 on this CPU's AMX) unless named fp32. The largest action difference
-between the core in bf16 and in fp32 over the timed steps is reported too (random weights).
+between the core in bf16 and in fp32 over the timed steps is reported too (random weights), and
+the stretch goal's INT8 encoder: PyTorch's dynamic INT8 quantisation of the ViT's Linear layers
+(``torch.ao.quantization.quantize_dynamic``, oneDNN/fbgemm kernels) timed on the same new frames,
+with its features' cosine to fp32.
 
 Configurations:
   paper: GR-1/AR-VRM sizes: d=384, 12 layers, 2 cameras (static + gripper), MAE ViT-B/16 at 224.
@@ -33,6 +36,7 @@ Configurations:
 """
 
 import argparse
+import copy
 import json
 import os
 import subprocess
@@ -205,8 +209,17 @@ def full_window(policy, step_batch, window_batch, repeats: int, workdir: Path) -
         with policy._acting_core() as core:
             core.act(lang, window, valid)
 
+    encoder = policy.image_encoder
+    pixels = (encoder.resize(new_frames.flatten(0, 2)) - encoder.mean) / encoder.std
+    noise = torch.arange(encoder.num_patches, dtype=pixels.dtype).expand(pixels.shape[0], -1)  # no MAE shuffle
+    int8 = torch.ao.quantization.quantize_dynamic(copy.deepcopy(encoder.backbone), {torch.nn.Linear}, dtype=torch.qint8)
+
+    def features(model):
+        return model(pixel_values=pixels, noise=noise).last_hidden_state.float().flatten(1)
+
     rows = {"cached step": [], "encoder on the new frames": [], "transformer pass over the window": [],
-            "cached step, core in fp32": [], "fp32 re-encode (GR-1)": [], "independent fp32 ViT-MAE": []}  # fmt: skip
+            "cached step, core in fp32": [], "fp32 re-encode (GR-1)": [], "independent fp32 ViT-MAE": [],
+            "encoder on the new frames, dynamic INT8": []}  # fmt: skip
     drift = 0.0
     with torch.no_grad():
         for _ in range(repeats):
@@ -217,10 +230,14 @@ def full_window(policy, step_batch, window_batch, repeats: int, workdir: Path) -
             batch = window_batch(h)
             rows["fp32 re-encode (GR-1)"].append(time_call(with_precision, "fp32", "fp32", policy.predict_window, batch))
             rows["independent fp32 ViT-MAE"].append(time_call(lambda: mae(pixel_values=frames)))
+            rows["encoder on the new frames, dynamic INT8"].append(time_call(features, int8))
             fp32_core = with_precision(precision, "fp32", policy.predict_window, batch)[:, -1]
             drift = max(drift, (policy.predict_window(batch)[:, -1] - fp32_core).abs().max().item())
+        fp32_features = features(encoder.backbone)
+        int8_cosine = torch.nn.functional.cosine_similarity(features(int8), fp32_features).min().item()
     return {"history": h, "encoder_precision": precision, "core_precision": core_precision,
-            "max_action_drift_core_bf16": drift, "ms": {k: median(v) for k, v in rows.items()}}  # fmt: skip
+            "max_action_drift_core_bf16": drift, "int8_encoder_min_cosine": int8_cosine,
+            "ms": {k: median(v) for k, v in rows.items()}}  # fmt: skip
 
 
 def run_memory(config_name: str, variant: str, workdir: Path) -> dict:
@@ -273,7 +290,8 @@ def table(results: list[dict], memory: list[dict]) -> str:
                 f"one transformer pass): {ms['cached step'] / parts:.2f}x. Core in fp32 instead: "
                 f"{ms['fp32 re-encode (GR-1)'] / ms['cached step, core in fp32']:.1f}x faster than GR-1's fp32 "
                 f"re-encode. Largest action difference, core in bf16 vs fp32 (same windows, random weights): "
-                f"{fw['max_action_drift_core_bf16']:.4f}.",
+                f"{fw['max_action_drift_core_bf16']:.4f}. Dynamic INT8 ViT: features' cosine to fp32 at least "
+                f"{fw['int8_encoder_min_cosine']:.5f}.",
             ]
     return "\n".join(lines)
 

@@ -5,6 +5,9 @@ Rows (same robot batches, same model size, one process):
 * ``off``: ``human_branch=none`` (GR-1-style robot training): the reference.
 * ``replay`` / ``ar``: the policy retrieves the top-J human windows of every robot sample inside
   ``forward`` (as in lerobot-train) from the feature store and runs them through the transformer.
+* ``ar, every window copy run``: the same AR training with the transformer run on each of the
+  B x J retrieved windows, also on repeats of one window (before ``HumanWindows.distinct``): the
+  reference for running each distinct window once; the share of distinct windows is reported.
 * ``ar, windows attached``: the same AR training on batches whose windows were retrieved
   beforehand (what ``RetrievalCollate`` gives a DataLoader, whose workers would overlap it with
   the step): the method's extra compute without the lookup, so ``ar`` minus this row is what
@@ -26,6 +29,7 @@ samples/s = batch x steps / s.
 """
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -37,9 +41,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
 
+from lerobot_arvrm.retrieval.windows import HumanWindows  # noqa: E402
+
 RESULTS = Path(__file__).parent / "results"
 CONFIG = Path(__file__).parents[1] / "configs" / "policy" / "arvrm_small_cpu.json"
 ATTACHED = "ar, windows attached"
+COPIES = "ar, every window copy run"
 # Timed passes per row, of which the fastest counts: on a small shared CPU one pass varies by
 # +-20%, more than the retrieval's share of a step.
 REPEATS = 3
@@ -188,6 +195,17 @@ def profile_ar_step(policy, batches) -> dict:
     return ms
 
 
+@contextlib.contextmanager
+def every_window_copy_run():
+    """The human branch as before ``HumanWindows.distinct``: every retrieved window, repeats too."""
+    original = HumanWindows.distinct
+    HumanWindows.distinct = lambda self: (self, torch.arange(len(self.frame_index)))
+    try:
+        yield
+    finally:
+        HumanWindows.distinct = original
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--robot-repo-id", default="local/arvrm_demo")
@@ -223,6 +241,11 @@ def main() -> None:
             attached = [{**b, **policy.retrieve_human_windows(b).to_batch()} for b in batches]
             rows[ATTACHED] = throughput(time_training(make_policy(branch, meta, args), attached), batches, args)
             print(ATTACHED, rows[ATTACHED], flush=True)
+            windows = [HumanWindows.from_batch(b).flatten() for b in attached]
+            rows["distinct_window_share"] = sum(len(w.distinct()[0].frame_index) for w in windows) / sum(len(w.frame_index) for w in windows)
+            with every_window_copy_run():
+                rows[COPIES] = throughput(time_training(make_policy(branch, meta, args), batches), batches, args)
+            print(COPIES, rows[COPIES], flush=True)
 
     off = rows["none"]["samples_per_s"]
     lines = [
@@ -234,7 +257,10 @@ def main() -> None:
         "",
         "| human_branch | samples/s | vs off |",
         "|---|---:|---:|",
-        *(f"| {b} | {rows[b]['samples_per_s']:.2f} | {rows[b]['samples_per_s'] / off:.2f}x |" for b in ("none", "replay", "ar", ATTACHED)),
+        *(f"| {b} | {rows[b]['samples_per_s']:.2f} | {rows[b]['samples_per_s'] / off:.2f}x |" for b in ("none", "replay", "ar", COPIES, ATTACHED)),
+        "",
+        f"Distinct windows among the B x J retrieved: {100 * rows['distinct_window_share']:.0f}% (over the {len(batches)} batches); "
+        f"running each once instead of every copy: x{rows['ar']['samples_per_s'] / rows[COPIES]['samples_per_s']:.2f} AR samples/s.",
         "",
         f"Retrieval alone (search + gather from the feature store, given the robot window's features): "
         f"{rows['retrieval_s_per_batch'] * 1000:.1f} ms per batch.",

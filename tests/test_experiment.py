@@ -190,3 +190,40 @@ def test_cells_run_seed_by_seed_and_a_stopped_run_is_summarised_on_its_finished_
     assert table["finished_seeds"] == [0] and table["episodes_per_row"] == 4
     assert table["rows"]["full AR-VRM"]["success"][0] == 1.0 and table["rows"]["no pretraining"]["success"][0] == 0.5
     assert "seed1" not in " ".join(table["rows"]["no pretraining"]["cells"])
+
+
+def test_heldout_mse_replay_equals_the_training_windows_last_step(tmp_path, make_policy):
+    # The held-out MSE replays each episode through select_action (each frame encoded once);
+    # it must give what predict_window gives on the training window ending at each frame.
+    import torch
+    from conftest import IMAGE_SIZE
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    from lerobot_arvrm.experiment import action_mse_by_episode
+
+    policy = make_policy().eval()
+    features = {"observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+                "observation.images.front": {"dtype": "image", "shape": (IMAGE_SIZE, IMAGE_SIZE, 3), "names": ["height", "width", "channels"]},
+                "action": {"dtype": "float32", "shape": (4,), "names": None}}  # fmt: skip
+    ds = LeRobotDataset.create(repo_id="local/replay", fps=10, features=features, root=tmp_path / "ds", use_videos=False)
+    rng = np.random.default_rng(0)
+    for length in (6, 3):  # one episode longer than the window, one shorter
+        for _ in range(length):
+            ds.add_frame({"observation.state": rng.normal(size=4).astype(np.float32),
+                          "observation.images.front": rng.integers(0, 256, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8),
+                          "action": rng.normal(size=4).astype(np.float32), "task": "open the drawer"})  # fmt: skip
+        ds.save_episode()
+    ds.finalize()
+    replayed = action_mse_by_episode(policy, lambda b: b, LeRobotDataset("local/replay", root=tmp_path / "ds"))
+
+    meta = LeRobotDatasetMetadata("local/replay", root=tmp_path / "ds")
+    windows = LeRobotDataset("local/replay", root=tmp_path / "ds", delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    errors = {}
+    with torch.no_grad():
+        for batch in torch.utils.data.DataLoader(windows, batch_size=4):
+            pred = policy.predict_window(batch)[:, -1]
+            for ep, err in zip(batch["episode_index"].tolist(), ((pred - batch["action"][:, -1]) ** 2).mean(-1).tolist()):
+                errors.setdefault(ep, []).append(err)
+    assert replayed.keys() == {0, 1}
+    assert replayed == pytest.approx({ep: sum(v) / len(v) for ep, v in errors.items()}, rel=1e-4)

@@ -209,37 +209,42 @@ def _checkpoint(cfg: ExperimentConfig, row: Row, seed: int) -> Path:
 def heldout_action_mse(checkpoint: Path, root: Path, repo_id: str, episodes: list[int]) -> dict[int, float]:
     """{episode: mean action MSE over its frames}, normalised actions, for the held-out ``episodes``."""
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     policy_cfg = PreTrainedConfig.from_pretrained(checkpoint)
     policy = get_policy_class(policy_cfg.type).from_pretrained(checkpoint).eval()
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
-    meta = LeRobotDatasetMetadata(repo_id, root=root)
-    dataset = LeRobotDataset(repo_id, root=root, episodes=episodes, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-    return action_mse_by_episode(policy, pre, dataset)
+    return action_mse_by_episode(policy, pre, LeRobotDataset(repo_id, root=root, episodes=episodes))
 
 
 def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -> dict[int, float]:
-    """Mean squared error of the policy's action for each frame of ``dataset``, per episode.
+    """Mean squared error of the policy's action for each frame of ``dataset`` (one frame per
+    item, in episode order), per episode.
 
-    ARVRM acts from its window (``predict_window``, last step); other LeRobot policies from their
-    chunk's first action (``predict_action_chunk``).
+    ARVRM replays each episode through ``select_action`` from ``reset()``: each frame is decoded
+    and encoded once, and its action comes from the history window a rollout would have, which
+    equals ``predict_window``'s last step on the training window ending at the frame (loading
+    that window per frame would decode every frame ``history_length`` times). Other LeRobot
+    policies act from the frame alone: their chunk's first action (``predict_action_chunk``).
     """
     import torch
 
+    replay = hasattr(policy, "predict_window")
     sums: dict[int, list[float]] = {}
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=1 if replay else batch_size, shuffle=False)
+    episode = None
     with torch.no_grad():
         for raw in loader:
             batch = preprocessor(raw)
-            target = batch["action"]
-            if hasattr(policy, "predict_window"):
-                pred, target = policy.predict_window(batch)[:, -1], target[:, -1] if target.ndim == 3 else target
+            if replay:
+                if int(raw["episode_index"][0]) != episode:
+                    episode = int(raw["episode_index"][0])
+                    policy.reset()
+                pred = policy.select_action(batch)
             else:
-                pred, target = policy.predict_action_chunk(batch)[:, 0], target[:, 0] if target.ndim == 3 else target
-            errors = ((pred - target) ** 2).mean(-1)
+                pred = policy.predict_action_chunk(batch)[:, 0]
+            errors = ((pred - batch["action"]) ** 2).mean(-1)
             for ep, err in zip(raw["episode_index"].tolist(), errors.tolist(), strict=True):
                 sums.setdefault(int(ep), []).append(err)
     return {ep: sum(v) / len(v) for ep, v in sums.items()}
