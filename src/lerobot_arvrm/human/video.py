@@ -12,25 +12,38 @@ microsecond of slack absorbs float rounding). For a constant-rate video with fra
 the first frame; one later than the last frame's time plus one frame duration is past the end of
 the video (:data:`PAST_VIDEO_END`).
 
-:func:`iter_frames_at` seeks once, to the keyframe before the first timestamp, and decodes forward
-to the last one, so a clip costs the decoding of its own span plus at most one GOP; it yields the
-frames one by one, so memory does not grow with the clip's length (:func:`read_frames_at` stacks
-them).
+:func:`iter_video_frames_at` seeks once, to the keyframe before the first timestamp, and decodes
+forward to the last one, so a clip costs the decoding of its own span plus at most one GOP. Of
+that span it decodes only what the sampled frames need: before decoding, it reads the span's
+packets (cheap: no decoding) and marks the frames on screen at the timestamps; every other packet
+goes to the decoder with ``skip_frame = NONREF``, so the decoder drops it if no other frame
+references it (H.264/HEVC non-reference B-frames: about half of x264's frames). Reference frames
+are always decoded, so the sampled frames are bit-identical to a full decode. It yields the frames
+one by one, so memory does not grow with the clip's length; :func:`iter_frames_at` converts them
+to RGB arrays and :func:`read_frames_at` stacks those.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import av
 
 __all__ = [
     "PAST_VIDEO_END",
     "UNREADABLE",
+    "DecodeCounts",
     "VideoReadError",
     "iter_frames_at",
+    "iter_video_frames_at",
     "read_frames_at",
     "resize_frame",
     "resize_frames",
@@ -61,17 +74,39 @@ def sample_timestamps(start_sec: float, end_sec: float, fps: float) -> np.ndarra
     return start_sec + np.arange(count, dtype=np.float64) / fps
 
 
+@dataclass
+class DecodeCounts:
+    """What :func:`iter_video_frames_at` sent to the decoder and got back, summed over calls."""
+
+    packets: int = 0  # compressed frames sent to the decoder
+    decoded: int = 0  # frames it decoded (the others it dropped as not shown and not referenced)
+
+
 def read_frames_at(path: str | Path, timestamps: np.ndarray) -> np.ndarray:
     """uint8 ``(T, H, W, 3)`` RGB: :func:`iter_frames_at`'s frames, stacked."""
     return np.stack(list(iter_frames_at(path, timestamps)))
 
 
 def iter_frames_at(path: str | Path, timestamps: np.ndarray) -> Iterator[np.ndarray]:
-    """uint8 ``(H, W, 3)`` RGB frames, one per ascending timestamp (s): the frame on screen then.
+    """uint8 ``(H, W, 3)`` RGB frames: :func:`iter_video_frames_at`'s, at the video's resolution."""
+    previous = previous_rgb = None
+    for frame in iter_video_frames_at(path, timestamps):
+        if frame is not previous:  # a frame on screen at several timestamps converts once
+            previous, previous_rgb = frame, frame.to_ndarray(format="rgb24")
+        yield previous_rgb
 
-    Frames keep the video's resolution. Raises :class:`VideoReadError` when the file cannot be
-    opened or decoded, has no video stream, or ends before the last timestamp (then after the
-    frames before the end were yielded).
+
+def iter_video_frames_at(
+    path: str | Path, timestamps: np.ndarray, counts: DecodeCounts | None = None
+) -> Iterator[av.VideoFrame]:
+    """One decoded ``av.VideoFrame`` per ascending timestamp (s): the frame on screen then.
+
+    The frames are the decoder's (pixel format and resolution of the video), not converted, so
+    a caller converts each to the sizes it needs in one swscale pass (``frame.to_ndarray``,
+    ``frame.reformat``); a frame on screen at several timestamps is yielded as the same object.
+    ``counts``, if given, is increased by the packets sent and frames decoded. Raises
+    :class:`VideoReadError` when the file cannot be opened or decoded, has no video stream, or
+    ends before the last timestamp (then after the frames before the end were yielded).
     """
     import av
 
@@ -83,37 +118,73 @@ def iter_frames_at(path: str | Path, timestamps: np.ndarray) -> Iterator[np.ndar
             if not container.streams.video:
                 raise VideoReadError(UNREADABLE, f"{path}: no video stream")
             stream = container.streams.video[0]
-            yield from _decode_at(container, stream, timestamps, path)
+            yield from _decode_at(container, stream, timestamps, path, counts or DecodeCounts())
     except av.FFmpegError as e:
         # strerror only: str(e) appends FFmpeg's last log line when av logging is on, and the
         # detail must not depend on the process's logging set-up (runs are compared exactly)
         raise VideoReadError(UNREADABLE, f"{path}: {e.strerror}") from e
 
 
-def _decode_at(container, stream, timestamps: np.ndarray, path) -> Iterator[np.ndarray]:
+def _read_span(packets: Iterator, timestamps: np.ndarray, time_base: float, stream_start: float):
+    """The packets up to the last timestamp, and the pts of the frames on screen at timestamps.
+
+    Reads ``packets`` (demuxed, not decoded) until one decodes after ``timestamps[-1]``: since a
+    frame is never shown before it is decoded (pts >= dts), every frame that could be on screen
+    at a timestamp is then among those read. Returns ``(read, shown_pts)``; ``shown_pts`` is
+    None when a packet lacks a pts or dts (then nothing may be skipped).
+    """
+    read, pts = [], []
+    last = timestamps[-1] + _SLACK_SEC
+    for packet in packets:
+        read.append(packet)
+        if packet.size == 0:  # the end-of-stream packet that flushes the decoder
+            break
+        if packet.pts is None or packet.dts is None:
+            return read, None
+        pts.append(packet.pts)
+        if packet.dts * time_base - stream_start > last:
+            break
+    if not pts:
+        return read, None
+    pts = np.unique(pts)
+    times = pts * time_base - stream_start
+    # the last frame shown at or before each timestamp; before the first frame, the first frame
+    on_screen = np.searchsorted(times, timestamps + _SLACK_SEC, side="right") - 1
+    return read, set(pts[np.maximum(on_screen, 0)].tolist())
+
+
+def _decode_at(
+    container, stream, timestamps: np.ndarray, path, counts: DecodeCounts
+) -> Iterator[av.VideoFrame]:
     time_base = float(stream.time_base)
     stream_start = (stream.start_time or 0) * time_base
     container.seek(int((stream_start + timestamps[0]) / time_base), stream=stream, backward=True)
+    packets = container.demux(stream)
+    span, shown_pts = _read_span(packets, timestamps, time_base, stream_start)
+    codec = stream.codec_context
     picked = 0  # timestamps served so far
-    shown = shown_rgb = None  # the frame on screen before the current one, and its pixels
+    shown = None  # the frame on screen before the current one
     shown_time = -math.inf
-    for frame in container.decode(stream):
-        if frame.time is None:
-            continue  # no presentation time: cannot be placed on the timeline
-        frame_time = frame.time - stream_start
-        while picked < len(timestamps) and frame_time > timestamps[picked] + _SLACK_SEC:
-            # `frame` comes after this timestamp, so the frame on screen at it is `shown`
-            # (before the first frame: the first frame).
-            if shown is None:
-                shown, shown_time = frame, frame_time
-            if shown_rgb is None:
-                shown_rgb = shown.to_ndarray(format="rgb24")
-            picked += 1
-            yield shown_rgb
-        if picked == len(timestamps):
-            return
-        if shown is not frame:
-            shown, shown_rgb, shown_time = frame, None, frame_time
+    for packet in itertools.chain(span, packets):
+        # A frame shown at no timestamp may be dropped, unless another frame references it.
+        skippable = shown_pts is not None and packet.pts is not None and packet.pts not in shown_pts
+        codec.skip_frame = "NONREF" if skippable else "DEFAULT"
+        counts.packets += packet.size > 0
+        for frame in packet.decode():
+            counts.decoded += 1
+            if frame.time is None:
+                continue  # no presentation time: cannot be placed on the timeline
+            frame_time = frame.time - stream_start
+            while picked < len(timestamps) and frame_time > timestamps[picked] + _SLACK_SEC:
+                # `frame` comes after this timestamp, so the frame on screen at it is `shown`
+                # (before the first frame: the first frame).
+                if shown is None:
+                    shown, shown_time = frame, frame_time
+                picked += 1
+                yield shown
+            if picked == len(timestamps):
+                return
+            shown, shown_time = frame, frame_time
     if shown is None:
         raise VideoReadError(
             UNREADABLE, f"{path}: no decodable frame at or after {timestamps[0]:.3f} s"
@@ -128,9 +199,8 @@ def _decode_at(container, stream, timestamps: np.ndarray, path) -> Iterator[np.n
             f"{path}: the clip needs a frame at {timestamps[-1]:.3f} s but the video ends at "
             f"{last_shown_until:.3f} s",
         )
-    last_rgb = shown_rgb if shown_rgb is not None else shown.to_ndarray(format="rgb24")
     for _ in range(len(timestamps) - picked):
-        yield last_rgb
+        yield shown
 
 
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
