@@ -1,6 +1,7 @@
 """arvrm-convert-human: dataset contract, skipped clips, resume after a kill, workers, errors."""
 
 import json
+import zipfile
 
 import numpy as np
 import pytest
@@ -16,7 +17,17 @@ from human_synthetic import (
 )
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_arvrm.human.convert import ConvertConfig, ConvertError, convert, main
+from lerobot_arvrm.human.clips import read_manifest
+from lerobot_arvrm.human.convert import (
+    ClipSettings,
+    ConvertConfig,
+    ConvertError,
+    convert,
+    convert_clip,
+    main,
+    make_estimator,
+    stage_path,
+)
 from lerobot_arvrm.human.keypoints import keypoints_from_feature
 from lerobot_arvrm.human.video import sample_timestamps
 from lerobot_arvrm.resumable import quiet_video_encoders
@@ -95,6 +106,18 @@ def test_dataset_contract(corpus, reference):
     assert info["source"]["reader"] == "manifest"
     assert info["estimator"]["name"] == "precomputed"
     assert (info["fps"], info["resolution"]) == (3, RES)
+
+
+def test_staged_clip_files_store_the_encoded_frames_uncompressed(corpus, tmp_path):
+    """The frames are JPEG/PNG already: deflating them again cost more than it saved."""
+    clips, _ = read_manifest(corpus["manifest"])
+    spec = {"name": "precomputed", "keypoints_dir": str(corpus["keypoints_dir"]), "joint_order": "mediapipe"}
+    settings = ClipSettings(fps=3, resolution=RES, min_detection_rate=0.0, image_format="JPEG",
+                            clips_dir=str(tmp_path), estimator=spec)  # fmt: skip
+    entry = convert_clip(clips[0], make_estimator(spec), settings)
+    assert entry["status"] == "converted" and entry["source_size"] == [64, 48]
+    with zipfile.ZipFile(stage_path(tmp_path, clips[0].clip_id)) as staged:
+        assert {m.compress_type for m in staged.infolist()} == {zipfile.ZIP_STORED}
 
 
 def test_video_storage(corpus, tmp_path, capfd):

@@ -9,6 +9,8 @@ from lerobot_arvrm.human.video import (
     VideoReadError,
     iter_video_frames_at,
     read_frames_at,
+    resize_frame,
+    resize_video_frame,
     sample_timestamps,
 )
 
@@ -79,3 +81,13 @@ def test_past_the_end_after_the_frames_before_it(video):
     with pytest.raises(VideoReadError) as error:
         next(frames)
     assert error.value.reason == PAST_VIDEO_END
+
+
+@pytest.mark.parametrize("size", [32, 64, 160])
+def test_resized_from_the_decoder_is_the_frame_squeezed_as_pil_resizes_it(video, size):
+    frame = next(iter_video_frames_at(video, np.array([1.0])))
+    resized = resize_video_frame(frame, size)
+    assert resized.shape == (size, size, 3) and resized.dtype == np.uint8
+    reference = resize_frame(frame.to_ndarray(format="rgb24"), size).astype(int)
+    # the whole frame squeezed, no crop: pixel for pixel within rounding of the filters
+    assert np.abs(resized.astype(int) - reference).mean() < 2.0

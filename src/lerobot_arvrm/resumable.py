@@ -80,10 +80,11 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
-def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """``numpy.savez_compressed`` to ``path``, atomically (creates the parent directories)."""
+def atomic_write_npz(path: Path, arrays: dict[str, np.ndarray], compressed: bool = True) -> None:
+    """``numpy.savez_compressed`` (``numpy.savez`` if not ``compressed``) to ``path``, atomically
+    (creates the parent directories)."""
     with _atomic_file(path) as f:
-        np.savez_compressed(f, **arrays)
+        (np.savez_compressed if compressed else np.savez)(f, **arrays)
 
 
 class Journal:

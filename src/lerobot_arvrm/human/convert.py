@@ -107,7 +107,7 @@ from .keypoints import (
     NUM_HANDS,
     keypoints_to_feature,
 )
-from .video import VideoReadError, iter_frames_at, resize_frame, sample_timestamps
+from .video import VideoReadError, iter_video_frames_at, resize_video_frame, sample_timestamps
 
 __all__ = [
     "IMAGE_KEY",
@@ -346,10 +346,18 @@ def convert_clip(clip: HumanClip, estimator: KeypointEstimator, settings: ClipSe
     source_size = []
 
     def frames() -> Iterator[np.ndarray]:
-        for frame in iter_frames_at(clip.video_path, timestamps):
-            source_size[:] = [int(frame.shape[1]), int(frame.shape[0])]
-            files.append(_encode_image(resize_frame(frame, settings.resolution), settings.image_format))
-            yield frame
+        previous = rgb = staged_file = None
+        for frame in iter_video_frames_at(clip.video_path, timestamps):
+            if frame is not previous:  # a frame on screen at several timestamps is done once
+                # Both from the decoder's pixels, one swscale pass each: the full-size RGB frame
+                # for the estimator, and the staged S x S one.
+                previous, rgb = frame, frame.to_ndarray(format="rgb24")
+                staged_file = _encode_image(
+                    resize_video_frame(frame, settings.resolution), settings.image_format
+                )
+            source_size[:] = [frame.width, frame.height]
+            files.append(staged_file)
+            yield rgb
 
     try:
         hands = estimator.estimate(frames(), settings.fps, clip_id=clip.clip_id)
@@ -365,7 +373,9 @@ def convert_clip(clip: HumanClip, estimator: KeypointEstimator, settings: ClipSe
         return skipped(SKIP_NO_HANDS, f"hands in {with_hands}/{len(files)} frames")
     staged = _pack_images(files)
     staged.update(keypoints=hands.keypoints, present=hands.present)
-    atomic_write_npz(stage_path(settings.clips_dir, clip.clip_id), staged)
+    # Uncompressed: the frames are JPEG/PNG already; zlib saved 3% of a clip file for 0.6 ms a
+    # frame.
+    atomic_write_npz(stage_path(settings.clips_dir, clip.clip_id), staged, compressed=False)
     return {
         **entry,
         "status": "converted",

@@ -47,6 +47,7 @@ __all__ = [
     "read_frames_at",
     "resize_frame",
     "resize_frames",
+    "resize_video_frame",
     "sample_timestamps",
 ]
 
@@ -201,6 +202,17 @@ def _decode_at(
         )
     for _ in range(len(timestamps) - picked):
         yield shown
+
+
+def resize_video_frame(frame: av.VideoFrame, size: int) -> np.ndarray:
+    """A decoded frame -> uint8 ``(size, size, 3)`` RGB: the whole frame, squeezed (no crop).
+
+    :func:`resize_frame`'s picture (mean absolute difference ~1 grey level, measured on 1080p and
+    256 px H.264 frames) in one swscale pass from the decoder's pixels, without the full-size RGB
+    frame: 0.8 ms for a 1080p frame against 9 ms for PIL on its RGB conversion. swscale's bilinear
+    filter widens with the downscaling factor, so it does not alias either.
+    """
+    return frame.reformat(width=size, height=size, format="rgb24", interpolation="BILINEAR").to_ndarray()
 
 
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
