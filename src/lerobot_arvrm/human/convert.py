@@ -107,6 +107,7 @@ from .keypoints import (
     NUM_HANDS,
     keypoints_to_feature,
 )
+from .mediapipe_estimator import RUNNING_MODES  # imports nothing heavy
 from .video import VideoReadError, iter_video_frames_at, resize_video_frame, sample_timestamps
 
 __all__ = [
@@ -179,6 +180,10 @@ class ConvertConfig(JobConfig):
     mirrored: bool = False
     """The videos are mirrored (selfie view): swap MediaPipe's handedness labels so that ``left``
     stays the person's left hand. Egocentric video is not mirrored (the default)."""
+    mediapipe_mode: str = "video"
+    """MediaPipe's running mode: ``video`` (tracking within a clip, a fresh landmarker per clip)
+    or ``image`` (each frame alone, one landmarker per worker: 13% faster at 3 fps, as accurate on
+    the generated corpus). See ``mediapipe_estimator``."""
     fps: int = 3
     resolution: int = 224
     min_detection_rate: float = 0.5
@@ -270,6 +275,7 @@ def _estimator_spec(cfg: ConvertConfig) -> dict:
         "min_presence_confidence": float(cfg.min_presence_confidence),
         "min_tracking_confidence": float(cfg.min_tracking_confidence),
         "mirrored": bool(cfg.mirrored),
+        "running_mode": cfg.mediapipe_mode,
     }
 
 
@@ -567,6 +573,10 @@ def _check_config(cfg: ConvertConfig) -> None:
         (
             cfg.estimator in ESTIMATORS,
             f"--estimator must be one of {ESTIMATORS}, got {cfg.estimator!r}",
+        ),
+        (
+            cfg.mediapipe_mode in RUNNING_MODES,
+            f"--mediapipe-mode must be one of {RUNNING_MODES}, got {cfg.mediapipe_mode!r}",
         ),
         (
             cfg.keypoints_joint_order in JOINT_ORDERS,
