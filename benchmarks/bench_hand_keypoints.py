@@ -173,37 +173,46 @@ def _video_tasks(root: Path) -> dict[str, str]:
         return {v["video_uid"]: v["arvrm_corpus"]["task"] for v in json.load(f)["videos"]}
 
 
-def big_video_throughput(clips, sample_fps: float, size: tuple[int, int], estimator, tmp: Path):
-    """Decode + estimate frames/s on ``clips`` re-encoded at ``size`` (upscaled, H.264).
+BIG_LEAD_IN_SEC = 0.5
 
-    Each clip's span is re-encoded from half a second before its start (one keyframe a
-    second: on average a reader decodes half a GOP before a clip's first frame).
+
+def write_big_copy(clip, size: tuple[int, int], path: Path) -> Path:
+    """``clip``'s span re-encoded upscaled to ``size`` (H.264, crf 23, a keyframe a second).
+
+    The copy starts :data:`BIG_LEAD_IN_SEC` before the clip (on average a reader decodes half a
+    GOP before a clip's first frame), so the clip is ``[BIG_LEAD_IN_SEC, + duration)`` in it.
     """
     import av
     from PIL import Image
 
+    with av.open(str(clip.video_path)) as src, av.open(str(path), "w") as dst:
+        rate = src.streams.video[0].average_rate
+        stream = dst.add_stream("libx264", rate=rate)
+        stream.width, stream.height, stream.pix_fmt = *size, "yuv420p"
+        stream.options = {"crf": "23", "preset": "veryfast", "g": str(round(float(rate)))}
+        for frame in src.decode(video=0):
+            if frame.time < clip.start_sec - BIG_LEAD_IN_SEC:
+                continue
+            if frame.time > clip.end_sec + 0.1:
+                break
+            image = Image.fromarray(frame.to_ndarray(format="rgb24")).resize(size)
+            for packet in stream.encode(av.VideoFrame.from_image(image)):
+                dst.mux(packet)
+        for packet in stream.encode():
+            dst.mux(packet)
+    return path
+
+
+def big_video_throughput(clips, sample_fps: float, size: tuple[int, int], estimator, tmp: Path):
+    """Decode + estimate frames/s on ``clips`` re-encoded at ``size`` (:func:`write_big_copy`)."""
     from lerobot_arvrm.human.video import read_frames_at, sample_timestamps
 
-    lead_in = 0.5
     frames_total, seconds = 0, 0.0
     for clip in clips:
-        path = tmp / f"{clip.clip_id}.mp4"
-        with av.open(str(clip.video_path)) as src, av.open(str(path), "w") as dst:
-            rate = src.streams.video[0].average_rate
-            stream = dst.add_stream("libx264", rate=rate)
-            stream.width, stream.height, stream.pix_fmt = *size, "yuv420p"
-            stream.options = {"crf": "23", "preset": "veryfast", "g": str(round(float(rate)))}
-            for frame in src.decode(video=0):
-                if frame.time < clip.start_sec - lead_in:
-                    continue
-                if frame.time > clip.end_sec + 0.1:
-                    break
-                image = Image.fromarray(frame.to_ndarray(format="rgb24")).resize(size)
-                for packet in stream.encode(av.VideoFrame.from_image(image)):
-                    dst.mux(packet)
-            for packet in stream.encode():
-                dst.mux(packet)
-        timestamps = sample_timestamps(lead_in, lead_in + clip.duration_sec, sample_fps)
+        path = write_big_copy(clip, size, tmp / f"{clip.clip_id}.mp4")
+        timestamps = sample_timestamps(
+            BIG_LEAD_IN_SEC, BIG_LEAD_IN_SEC + clip.duration_sec, sample_fps
+        )
         t0 = time.perf_counter()
         frames = read_frames_at(path, timestamps)
         estimator.estimate(frames, sample_fps)

@@ -25,9 +25,10 @@ task                            string                      the clip's task stri
 fps and resolution, episode -> clip (clip id, video, start, end), and the skip report.
 
 Per clip (:func:`convert_clip`): the timestamps ``start + k / fps`` (``video.sample_timestamps``)
-are decoded from the video with one seek and streamed, frame by frame, through the keypoint
-estimator (at their original resolution) and the resizing and encoding of the staged frames, so a
-long clip is never held in memory; the clip is kept if at least ``--min-detection-rate`` of its frames have
+are decoded from the video with one seek (``video.iter_video_frames_at``: frames shown at no
+timestamp are not decoded unless referenced) and streamed, frame by frame, through the keypoint
+estimator (at their original resolution) and the resizing (swscale, from the decoder's frame) and
+encoding of the staged frames, so a long clip is never held in memory; the clip is kept if at least ``--min-detection-rate`` of its frames have
 a hand. Every clip that is dropped is counted with a reason, never an error: the readers' reasons
 (``video_missing``, ``metadata_missing``, narration reasons, ...) and the conversion's:
 ``video_unreadable`` (not a video, or decoding fails), ``window_past_video_end`` (the video is
