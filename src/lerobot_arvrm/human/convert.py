@@ -25,9 +25,10 @@ task                            string                      the clip's task stri
 fps and resolution, episode -> clip (clip id, video, start, end), and the skip report.
 
 Per clip (:func:`convert_clip`): the timestamps ``start + k / fps`` (``video.sample_timestamps``)
-are decoded from the video with one seek and streamed, frame by frame, through the keypoint
-estimator (at their original resolution) and the resizing and encoding of the staged frames, so a
-long clip is never held in memory; the clip is kept if at least ``--min-detection-rate`` of its frames have
+are decoded from the video with one seek (``video.iter_video_frames_at``: frames shown at no
+timestamp are not decoded unless referenced) and streamed, frame by frame, through the keypoint
+estimator (at their original resolution) and the resizing (swscale, from the decoder's frame) and
+encoding of the staged frames, so a long clip is never held in memory; the clip is kept if at least ``--min-detection-rate`` of its frames have
 a hand. Every clip that is dropped is counted with a reason, never an error: the readers' reasons
 (``video_missing``, ``metadata_missing``, narration reasons, ...) and the conversion's:
 ``video_unreadable`` (not a video, or decoding fails), ``window_past_video_end`` (the video is
@@ -107,7 +108,8 @@ from .keypoints import (
     NUM_HANDS,
     keypoints_to_feature,
 )
-from .video import VideoReadError, iter_frames_at, resize_frame, sample_timestamps
+from .mediapipe_estimator import RUNNING_MODES  # imports nothing heavy
+from .video import VideoReadError, iter_video_frames_at, resize_video_frame, sample_timestamps
 
 __all__ = [
     "IMAGE_KEY",
@@ -179,6 +181,10 @@ class ConvertConfig(JobConfig):
     mirrored: bool = False
     """The videos are mirrored (selfie view): swap MediaPipe's handedness labels so that ``left``
     stays the person's left hand. Egocentric video is not mirrored (the default)."""
+    mediapipe_mode: str = "video"
+    """MediaPipe's running mode: ``video`` (tracking within a clip, a fresh landmarker per clip)
+    or ``image`` (each frame alone, one landmarker per worker: 13% faster at 3 fps, as accurate on
+    the generated corpus). See ``mediapipe_estimator``."""
     fps: int = 3
     resolution: int = 224
     min_detection_rate: float = 0.5
@@ -270,6 +276,7 @@ def _estimator_spec(cfg: ConvertConfig) -> dict:
         "min_presence_confidence": float(cfg.min_presence_confidence),
         "min_tracking_confidence": float(cfg.min_tracking_confidence),
         "mirrored": bool(cfg.mirrored),
+        "running_mode": cfg.mediapipe_mode,
     }
 
 
@@ -346,10 +353,18 @@ def convert_clip(clip: HumanClip, estimator: KeypointEstimator, settings: ClipSe
     source_size = []
 
     def frames() -> Iterator[np.ndarray]:
-        for frame in iter_frames_at(clip.video_path, timestamps):
-            source_size[:] = [int(frame.shape[1]), int(frame.shape[0])]
-            files.append(_encode_image(resize_frame(frame, settings.resolution), settings.image_format))
-            yield frame
+        previous = rgb = staged_file = None
+        for frame in iter_video_frames_at(clip.video_path, timestamps):
+            if frame is not previous:  # a frame on screen at several timestamps is done once
+                # Both from the decoder's pixels, one swscale pass each: the full-size RGB frame
+                # for the estimator, and the staged S x S one.
+                previous, rgb = frame, frame.to_ndarray(format="rgb24")
+                staged_file = _encode_image(
+                    resize_video_frame(frame, settings.resolution), settings.image_format
+                )
+            source_size[:] = [frame.width, frame.height]
+            files.append(staged_file)
+            yield rgb
 
     try:
         hands = estimator.estimate(frames(), settings.fps, clip_id=clip.clip_id)
@@ -365,7 +380,9 @@ def convert_clip(clip: HumanClip, estimator: KeypointEstimator, settings: ClipSe
         return skipped(SKIP_NO_HANDS, f"hands in {with_hands}/{len(files)} frames")
     staged = _pack_images(files)
     staged.update(keypoints=hands.keypoints, present=hands.present)
-    atomic_write_npz(stage_path(settings.clips_dir, clip.clip_id), staged)
+    # Uncompressed: the frames are JPEG/PNG already; zlib saved 3% of a clip file for 0.6 ms a
+    # frame.
+    atomic_write_npz(stage_path(settings.clips_dir, clip.clip_id), staged, compressed=False)
     return {
         **entry,
         "status": "converted",
@@ -557,6 +574,10 @@ def _check_config(cfg: ConvertConfig) -> None:
         (
             cfg.estimator in ESTIMATORS,
             f"--estimator must be one of {ESTIMATORS}, got {cfg.estimator!r}",
+        ),
+        (
+            cfg.mediapipe_mode in RUNNING_MODES,
+            f"--mediapipe-mode must be one of {RUNNING_MODES}, got {cfg.mediapipe_mode!r}",
         ),
         (
             cfg.keypoints_joint_order in JOINT_ORDERS,
