@@ -183,8 +183,9 @@ class ConvertConfig(JobConfig):
     stays the person's left hand. Egocentric video is not mirrored (the default)."""
     mediapipe_mode: str = "video"
     """MediaPipe's running mode: ``video`` (tracking within a clip, a fresh landmarker per clip)
-    or ``image`` (each frame alone, one landmarker per worker: 13% faster at 3 fps, as accurate on
-    the generated corpus). See ``mediapipe_estimator``."""
+    or ``image`` (each frame alone, one landmarker per worker: about 10% more sampled frames/s at
+    3 fps, as accurate on the generated corpus; ``benchmarks/results/keypoint_extraction.md``).
+    See ``mediapipe_estimator``."""
     fps: int = 3
     resolution: int = 224
     min_detection_rate: float = 0.5
