@@ -190,6 +190,8 @@ def test_render_settings_reach_mujoco_and_reflections_change_no_corner2_pixel():
     """The fast defaults (no anti-aliasing, no reflections, a viewport-sized framebuffer) are what
     MuJoCo renders with; reflections off gives the same pixels from corner2, anti-aliasing off
     changes only object edges."""
+    import mujoco
+
     from lerobot_arvrm.envs.metaworld_sim import ArvrmMetaworldGymEnv
 
     frames = {}
@@ -203,6 +205,8 @@ def test_render_settings_reach_mujoco_and_reflections_change_no_corner2_pixel():
                 shots.append(env.step(np.array([0.3, 0.5, -0.2, 1.0], dtype=np.float32))[0]["pixels"])
             model = env._env.model
             assert model.vis.quality.offsamples == samples
+            viewer = env._env.mujoco_renderer._get_viewer("rgb_array")
+            assert viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == reflections
             assert (model.vis.global_.offwidth, model.vis.global_.offheight) == (96, 96)
             frames[samples, reflections] = np.stack(shots).astype(int)
         finally:

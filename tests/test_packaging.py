@@ -78,3 +78,17 @@ def test_policy_import_leaves_the_data_tooling_out():
     pulled = [m for m in loaded if any(m == t or m.startswith(t + ".") for t in DATA_TOOLING)]
     assert pulled == []
     assert "lerobot_arvrm.modeling_arvrm" in loaded  # the policy itself did load
+
+
+def test_every_console_command_prints_its_help():
+    # argparse formats help text with %: a field docstring with a bare "%" broke --help once.
+    import importlib
+    import tomllib
+    from pathlib import Path
+
+    scripts = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
+    for name, target in scripts.items():
+        module, func = target.split(":")
+        with pytest.raises(SystemExit) as exit_info:
+            getattr(importlib.import_module(module), func)(["--help"])
+        assert exit_info.value.code == 0, name

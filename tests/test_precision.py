@@ -129,3 +129,14 @@ def test_bf16_inference_keeps_the_cached_rollout_equal_to_the_window(make_policy
             action = policy.select_action({**step, "task": window["task"]})
     assert action.dtype == torch.float32
     torch.testing.assert_close(action, policy.predict_window(window)[:, -1], atol=2e-2, rtol=0)
+
+
+def test_the_bf16_copy_follows_the_policy_into_eval_mode(make_policy):
+    # A copy made while training (dropout on) must not keep dropping activations after eval().
+    from conftest import random_batch
+
+    policy = make_policy(inference_precision="bf16", dropout=0.5)
+    window = random_batch(policy.config, batch_size=2)
+    policy.train().predict_window(window)  # the copy is made in train mode
+    policy.eval()
+    assert torch.equal(policy.predict_window(window), policy.predict_window(window))

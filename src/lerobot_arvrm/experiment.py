@@ -223,9 +223,10 @@ def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -
     item, in episode order), per episode.
 
     ARVRM replays each episode through ``select_action`` from ``reset()``: each frame is decoded
-    and encoded once, and its action comes from the history window a rollout would have, which
-    equals ``predict_window``'s last step on the training window ending at the frame (loading
-    that window per frame would decode every frame ``history_length`` times). Other LeRobot
+    and encoded once, and its action comes from the history window a rollout would have. With
+    ``inference_head="state"`` (the runner's rows) that equals ``predict_window``'s last step on
+    the training window ending at the frame (loading that window per frame would decode every
+    frame ``history_length`` times); with "ar"/"mean" it is the action those heads act with. Other LeRobot
     policies act from the frame alone: their chunk's first action (``predict_action_chunk``).
     """
     import torch

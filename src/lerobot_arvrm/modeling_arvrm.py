@@ -279,13 +279,15 @@ class ARVRMPolicy(PreTrainedPolicy):
     @contextlib.contextmanager
     def _acting_core(self):
         """The core to act with, in ``config.inference_precision``: the trained module, or in bf16
-        its copy with bf16 matmul weights, under autocast (outputs may be bf16)."""
+        its copy with bf16 matmul weights, under autocast. Its outputs are then bf16: callers
+        convert what they keep or return with ``.float()``."""
         device = self.model.embed_lang.weight.device
         if resolve_precision(self.config.inference_precision, device) != torch.bfloat16:
             yield self.model
             return
         with torch.autocast(device.type, dtype=torch.bfloat16):
-            yield self._bf16_core.get(self.model)
+            # acting never reads the human branch's keypoint-token cache: not copied
+            yield self._bf16_core.get(self.model, without=(self.model.keypoint_token_cache,))
 
     # ------------------------------------------------------------------ internals
     def _robot_inputs(self, batch: dict, augment: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

@@ -1,5 +1,6 @@
-"""Where bf16 pays off: the hardware test behind ``ARVRMConfig.frozen_encoder_precision`` and the
-bf16 text scan of exact retrieval.
+"""Where bf16 pays off: the hardware test behind ``ARVRMConfig.frozen_encoder_precision`` and
+``inference_precision`` and the bf16 text scan of exact retrieval; and the bf16 weight copy both
+precision settings run (:class:`Bf16MatmulCopy`).
 
 bf16 matmuls are fast on CUDA and on CPUs with AMX or AVX-512-BF16 (oneDNN uses them); elsewhere
 PyTorch emulates bf16 on the CPU, which is slower than fp32, so "auto" keeps fp32 there.
@@ -38,7 +39,7 @@ def bf16_is_fast(device: torch.device | str) -> bool:
 
 
 def resolve_precision(setting: str, device: torch.device | str) -> torch.dtype:
-    """``"auto"`` | ``"bf16"`` | ``"fp32"`` -> the dtype the frozen encoders compute in on ``device``."""
+    """``"auto"`` | ``"bf16"`` | ``"fp32"`` -> the dtype to compute in on ``device``."""
     if setting not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {setting!r}")
     if setting == "auto":
@@ -59,9 +60,12 @@ class Bf16MatmulCopy:
     a ViT-B/16's time on two frames). Those layers cast their inputs to bf16 under autocast anyway,
     so the copy's outputs equal the fp32 module's under autocast, bit for bit. The fp32 module
     stays the source of truth: "fp32" keeps running it unrounded, and the copy is made again when
-    any of its parameters changed (an optimizer step, ``load_state_dict``, a move to another
-    device; their version counters and storage tell). One copy is kept. It is a plain attribute of
-    its owner, not a submodule: not in the state dict, not moved by ``.to``.
+    any of its parameters changed (a PyTorch optimizer's step, ``load_state_dict``, a move to
+    another device: their version counters and storage tell). Changes that bypass the version
+    counter are not seen: writes through ``param.data`` and fused optimizer kernels
+    (``torch.optim.AdamW(fused=True)``; LeRobot's presets do not use them). The copy follows the
+    module's train/eval mode. One copy is kept. It is a plain attribute of its owner, not a
+    submodule: not in the state dict, not moved by ``.to``.
     """
 
     def __init__(self):
@@ -71,14 +75,15 @@ class Bf16MatmulCopy:
     def _stamp(module: nn.Module) -> tuple:
         return tuple((p.device, p.data_ptr(), p._version) for p in module.parameters())
 
-    def get(self, module: nn.Module) -> nn.Module:
-        """The bf16 copy of ``module`` as it is now."""
+    def get(self, module: nn.Module, without: tuple = ()) -> nn.Module:
+        """The bf16 copy of ``module`` as it is now; the objects in ``without`` (caches the
+        copy's caller never reads) are not copied: the copy holds None in their place."""
         stamp = self._stamp(module)
         if self._copy is None or self._copy[0] != stamp:
             self._copy = None  # free the old copy before making the new one
-            bf16 = copy.deepcopy(module)
+            bf16 = copy.deepcopy(module, memo={id(obj): None for obj in without})
             for layer in bf16.modules():
                 if isinstance(layer, _MATMUL_MODULES):
                     layer.to(torch.bfloat16)
             self._copy = (stamp, bf16.requires_grad_(False))
-        return self._copy[1]
+        return self._copy[1].train(module.training)

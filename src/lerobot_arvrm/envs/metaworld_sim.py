@@ -141,7 +141,7 @@ def _build_class():
                 raise RuntimeError("Meta-World env was rendered before its resolution could be set")
             renderer.width, renderer.height = w, h
             env.width, env.height = w, h
-            viewer = renderer._get_viewer(self.render_mode)
+            viewer = renderer._get_viewer(env.render_mode)  # the mode the inner env renders in
             viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.reflections)
 
         def _format_raw_obs(self, raw_obs):

@@ -128,7 +128,8 @@ __all__ = [
 
 # 2: journal entries and the info record their input files' stamps; 3: flat (126,) keypoints.
 # An output of an older version is refused, naming it.
-FORMAT_VERSION = 3
+# 4: staged frames resized by swscale from the decoder's frame (3: PIL on the RGB frame)
+FORMAT_VERSION = 4
 ROBOT_TYPE = "human"
 IMAGE_KEY = "observation.images.ego"
 INFO_FILE = "arvrm_human.json"  # written to <output>/meta/
@@ -183,7 +184,7 @@ class ConvertConfig(JobConfig):
     stays the person's left hand. Egocentric video is not mirrored (the default)."""
     mediapipe_mode: str = "video"
     """MediaPipe's running mode: ``video`` (tracking within a clip, a fresh landmarker per clip)
-    or ``image`` (each frame alone, one landmarker per worker: about 10% more sampled frames/s at
+    or ``image`` (each frame alone, one landmarker per worker: about a tenth more sampled frames/s at
     3 fps, as accurate on the generated corpus; ``benchmarks/results/keypoint_extraction.md``).
     See ``mediapipe_estimator``."""
     fps: int = 3

@@ -19,7 +19,7 @@ packets (cheap: no decoding) and marks the frames on screen at the timestamps; e
 goes to the decoder with ``skip_frame = NONREF``, so the decoder drops it if no other frame
 references it (H.264/HEVC non-reference B-frames: about half of x264's frames). Reference frames
 are always decoded, so the sampled frames are bit-identical to a full decode. It yields the frames
-one by one, so memory does not grow with the clip's length; :func:`iter_frames_at` converts them
+one by one, so decoded frames do not pile up (only the span's compressed packets are held); :func:`iter_frames_at` converts them
 to RGB arrays and :func:`read_frames_at` stacks those.
 """
 

@@ -194,7 +194,8 @@ class ARVRM(nn.Module):
         Robot samples of one task retrieve the same clips, so a batch's B x J windows repeat: each
         distinct window runs through the transformer once and its output is shared by its copies
         (autograd sums their gradients, as it would over the copies). In training, copies then
-        share one dropout mask.
+        share one dropout mask, and a trainable keypoint encoder's BatchNorm statistics come from
+        the distinct windows.
         """
         b, j, t = human.step_valid.shape
         flat, copies = human.flatten().distinct()
