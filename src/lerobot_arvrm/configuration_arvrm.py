@@ -67,14 +67,15 @@ class ARVRMConfig(PreTrainedConfig):
     # where bf16 is emulated and slower), "bf16" or "fp32". bf16 runs the encoders' matmuls under
     # torch.autocast (outputs are fp32; the fp32 weights stay, a bf16 copy of the matmul weights
     # runs): MAE ViT-B/16 features keep a cosine of 0.9999+ to fp32
-    # (benchmarks/results/bf16_encoders.md) at about 40% of the CPU time.
+    # (benchmarks/results/bf16_encoders.md) at 39% of its CPU time (two frames: 113 against 290 ms,
+    # benchmarks/results/frozen_encoder_paths.md).
     frozen_encoder_precision: str = "auto"
-    # What the trainable transformer, resampler and heads compute in when the policy acts
-    # (select_action, predict_window): "fp32" (the default: the weights as trained), "bf16" or
-    # "auto" (as above). bf16 runs a bf16 copy of their matmul weights under autocast, made
-    # again whenever the weights change; training is not affected. At the paper's size it cuts
-    # the control step's transformer pass by about 2.5x (benchmarks/results/select_action.md,
-    # which also gives the action drift); at the small CPU size the matmuls are too small to gain.
+    # What the trainable transformer, resampler and action head compute in when the policy acts
+    # (select_action, predict_window; the "ar"/"mean" heads' analogical branch stays fp32):
+    # "fp32" (the default: the weights as trained), "bf16" or "auto" (as above). bf16 runs a bf16
+    # copy of their matmul weights under autocast, made again whenever the weights change;
+    # training is not affected. At the paper's size the cached control step went from 233 to
+    # 194 ms (benchmarks/results/select_action.md, which also gives the action drift).
     inference_precision: str = "fp32"
     # Camera frames whose size differs from the dataset's are an error unless this is true,
     # in which case they are resized to the dataset's size first (e.g. a 480x480 env render
