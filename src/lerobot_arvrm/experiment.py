@@ -313,7 +313,7 @@ def summarize(cfg: ExperimentConfig) -> dict:
     (cfg.results / "table.json").write_text(json.dumps(result, indent=1) + "\n")
     (cfg.results / "table.md").write_text(_markdown(cfg, tasks, result))
     if rows:
-        _plot(rows, cfg.results / "success.png", n_row)
+        _plot(rows, cfg.results / "success.png", f"{n_row} eval episodes per row, training seeds {seeds} of {cfg.seeds}")
     return result
 
 
@@ -364,7 +364,7 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
     return "\n".join(lines)
 
 
-def _plot(rows: dict, path: Path, n_row: int) -> None:
+def _plot(rows: dict, path: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -378,7 +378,7 @@ def _plot(rows: dict, path: Path, n_row: int) -> None:
     ax.set_xticks(range(len(names)), names, rotation=20, ha="right")
     ax.set_ylabel("success % (95% CI)")
     ax.set_ylim(0, 100)
-    ax.set_title(f"{n_row} eval episodes per row")
+    ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
