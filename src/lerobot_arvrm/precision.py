@@ -56,7 +56,7 @@ class Bf16MatmulCopy:
 
     Autocast casts a weight to bf16 every time it is used, unless the weight requires grad (then
     it caches the cast, but only until the autocast region ends): for a frozen encoder, or a
-    policy called once per control step, every call paid for casting all its weights (a third of
+    policy called once per control step, every call paid for casting all its weights (a quarter of
     a ViT-B/16's time on two frames). Those layers cast their inputs to bf16 under autocast anyway,
     so the copy's outputs equal the fp32 module's under autocast, bit for bit. The fp32 module
     stays the source of truth: "fp32" keeps running it unrounded, and the copy is made again when

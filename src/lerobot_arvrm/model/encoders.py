@@ -13,7 +13,7 @@ device has fast bf16 matmuls, see ``precision.py``) under ``torch.autocast``, wh
 convolutions in bf16 (normalisations and softmax stay fp32); outputs are always float32. In bf16
 they run a copy of the model whose matmul and convolution weights are stored in bf16
 (``precision.Bf16MatmulCopy``): autocast would otherwise cast every fp32 weight again at every call (it
-caches casts only of weights that require grad, and frozen ones do not), which was a third of a
+caches casts only of weights that require grad, and frozen ones do not), which was a quarter of a
 ViT-B/16's time on two frames. The copy computes exactly what autocast computes on the fp32 model.
 """
 
@@ -177,7 +177,7 @@ class FrozenImageEncoder(nn.Module):
                 raise EncoderLoadError(str(err)) from None
             self.kind = "efficientnet"
             # oneDNN's convolutions run channels-last without reordering every layer's input:
-            # half the time of the bf16 forward at 128 px (same values).
+            # the bf16 forward at 128 px in 58% of the time (same values; frozen_encoder_paths.md).
             self.backbone.to(memory_format=torch.channels_last)
             mean, std = INPUT_MEAN, INPUT_STD
             self.out_dim = NUM_FEATURES
