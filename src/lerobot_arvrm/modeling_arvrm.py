@@ -23,7 +23,6 @@ layout, reshaped to (B, T+1, 2, 21, 3) by ``human.keypoints.keypoints_from_featu
 t predicts the keypoints of step t+1.
 """
 
-import contextlib
 import contextvars
 from collections import deque
 from pathlib import Path
@@ -41,7 +40,7 @@ from .model import losses
 from .model.arvrm import ARVRM
 from .model.encoders import FrameFeatureCache, FrozenImageEncoder, FrozenTextEncoder
 from .checkpoint import check_checkpoint_files, refuse_non_finite
-from .precision import Bf16MatmulCopy, resolve_precision
+from .precision import Bf16MatmulCopy
 from .retrieval.windows import HumanWindows
 from .stage1 import load_stage1_weights
 
@@ -276,18 +275,12 @@ class ARVRMPolicy(PreTrainedPolicy):
         with self._acting_core() as core:
             return core(lang, state, cls, patches, step_valid).actions.float()
 
-    @contextlib.contextmanager
     def _acting_core(self):
-        """The core to act with, in ``config.inference_precision``: the trained module, or in bf16
-        its copy with bf16 matmul weights, under autocast. Its outputs are then bf16: callers
-        convert what they keep or return with ``.float()``."""
-        device = self.model.embed_lang.weight.device
-        if resolve_precision(self.config.inference_precision, device) != torch.bfloat16:
-            yield self.model
-            return
-        with torch.autocast(device.type, dtype=torch.bfloat16):
-            # acting never reads the human branch's keypoint-token cache: not copied
-            yield self._bf16_core.get(self.model, without=(self.model.keypoint_token_cache,))
+        """The core to act with, in ``config.inference_precision`` (``Bf16MatmulCopy.running``:
+        in bf16 its outputs are bf16, and callers convert what they keep with ``.float()``)."""
+        # acting never reads the human branch's keypoint-token cache: not copied
+        cache = self.model.keypoint_token_cache
+        return self._bf16_core.running(self.model, self.config.inference_precision, without=(cache,))
 
     # ------------------------------------------------------------------ internals
     def _robot_inputs(self, batch: dict, augment: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

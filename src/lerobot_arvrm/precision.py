@@ -8,6 +8,7 @@ PyTorch emulates bf16 on the CPU, which is slower than fp32, so "auto" keeps fp3
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 from pathlib import Path
@@ -87,3 +88,13 @@ class Bf16MatmulCopy:
                     layer.to(torch.bfloat16)
             self._copy = (stamp, bf16.requires_grad_(False))
         return self._copy[1].train(module.training)
+
+    @contextlib.contextmanager
+    def running(self, module: nn.Module, precision: str, without: tuple = ()):
+        """The module to run in ``precision`` ("auto" | "bf16" | "fp32") on the device ``module``
+        is on: in fp32 ``module`` itself, with autocast off; in bf16 its copy (:meth:`get`),
+        under autocast, so outputs are bf16: callers convert what they keep with ``.float()``."""
+        device = next(module.parameters()).device
+        bf16 = resolve_precision(precision, device) == torch.bfloat16
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            yield self.get(module, without) if bf16 else module

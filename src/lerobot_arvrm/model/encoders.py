@@ -59,12 +59,6 @@ def _load_transformers(kind: str, spec: str, loader):
         ) from None
 
 
-def _autocast(precision: str, device: torch.device):
-    """The autocast context of a frozen encoder's forward on ``device``."""
-    bf16 = resolve_precision(precision, device) == torch.bfloat16
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
-
-
 def _frozen(module: nn.Module) -> nn.Module:
     module.eval()
     for param in module.parameters():
@@ -114,9 +108,8 @@ class FrozenTextEncoder(nn.Module):
         tokens = self.tokenizer(
             texts, padding=True, truncation=True, max_length=self.max_length, return_tensors="pt"
         ).to(device)
-        bf16 = resolve_precision(self.precision, device) == torch.bfloat16
-        with _autocast(self.precision, device):
-            output = (self._bf16.get(self.model) if bf16 else self.model)(**tokens)
+        with self._bf16.running(self.model, self.precision) as model:
+            output = model(**tokens)
         if self.is_clip:
             emb = output.text_embeds.float()
         else:
@@ -218,8 +211,7 @@ class FrozenImageEncoder(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, 3, H, W) in [0, 1] -> cls (N, D), patches (N, P, D)."""
         x = (self.resize(images) - self.mean) / self.std
-        backbone = self._bf16.get(self.backbone) if self.compute_dtype == torch.bfloat16 else self.backbone
-        with _autocast(self.precision, x.device):
+        with self._bf16.running(self.backbone, self.precision) as backbone:
             if self.kind == "efficientnet":
                 fmap = backbone.forward_features(x.contiguous(memory_format=torch.channels_last)).float()  # (N, D, h, w)
                 patches = fmap.flatten(2).transpose(1, 2)
