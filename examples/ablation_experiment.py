@@ -78,7 +78,7 @@ def main() -> None:
         row_start = time.time()
         checkpoint = finetune(out, run_name, robot, human, args.steps, args.batch_size, args.config, flags)
         results[name] = evaluate(
-            checkpoint, out / f"eval_{run_name}", args.tasks, args.eval_episodes, args.resolution, reuse=True
+            checkpoint, out / f"eval_{run_name}", args.tasks, args.eval_episodes, reuse=True
         )
         curves[name] = parse_train_log(out / f"{run_name}.log")
         minutes[name] = (time.time() - row_start) / 60

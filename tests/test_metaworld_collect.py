@@ -17,7 +17,14 @@ from lerobot.envs.metaworld import TASK_DESCRIPTIONS  # noqa: E402
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation  # noqa: E402
 from lerobot.utils.feature_utils import dataset_to_policy_features  # noqa: E402
 
-from lerobot_arvrm.envs.metaworld_collect import CollectConfig, CollectError, collect, main  # noqa: E402
+from lerobot_arvrm.envs.metaworld_collect import (  # noqa: E402
+    CollectConfig,
+    CollectError,
+    collect,
+    env_flags,
+    main,
+    rendered_look,
+)
 from lerobot_arvrm.envs.metaworld_env import ArvrmMetaworldEnvConfig  # noqa: E402
 
 TASK = "reach-v3"
@@ -110,6 +117,33 @@ def test_video_storage(tmp_path):
     assert ds.meta.video_keys == ["observation.image"]
     img = ds[0]["observation.image"]
     assert img.shape == (3, RES, RES) and img.dtype == torch.float32
+
+
+def _first_frame(env_cfg: ArvrmMetaworldEnvConfig, seed: int) -> torch.Tensor:
+    vec = make_env(env_cfg, n_envs=1)[TASK][0]
+    try:
+        obs, _ = vec.reset(seed=[seed])
+    finally:
+        vec.close()
+    return preprocess_observation(obs)["observation.image"][0]
+
+
+def test_the_recorded_look_renders_the_datasets_frames(tmp_path, capsys):
+    """Data collected with anti-aliasing (not the env's default) is evaluated on its own look."""
+    root = tmp_path / "msaa"
+    main(["--tasks", TASK, "--episodes-per-task", "1", "--resolution", str(RES), "--multisamples", "4",
+          "--root", str(root), "--repo-id", REPO, "--no-video", "--no-progress"])  # fmt: skip
+    look = rendered_look(root)
+    assert look == {"observation_height": RES, "observation_width": RES, "camera_name": "corner2",
+                    "shadows": False, "multisamples": 4, "reflections": False}  # fmt: skip
+    assert " ".join(env_flags(look)) in capsys.readouterr().out  # the summary tells lerobot-eval users
+
+    frame = LeRobotDataset(REPO, root=root)[0]["observation.image"]
+    assert torch.equal(_first_frame(ArvrmMetaworldEnvConfig(task=TASK, **look), seed=0), frame)
+    # the env's defaults (what evaluation used regardless of the data) render other pixels
+    defaults = ArvrmMetaworldEnvConfig(task=TASK, observation_height=RES, observation_width=RES)
+    assert not torch.equal(_first_frame(defaults, seed=0), frame)
+    assert rendered_look(tmp_path) is None  # not a collected dataset
 
 
 def test_unknown_task_fails_clearly(tmp_path, capsys):

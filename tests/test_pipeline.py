@@ -2,6 +2,8 @@
 
 from pathlib import Path
 
+import pytest
+
 from lerobot_arvrm.pipeline import parse_train_log, plot_losses, success_table
 
 LOG = """$ lerobot-train --config_path=x
@@ -42,7 +44,22 @@ def test_loss_plot_is_written(tmp_path):
     assert (tmp_path / "loss.png").stat().st_size > 5000
 
 
-def test_evaluate_batches_episodes_and_passes_the_episode_cap(tmp_path, monkeypatch):
+def _checkpoint_trained_on(tmp_path: Path, fingerprint: dict | None) -> Path:
+    """A checkpoint directory whose train_config.json names a dataset with this collection fingerprint."""
+    import json
+
+    root = tmp_path / "data"
+    (root / "meta").mkdir(parents=True)
+    if fingerprint is not None:
+        (root / "meta" / "arvrm_collect.json").write_text(json.dumps({"fingerprint": fingerprint}))
+    checkpoint = tmp_path / "ckpt"
+    checkpoint.mkdir()
+    (checkpoint / "train_config.json").write_text(json.dumps({"dataset": {"repo_id": "local/x", "root": str(root)}}))
+    return checkpoint
+
+
+@pytest.fixture
+def lerobot_eval_commands(monkeypatch):
     import json
 
     from lerobot_arvrm import pipeline
@@ -56,9 +73,44 @@ def test_evaluate_batches_episodes_and_passes_the_episode_cap(tmp_path, monkeypa
         (out / "eval_info.json").write_text(json.dumps({"overall": {}}))
 
     monkeypatch.setattr(pipeline, "run", fake_run)
-    pipeline.evaluate(tmp_path / "ckpt", tmp_path / "a", "reach-v3", episodes=25, resolution=64)
-    pipeline.evaluate(tmp_path / "ckpt", tmp_path / "b", "reach-v3", episodes=3, resolution=64, episode_length=500)
+    return commands
+
+
+LOOK = {"resolution": 64, "camera": "corner2", "shadows": False, "multisamples": 0, "reflections": False}
+
+
+def test_evaluate_batches_episodes_and_passes_the_episode_cap(tmp_path, lerobot_eval_commands):
+    from lerobot_arvrm import pipeline
+
+    commands = lerobot_eval_commands
+    checkpoint = _checkpoint_trained_on(tmp_path, LOOK)
+    pipeline.evaluate(checkpoint, tmp_path / "a", "reach-v3", episodes=25)
+    pipeline.evaluate(checkpoint, tmp_path / "b", "reach-v3", episodes=3, episode_length=500)
     assert f"--eval.batch_size={pipeline.EVAL_BATCH_SIZE}" in commands[0]
     assert not any(a.startswith("--env.episode_length") for a in commands[0])  # the task's own cap
     assert "--eval.batch_size=3" in commands[1] and "--env.episode_length=500" in commands[1]
     assert all("--eval.use_async_envs=false" in c for c in commands)
+
+
+@pytest.mark.parametrize(
+    "fingerprint, flags",
+    [
+        ({**LOOK, "multisamples": 4}, ["--env.observation_height=64", "--env.multisamples=4", "--env.reflections=false"]),
+        # collected before the look was recorded: MuJoCo's anti-aliasing and reflections were on
+        ({"resolution": 128, "camera": "corner2", "shadows": True},
+         ["--env.observation_width=128", "--env.shadows=true", "--env.multisamples=4", "--env.reflections=true"]),
+    ],
+)  # fmt: skip
+def test_evaluate_renders_as_the_training_data_was_rendered(tmp_path, lerobot_eval_commands, fingerprint, flags):
+    from lerobot_arvrm import pipeline
+
+    pipeline.evaluate(_checkpoint_trained_on(tmp_path, fingerprint), tmp_path / "eval", "reach-v3", episodes=2)
+    assert set(flags) <= set(lerobot_eval_commands[0])
+
+
+def test_evaluate_refuses_training_data_of_unknown_look_before_running(tmp_path, lerobot_eval_commands):
+    from lerobot_arvrm import pipeline
+
+    with pytest.raises(FileNotFoundError, match=r"data/meta/arvrm_collect\.json.*arvrm-carry-sidecars"):
+        pipeline.evaluate(_checkpoint_trained_on(tmp_path, None), tmp_path / "eval", "reach-v3", episodes=2)
+    assert lerobot_eval_commands == []

@@ -85,7 +85,7 @@ class ExperimentConfig:
     human_variants: int = 3
     """Human-corpus videos per task (the demo's generator)."""
     resolution: int = 128
-    """Camera resolution of the collected demonstrations and of evaluation."""
+    """Camera resolution of the collected demonstrations (evaluation renders as they were rendered)."""
     eval_batch_size: int = 25
     """Episodes evaluated side by side (``lerobot-eval --eval.batch_size``)."""
     baseline: str = "no pretraining"
@@ -263,7 +263,7 @@ def real_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str) -> dict:
     task_held = [e for e in held if e in set(by_task[training_instruction(task)])]
     mse = heldout_action_mse(checkpoint, robot, ROBOT_REPO_ID, task_held)
     eval_dir = cfg.out.resolve() / "eval" / f"{_slug(row.name)}_seed{seed}_{task}"
-    info = evaluate(checkpoint, eval_dir, task, cfg.eval_episodes, cfg.resolution, cfg.eval_seed, batch_size=cfg.eval_batch_size)
+    info = evaluate(checkpoint, eval_dir, task, cfg.eval_episodes, cfg.eval_seed, batch_size=cfg.eval_batch_size)
     return {
         "successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
         "heldout_episodes": task_held,

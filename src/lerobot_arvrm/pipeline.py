@@ -89,12 +89,34 @@ def train(
     return checkpoint_of(train_dir)
 
 
+def training_data_look(checkpoint: Path) -> dict:
+    """How the frames of ``checkpoint``'s training data were rendered, as ``arvrm_metaworld`` env fields.
+
+    Reads the dataset from the checkpoint's ``train_config.json`` and its collection settings from
+    the dataset's ``meta/arvrm_collect.json`` (``envs.metaworld_collect.rendered_look``).
+    """
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    from .envs.metaworld_collect import INFO_FILE, rendered_look
+
+    train_config = checkpoint / "train_config.json"
+    dataset = json.loads(train_config.read_text())["dataset"]
+    root = Path(dataset["root"]) if dataset.get("root") else Path(HF_LEROBOT_HOME) / dataset["repo_id"]
+    look = rendered_look(root)
+    if look is None:
+        raise FileNotFoundError(
+            f"{root / 'meta' / INFO_FILE} (the training data of {train_config}) does not exist, so the frames to "
+            "evaluate on cannot be rendered as the training frames were: collect the data with "
+            "arvrm-collect-metaworld, or give an edited copy its sidecars with arvrm-carry-sidecars"
+        )
+    return look
+
+
 def evaluate(
     checkpoint: Path,
     eval_dir: Path,
     tasks: str,
     episodes: int,
-    resolution: int,
     seed: int = 1000,
     reuse: bool = False,
     batch_size: int = EVAL_BATCH_SIZE,
@@ -102,21 +124,24 @@ def evaluate(
 ) -> dict:
     """``lerobot-eval`` on ``arvrm_metaworld``; returns its eval_info.json.
 
-    ``batch_size`` episodes of a task run side by side (``--eval.batch_size``, at most
-    ``episodes``); ``episode_length`` None keeps each task's expert-derived episode cap
-    (``envs/episode_caps.py``), 500 gives Meta-World's full episodes. With ``reuse``, an
-    eval_info.json written after the checkpoint was saved is returned as it is (a rerun of a
-    long experiment does not evaluate finished rows again).
+    The env renders as the checkpoint's training data was rendered (``training_data_look``:
+    resolution, camera, shadows, anti-aliasing, reflections). ``batch_size`` episodes of a task
+    run side by side (``--eval.batch_size``, at most ``episodes``); ``episode_length`` None keeps
+    each task's expert-derived episode cap (``envs/episode_caps.py``), 500 gives Meta-World's full
+    episodes. With ``reuse``, an eval_info.json written after the checkpoint was saved is returned
+    as it is (a rerun of a long experiment does not evaluate finished rows again).
     """
+    from .envs.metaworld_collect import env_flags
+
     info = eval_dir / "eval_info.json"
     if reuse and info.is_file() and info.stat().st_mtime > (checkpoint / "model.safetensors").stat().st_mtime:
         print(f"\n{eval_dir.name}: reusing {info}")
         return json.loads(info.read_text())
+    look = env_flags(training_data_look(checkpoint))
     shutil.rmtree(eval_dir, ignore_errors=True)
     run([
         bin_path("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
-        f"--env.observation_height={resolution}", f"--env.observation_width={resolution}",
-        f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}",
+        *look, f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}",
         "--eval.use_async_envs=false", "--policy.device=cpu",
         f"--seed={seed}", f"--output_dir={eval_dir}",
         *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),

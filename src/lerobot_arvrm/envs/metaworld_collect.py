@@ -61,7 +61,16 @@ output's one lock (``<root>/../.<root name>.lock``, whichever tool writes that o
    ``<root>`` in one ``rename``. A kill during the build just rebuilds on the next run. The work
    directory is then deleted.
 
-So ``<root>`` either does not exist or is a complete, finalized dataset. Rerunning a finished
+So ``<root>`` either does not exist or is a complete, finalized dataset.
+
+Evaluating on the frames it trained on
+--------------------------------------
+A policy sees frames rendered with the collection's settings (resolution, camera, shadows,
+anti-aliasing, reflections); evaluated on frames rendered otherwise it acts on images it never saw
+(anti-aliasing alone cost a checkpoint 20 points of success, ``docs/evaluation.md``).
+:func:`rendered_look` reads those settings back from ``meta/arvrm_collect.json`` as
+``arvrm_metaworld`` env fields; the collection's summary prints them as ``lerobot-eval`` flags, and
+``pipeline.evaluate`` passes them itself. Rerunning a finished
 collection with the same arguments only reports it. An existing ``<root>`` made with other
 arguments is an error (``--overwrite`` replaces it, but only once the new dataset is complete);
 a ``<root>`` the collector did not make is never replaced, even with ``--overwrite``.
@@ -69,6 +78,7 @@ a ``<root>`` the collector did not make is never replaced, even with ``--overwri
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -100,7 +110,9 @@ __all__ = [
     "TaskStats",
     "collect",
     "dataset_features",
+    "env_flags",
     "main",
+    "rendered_look",
 ]
 
 
@@ -222,6 +234,45 @@ def _settings(cfg: CollectConfig, tasks: list[str]) -> dict[str, Any]:
         "camera": CAMERA_NAME,
         "fps": FPS,
     }
+
+
+# What the collector rendered with before these settings were recorded (the fields came in with
+# the faster defaults): MuJoCo's anti-aliasing and reflections.
+_UNRECORDED_LOOK = {"multisamples": 4, "reflections": True}
+
+
+def rendered_look(root: str | Path) -> dict[str, Any] | None:
+    """The ``arvrm_metaworld`` env fields that render frames as the dataset at ``root`` was rendered.
+
+    Returns ``{"observation_height", "observation_width", "camera_name", "shadows", "multisamples",
+    "reflections"}`` from ``<root>/meta/arvrm_collect.json`` (its fingerprint; for a copy edited by
+    LeRobot's tools and given its sidecars by ``arvrm-carry-sidecars``, the fingerprint it was
+    edited from), or ``None`` when the dataset has no such file (not made by this collector).
+    """
+    path = Path(root) / "meta" / INFO_FILE
+    if not path.is_file():
+        return None
+    info = json.loads(path.read_text())
+    made = info.get("fingerprint") or (info.get("edited_from") or [None])[0]
+    if not isinstance(made, dict) or "resolution" not in made:
+        raise ValueError(
+            f"{path}: no collection settings under 'fingerprint' or 'edited_from'; "
+            "is it a file of arvrm-collect-metaworld (or of arvrm-carry-sidecars)?"
+        )
+    made = {**_UNRECORDED_LOOK, **made}
+    return {
+        "observation_height": int(made["resolution"]),
+        "observation_width": int(made["resolution"]),
+        "camera_name": str(made["camera"]),
+        "shadows": bool(made["shadows"]),
+        "multisamples": int(made["multisamples"]),
+        "reflections": bool(made["reflections"]),
+    }
+
+
+def env_flags(look: dict[str, Any]) -> list[str]:
+    """``rendered_look``'s fields as ``lerobot-eval`` flags of ``--env.type=arvrm_metaworld``."""
+    return [f"--env.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in look.items()]
 
 
 _EP_KEYS = ("image", "state", "action", "reward", "success")
@@ -532,6 +583,11 @@ class CollectJob(ResumableJob[CollectResult]):
                 f"{'all':32s} {suc:4d}/{att:<4d} {100 * suc / att:5.1f}% {res.num_episodes:8d} "
                 f"{res.num_frames:7d}"
             )
+        look = rendered_look(res.root)
+        print(
+            "evaluate a policy trained on it on frames rendered as these: lerobot-eval --env.type=arvrm_metaworld "
+            + " ".join(env_flags(look))
+        )
         if not res.already_complete:
             print(
                 f"attempts simulated: {res.attempts_run} (+{res.attempts_resumed} from the "

@@ -147,8 +147,9 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
       image flip only apply to ``corner2``, as in LeRobot).
     * ``shadows``: render shadows (LeRobot: on). Off by default: ~3-4x faster CPU rendering.
     * ``multisamples``: MuJoCo's multisample anti-aliasing (LeRobot: 4). 0 by default: half the
-      render time; object edges change a little (mean |difference| 1.7 of 255 at 128 px). A policy
-      trained on data collected before this default should be evaluated with ``4``.
+      render time; object edges change a little (mean |difference| 1.7 of 255 at 128 px). Evaluate
+      a policy on its training data's look: ``arvrm-collect-metaworld`` prints these flags for its
+      dataset (``envs.metaworld_collect.rendered_look``).
     * ``reflections``: render reflections (LeRobot: on). Off by default: a third less render time;
       from ``corner2`` the frames are the same pixels (no reflective surface is in view).
     * ``instruction_set``: ``train`` (default) gives ``paraphrases.training_instruction``, the text
