@@ -14,6 +14,7 @@ Usage::
     x = normalize(images)                          # images: (B, 3, H, W) RGB in [0, 1]
     feats = net.forward_features(x)                # (B, 1280, ceil(H/32), ceil(W/32))
     logits = net(x)                                # (B, 1000) ImageNet-1k
+    net.fold_batchnorms()                          # frozen use: BatchNorms folded into the convs
 
 Which padding and which input normalization? (measured, not assumed)
 --------------------------------------------------------------------
@@ -65,6 +66,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 # Inputs are RGB in [0, 1]; the net wants (x - INPUT_MEAN) / INPUT_STD, i.e. x * 2 - 1 (see above).
 INPUT_MEAN = (0.5, 0.5, 0.5)
@@ -107,7 +109,10 @@ class Conv2dSame(nn.Conv2d):
     and odd kernels that is the usual symmetric k//2, but for stride 2 on even sizes it is e.g.
     (0 top, 1 bottom) for k=3 and (1, 2) for k=5: the sampling grid sits one pixel lower/righter
     than with PyTorch's symmetric padding. The weights were trained with this, and symmetric
-    padding measurably hurts (module docstring). Subclassing keeps the parameter name ``weight``.
+    padding measurably hurts (module docstring). Where the padding works out symmetric (every
+    stride-1 conv) the convolution pads itself, the same values without a padded copy of its input
+    (x1.08 on the forward, ``benchmarks/results/efficientnet_folding.md``). Subclassing keeps the
+    parameter name ``weight``.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -116,8 +121,9 @@ class Conv2dSame(nn.Conv2d):
         sh, sw = self.stride
         pad_h = max((math.ceil(ih / sh) - 1) * sh + kh - ih, 0)
         pad_w = max((math.ceil(iw / sw) - 1) * sw + kw - iw, 0)
-        if pad_h or pad_w:
-            x = F.pad(x, [pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2])
+        if pad_h % 2 == 0 and pad_w % 2 == 0:  # symmetric: the convolution pads without a padded copy
+            return F.conv2d(x, self.weight, self.bias, self.stride, (pad_h // 2, pad_w // 2), self.dilation, self.groups)
+        x = F.pad(x, [pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2])
         return F.conv2d(x, self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
 
 
@@ -194,6 +200,31 @@ class EfficientNetLite0(nn.Module):
         """(B, 3, H, W) normalized -> (B, 1000) ImageNet logits (global average pool + _fc)."""
         pooled = self.forward_features(x).mean(dim=(2, 3))  # (B, 1280)
         return self._fc(self._dropout(pooled))
+
+    def fold_batchnorms(self) -> "EfficientNetLite0":
+        """Fold each BatchNorm into the convolution before it, in place; for frozen inference.
+
+        In eval mode a BatchNorm is a per-channel affine map, y = (x - mean) * s + beta with
+        s = gamma / sqrt(var + eps), so conv -> BN is a single conv with weight w * s and bias
+        beta - mean * s. That saves the 49 BatchNorm passes over the feature maps: the fp32
+        forward of 10 frames at 128 px x1.16 (x1.29 with the convolution's own padding, see
+        ``Conv2dSame``; ``benchmarks/results/efficientnet_folding.md``), features equal to float
+        rounding (3e-6 relative). In bf16 the features stay as close to fp32 as they were (6.2%
+        against 6.1% relative) but not the same as before: bf16 features moved by 7%, as much as
+        between bf16 and fp32. Afterwards the BatchNorms are ``Identity`` and the module neither
+        trains its statistics nor loads the wheel's state dict: fold after loading.
+        """
+        if self.training:
+            raise RuntimeError("fold_batchnorms() needs eval mode: the running statistics are what it folds")
+        pairs = [(self, "_conv_stem", "_bn0"), (self, "_conv_head", "_bn1")]
+        for block in self._blocks:
+            if block.has_expand:
+                pairs.append((block, "_expand_conv", "_bn0"))
+            pairs += [(block, "_depthwise_conv", "_bn1"), (block, "_project_conv", "_bn2")]
+        for owner, conv_name, bn_name in pairs:
+            setattr(owner, conv_name, fuse_conv_bn_eval(getattr(owner, conv_name), getattr(owner, bn_name)))
+            setattr(owner, bn_name, nn.Identity())
+        return self
 
 
 _INSTALL_HINT = (
