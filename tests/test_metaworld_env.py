@@ -166,6 +166,34 @@ def test_same_images_as_lerobot_at_480_with_shadows():
         ref.close()
 
 
+def test_envs_of_one_task_build_its_benchmark_once_and_share_no_state(monkeypatch):
+    """The sub-envs of an evaluation batch reuse one MT1 benchmark (0.6 s each otherwise)."""
+    import metaworld
+
+    from lerobot_arvrm.envs import metaworld_sim
+
+    builds = []
+    real_mt1 = metaworld.MT1
+    monkeypatch.setattr(metaworld, "MT1", lambda *a, **kw: builds.append(a) or real_mt1(*a, **kw))
+    metaworld_sim._mt1_benchmark.cache_clear()
+    a, b = (metaworld_sim.make_gym_env("drawer-close-v3") for _ in range(2))
+    push = np.array([1.0, 1.0, -1.0, 1.0], dtype=np.float32)
+    try:
+        a.reset(seed=5)
+        b.reset(seed=6)
+        for _ in range(3):
+            b.step(push)  # stepping b mid-episode of a ...
+        stepped = a.step(push)[0]
+        a.reset(seed=5)
+        alone = a.step(push)[0]  # ... leaves a's episode as it is without b
+        assert builds == [("drawer-close-v3",)]
+        assert np.array_equal(stepped["pixels"], alone["pixels"]) and np.array_equal(stepped["agent_pos"], alone["agent_pos"])
+    finally:
+        a.close()
+        b.close()
+        metaworld_sim._mt1_benchmark.cache_clear()  # the next test builds from the real MT1 again
+
+
 def test_low_res_is_a_rendering_of_the_same_scene():
     """Same seed -> same state; the 64x64 frame looks like a downscaled 480x480 frame without shadows."""
     from lerobot_arvrm.envs.metaworld_sim import ArvrmMetaworldGymEnv

@@ -1,7 +1,8 @@
 """The gymnasium env behind ``--env.type=arvrm_metaworld``: LeRobot's ``MetaworldEnv``, re-rendered.
 
 ``ArvrmMetaworldGymEnv`` subclasses ``lerobot.envs.metaworld.MetaworldEnv`` and only changes how the
-underlying Meta-World env renders (resolution, shadows, anti-aliasing, reflections); observation formatting, reset/seeding, step,
+underlying Meta-World env renders (resolution, shadows, anti-aliasing, reflections) and that it is
+built from a per-process cache of the task's benchmark; observation formatting, reset/seeding, step,
 success and termination are LeRobot's own code. Two additions for data collection, both off by
 default so that the env behaves exactly like LeRobot's:
 
@@ -32,9 +33,22 @@ optional Meta-World extra is not installed. Pickling works by reference
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 __all__ = ["ArvrmMetaworldGymEnv", "make_gym_env"]
+
+
+@functools.lru_cache(maxsize=64)  # one per Meta-World task at most (50 in MT50)
+def _mt1_benchmark(task: str):
+    """``metaworld.MT1(task, seed=42)``, LeRobot's benchmark for one task, built once per process.
+
+    Each env takes its class and ``train_tasks[0]`` (a pickled task variant, unpickled by
+    ``set_task``), so envs built from one benchmark share no state.
+    """
+    import metaworld
+
+    return metaworld.MT1(task, seed=42)
 
 
 def _build_class():
@@ -124,8 +138,19 @@ def _build_class():
         def _ensure_env(self) -> None:
             if self._env is not None:
                 return
-            super()._ensure_env()  # LeRobot's construction: MT1 task, corner2 patch, seeded resets
-            env = self._env
+            # LeRobot's construction (MetaworldEnv._ensure_env: MT1 task, corner2 patch, seeded
+            # resets), line for line, except that the MT1 benchmark comes from a per-process cache:
+            # building it samples its 50 task variants, 0.6 s that each sub-env of an evaluation
+            # batch paid again for the same seed-42 variants.
+            mt1 = _mt1_benchmark(self._env_name)
+            env = mt1.train_classes[self._env_name](render_mode="rgb_array", camera_name=self.camera_name)
+            env.set_task(mt1.train_tasks[0])
+            if self.camera_name == "corner2":
+                env.model.cam_pos[2] = [0.75, 0.075, 0.7]
+            env.reset()
+            env._freeze_rand_vec = False  # otherwise no randomization
+            env.seeded_rand_vec = True  # use seeded RNG so reset(seed=X) controls object positions
+            self._env = env
             w, h = int(self.observation_width), int(self.observation_height)
             model = env.model
             # Read by MjrContext when the offscreen viewer is created (below). The offscreen
