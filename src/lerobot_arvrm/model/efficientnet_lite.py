@@ -111,7 +111,8 @@ class Conv2dSame(nn.Conv2d):
     than with PyTorch's symmetric padding. The weights were trained with this, and symmetric
     padding measurably hurts (module docstring). Where the padding works out symmetric (every
     stride-1 conv) the convolution pads itself, the same values without a padded copy of its input
-    (x1.08 on the forward, ``benchmarks/results/efficientnet_folding.md``). Subclassing keeps the
+    (with the in-place ReLU6s, which spare a new tensor per activation: x1.12 on the forward,
+    ``benchmarks/results/efficientnet_folding.md``). Subclassing keeps the
     parameter name ``weight``.
     """
 
@@ -160,8 +161,8 @@ class MBConvBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = x
         if self.has_expand:
-            h = F.relu6(self._bn0(self._expand_conv(h)))  # (B, mid, H, W)
-        h = F.relu6(self._bn1(self._depthwise_conv(h)))  # (B, mid, H/s, W/s)
+            h = F.relu6(self._bn0(self._expand_conv(h)), inplace=True)  # (B, mid, H, W)
+        h = F.relu6(self._bn1(self._depthwise_conv(h)), inplace=True)  # (B, mid, H/s, W/s)
         h = self._bn2(self._project_conv(h))  # (B, c_out, H/s, W/s)
         return x + h if self.has_skip else h
 
@@ -191,10 +192,10 @@ class EfficientNetLite0(nn.Module):
 
     def forward_features(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) normalized -> (B, 1280, ceil(H/32), ceil(W/32)), after head conv+BN+ReLU6."""
-        x = F.relu6(self._bn0(self._conv_stem(x)))  # (B, 32, H/2, W/2)
+        x = F.relu6(self._bn0(self._conv_stem(x)), inplace=True)  # (B, 32, H/2, W/2)
         for block in self._blocks:
             x = block(x)  # ... -> (B, 320, H/32, W/32)
-        return F.relu6(self._bn1(self._conv_head(x)))  # (B, 1280, H/32, W/32)
+        return F.relu6(self._bn1(self._conv_head(x)), inplace=True)  # (B, 1280, H/32, W/32)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) normalized -> (B, 1000) ImageNet logits (global average pool + _fc)."""
@@ -207,9 +208,10 @@ class EfficientNetLite0(nn.Module):
         In eval mode a BatchNorm is a per-channel affine map, y = (x - mean) * s + beta with
         s = gamma / sqrt(var + eps), so conv -> BN is a single conv with weight w * s and bias
         beta - mean * s. That saves the 49 BatchNorm passes over the feature maps: the fp32
-        forward of 10 frames at 128 px x1.16 (x1.29 with the convolution's own padding, see
-        ``Conv2dSame``; ``benchmarks/results/efficientnet_folding.md``), features equal to float
-        rounding (3e-6 relative). In bf16 the features stay as close to fp32 as they were (6.2%
+        forward of 10 frames at 128 px 36.9 -> 31.0 ms on a 2-core AVX2 CPU (41.4 ms before this,
+        the convolutions' own padding and the in-place ReLU6: x1.34 for the three;
+        ``benchmarks/results/efficientnet_folding.md``), features equal to float rounding (3e-6
+        relative). In bf16 the features stay as close to fp32 as they were (6.2%
         against 6.1% relative) but not the same as before: bf16 features moved by 7%, as much as
         between bf16 and fp32. Afterwards the BatchNorms are ``Identity`` and the module neither
         trains its statistics nor loads the wheel's state dict: fold after loading.

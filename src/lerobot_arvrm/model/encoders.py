@@ -169,8 +169,8 @@ class FrozenImageEncoder(nn.Module):
             except ImportError as err:
                 raise EncoderLoadError(str(err)) from None
             self.kind = "efficientnet"
-            # Frozen, so its BatchNorms are folded into the convs (fp32 forward x1.29 with the
-            # conv-side padding; efficientnet_folding.md).
+            # Frozen, so its BatchNorms are folded into the convs (fp32 forward x1.34 with the
+            # conv-side padding and in-place ReLU6; efficientnet_folding.md).
             # oneDNN's convolutions run channels-last without reordering every layer's input:
             # the bf16 forward at 128 px in 58% of the time (same values; frozen_encoder_paths.md).
             self.backbone.to(memory_format=torch.channels_last)
