@@ -18,6 +18,10 @@ Both with ``--eval.use_async_envs=false`` (LeRobot's default is one subprocess p
 on this 2-core CPU each subprocess's start costs more than it saves, and the step counter below
 only sees envs in this process).
 
+With ``--baseline-ref REF`` it also runs the fast path on the code of git ref ``REF`` (its
+``src``, from ``git archive``, first on ``PYTHONPATH`` of a fresh process running this script):
+what the commits since ``REF`` changed, on the same checkpoint and seeds, in the same run.
+
 It reports the wall time, the env steps run with the policy in the loop (calls of the env's own
 ``step``; the sub-envs of a batch whose episode ended are frozen and not stepped), env steps/s,
 episodes/s and the success rate of each path.
@@ -27,10 +31,12 @@ episodes/s and the success rate of each path.
 """
 
 import argparse
+import io
 import json
 import os
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -47,6 +53,8 @@ def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episo
     from lerobot_arvrm.envs import metaworld_sim
 
     register_third_party_plugins()
+    if hasattr(metaworld_sim, "_mt1_benchmark"):  # every path starts cold, as a lerobot-eval process does
+        metaworld_sim._mt1_benchmark.cache_clear()
     env_cls = metaworld_sim.ArvrmMetaworldGymEnv
     steps = [0]
     original_step = env_cls.step
@@ -85,17 +93,47 @@ def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episo
     }
 
 
+def run_path_on(src: Path, *path_args) -> dict:
+    """``run_path(*path_args)`` in a fresh process that imports ``lerobot_arvrm`` from ``src``."""
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    task = json.dumps([str(path_args[0]), *path_args[1:]])
+    done = subprocess.run([sys.executable, __file__, "--worker", task], env=env, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"{src}: exit {done.returncode}\n{done.stderr[-3000:]}")
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    if not result.pop("module_file").startswith(str(src)):
+        raise RuntimeError(f"the worker did not import lerobot_arvrm from {src}")
+    return result
+
+
+def baseline_src(ref: str, tmp: Path) -> Path:
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref, "src"], capture_output=True, check=True)
+    with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+        tar.extractall(tmp / "baseline", filter="data")
+    return tmp / "baseline" / "src"
+
+
 def uptime() -> str:
     return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
 
 
 def main() -> None:
+    from bench_efficientnet_folding import cpu_name
+
+    if sys.argv[1:2] == ["--worker"]:  # a baseline path, in the process run_path_on started
+        import lerobot_arvrm
+
+        checkpoint, *rest = json.loads(sys.argv[2])
+        result = run_path(Path(checkpoint), *rest[:5], tuple(rest[5]))
+        print(json.dumps({**result, "module_file": lerobot_arvrm.__file__}))
+        return
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory")
     parser.add_argument("--tasks", default="button-press-topdown-v3,drawer-open-v3")
     parser.add_argument("--episodes", type=int, default=4, help="per task, the same seeds for both paths")
     parser.add_argument("--batch-size", type=int, default=4, help="the new path's --eval.batch_size")
     parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--baseline-ref", help="also run the fast path on this git ref's code")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results")
     args = parser.parse_args()
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -107,17 +145,23 @@ def main() -> None:
         f"batch {args.batch_size}, task caps, fast render": (args.batch_size, None, ()),
     }
     results = {}
-    for name, (batch, length, extra) in paths.items():
-        before = uptime()
-        results[name] = run_path(args.checkpoint, args.tasks, args.episodes, batch, length, args.seed, extra)
-        results[name]["uptime_before"], results[name]["uptime_after"] = before, uptime()
+    with tempfile.TemporaryDirectory() as tmp:
+        fast = f"batch {args.batch_size}, task caps, fast render"
+        if args.baseline_ref:
+            paths[f"{fast}, code of {args.baseline_ref}"] = (*paths[fast], baseline_src(args.baseline_ref, Path(tmp)))
+        for name, (batch, length, extra, *src) in paths.items():
+            before = uptime()
+            path_args = (args.checkpoint, args.tasks, args.episodes, batch, length, args.seed, extra)
+            results[name] = run_path_on(src[0], *path_args) if src else run_path(*path_args)
+            results[name]["uptime_before"], results[name]["uptime_after"] = before, uptime()
     base, *_ = results.values()
     lines = [
         "# Meta-World evaluation speed: batch 1, 500 steps, MuJoCo's render defaults vs batched, capped, fast render",
         "",
         f"`benchmarks/bench_eval_speed.py --checkpoint {args.checkpoint.name} --tasks {args.tasks} --episodes "
-        f"{args.episodes} --batch-size {args.batch_size}`: LeRobot's `lerobot-eval` (`eval_main`) in one process, "
-        "one path after the other, same checkpoint and eval seeds, CPU.",
+        f"{args.episodes} --batch-size {args.batch_size}"
+        f"{f' --baseline-ref {args.baseline_ref}' if args.baseline_ref else ''}`: LeRobot's `lerobot-eval` (`eval_main`) in one process, "
+        f"one path after the other, same checkpoint and eval seeds, CPU {cpu_name()} ({os.cpu_count()} cores).",
         "",
         "| path | wall s | env steps | env steps/s | episodes/s | success | load before / after |",
         "|---|---:|---:|---:|---:|---:|---|",
