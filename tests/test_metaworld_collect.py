@@ -131,7 +131,7 @@ def _first_frame(env_cfg: ArvrmMetaworldEnvConfig, seed: int) -> torch.Tensor:
 def test_the_recorded_look_renders_the_datasets_frames(tmp_path, capsys):
     """Data collected with anti-aliasing (not the env's default) is evaluated on its own look."""
     root = tmp_path / "msaa"
-    main(["--tasks", TASK, "--episodes-per-task", "1", "--resolution", str(RES), "--multisamples", "4",
+    main(["--tasks", TASK, "--episodes-per-task", "2", "--resolution", str(RES), "--multisamples", "4",
           "--root", str(root), "--repo-id", REPO, "--no-video", "--no-progress"])  # fmt: skip
     look = rendered_look(root)
     assert look == {"observation_height": RES, "observation_width": RES, "camera_name": "corner2",
@@ -144,6 +144,15 @@ def test_the_recorded_look_renders_the_datasets_frames(tmp_path, capsys):
     defaults = ArvrmMetaworldEnvConfig(task=TASK, observation_height=RES, observation_width=RES)
     assert not torch.equal(_first_frame(defaults, seed=0), frame)
     assert rendered_look(tmp_path) is None  # not a collected dataset
+
+    # a copy edited by LeRobot's own tool and given its sidecars back has the same look
+    from lerobot.datasets import dataset_tools
+
+    from lerobot_arvrm.sidecars import carry_sidecars
+
+    dataset_tools.delete_episodes(LeRobotDataset(REPO, root=root), [1], output_dir=tmp_path / "edited", repo_id=REPO)
+    carry_sidecars(root, tmp_path / "edited")
+    assert rendered_look(tmp_path / "edited") == look
 
 
 def test_unknown_task_fails_clearly(tmp_path, capsys):

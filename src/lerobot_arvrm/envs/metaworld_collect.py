@@ -253,7 +253,9 @@ def rendered_look(root: str | Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     info = json.loads(path.read_text())
-    made = info.get("fingerprint") or (info.get("edited_from") or [None])[0]
+    # An edited copy's edits are {"root", "fingerprint"} steps, oldest first: the first holds the
+    # collection's fingerprint (edits change which frames there are, not how they look).
+    made = info.get("fingerprint") or ((info.get("edited_from") or [{}])[0]).get("fingerprint")
     if not isinstance(made, dict) or "resolution" not in made:
         raise ValueError(
             f"{path}: no collection settings under 'fingerprint' or 'edited_from'; "
