@@ -111,6 +111,39 @@ def test_evaluate_renders_as_the_training_data_was_rendered(tmp_path, lerobot_ev
 def test_evaluate_refuses_training_data_of_unknown_look_before_running(tmp_path, lerobot_eval_commands):
     from lerobot_arvrm import pipeline
 
-    with pytest.raises(FileNotFoundError, match=r"data/meta/arvrm_collect\.json.*arvrm-carry-sidecars"):
-        pipeline.evaluate(_checkpoint_trained_on(tmp_path, None), tmp_path / "eval", "reach-v3", episodes=2)
+    checkpoint = _checkpoint_trained_on(tmp_path, None)
+    with pytest.raises(FileNotFoundError, match=r"data/meta/arvrm_collect\.json.*arvrm-carry-sidecars.*look="):
+        pipeline.evaluate(checkpoint, tmp_path / "eval", "reach-v3", episodes=2)
     assert lerobot_eval_commands == []
+    # ... unless the caller says how to render
+    pipeline.evaluate(checkpoint, tmp_path / "eval", "reach-v3", episodes=2, look={"multisamples": 4})
+    assert "--env.multisamples=4" in lerobot_eval_commands[0]
+
+
+def test_a_relative_data_root_is_found_from_where_training_ran(tmp_path, lerobot_eval_commands, monkeypatch):
+    import json
+
+    from lerobot_arvrm import pipeline
+
+    checkpoint = _checkpoint_trained_on(tmp_path, {**LOOK, "multisamples": 4})
+    config = json.loads((checkpoint / "train_config.json").read_text())
+    config["dataset"]["root"] = "data"  # as typed on lerobot-train's command line in tmp_path
+    (checkpoint / "train_config.json").write_text(json.dumps(config))
+    monkeypatch.chdir(tmp_path)
+    pipeline.evaluate(checkpoint, tmp_path / "eval", "reach-v3", episodes=2)
+    assert "--env.multisamples=4" in lerobot_eval_commands[0]
+    monkeypatch.chdir(checkpoint)  # elsewhere, the error says what was looked for and why
+    with pytest.raises(FileNotFoundError, match=r"ckpt/data .*dataset\.root='data'.*is not a directory"):
+        pipeline.evaluate(checkpoint, tmp_path / "eval2", "reach-v3", episodes=2)
+
+
+def test_reuse_returns_only_an_evaluation_made_by_the_same_command(tmp_path, lerobot_eval_commands):
+    from lerobot_arvrm import pipeline
+
+    checkpoint = _checkpoint_trained_on(tmp_path, LOOK)
+    (checkpoint / "model.safetensors").write_bytes(b"")
+    pipeline.evaluate(checkpoint, tmp_path / "eval", "reach-v3", episodes=2, reuse=True)
+    pipeline.evaluate(checkpoint, tmp_path / "eval", "reach-v3", episodes=2, reuse=True)
+    assert len(lerobot_eval_commands) == 1  # the second call reused the first
+    pipeline.evaluate(checkpoint, tmp_path / "eval", "reach-v3", episodes=2, reuse=True, look={"multisamples": 4})
+    assert len(lerobot_eval_commands) == 2  # another look is another evaluation

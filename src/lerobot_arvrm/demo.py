@@ -136,9 +136,9 @@ def main(argv: list[str] | None = None) -> None:
     out = args.out.resolve()
     timings: dict[str, float] = {}
 
-    def timed(name, fn, *a):
+    def timed(name, fn, *a, **kw):
         start = time.time()
-        result = fn(*a)
+        result = fn(*a, **kw)
         timings[name] = time.time() - start
         return result
 
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
         [f"--policy.stage1_checkpoint={stage1}", "--policy.human_branch=ar"],
     )  # fmt: skip
     results = {"AR-VRM (stage 1 + retrieval + AR)": timed(
-        "eval", evaluate, stage2, out / "eval", args.tasks, args.eval_episodes, 1000, True
+        "eval", evaluate, stage2, out / "eval", args.tasks, args.eval_episodes, seed=1000, reuse=True
     )}  # fmt: skip
     report = write_report(out, results, stage2, robot, timings)
     overall = results["AR-VRM (stage 1 + retrieval + AR)"]["overall"]

@@ -263,7 +263,7 @@ def real_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str) -> dict:
     task_held = [e for e in held if e in set(by_task[training_instruction(task)])]
     mse = heldout_action_mse(checkpoint, robot, ROBOT_REPO_ID, task_held)
     eval_dir = cfg.out.resolve() / "eval" / f"{_slug(row.name)}_seed{seed}_{task}"
-    info = evaluate(checkpoint, eval_dir, task, cfg.eval_episodes, cfg.eval_seed, batch_size=cfg.eval_batch_size)
+    info = evaluate(checkpoint, eval_dir, task, cfg.eval_episodes, seed=cfg.eval_seed, batch_size=cfg.eval_batch_size)
     return {
         "successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
         "heldout_episodes": task_held,

@@ -92,8 +92,10 @@ def train(
 def training_data_look(checkpoint: Path) -> dict:
     """How the frames of ``checkpoint``'s training data were rendered, as ``arvrm_metaworld`` env fields.
 
-    Reads the dataset from the checkpoint's ``train_config.json`` and its collection settings from
-    the dataset's ``meta/arvrm_collect.json`` (``envs.metaworld_collect.rendered_look``).
+    Reads the dataset from the checkpoint's ``train_config.json`` (a relative ``root`` is where
+    lerobot-train found it: relative to the current directory, as there; no ``root`` is LeRobot's
+    local default, ``$HF_LEROBOT_HOME/<repo_id>``) and its collection settings from the dataset's
+    ``meta/arvrm_collect.json`` (``envs.metaworld_collect.rendered_look``).
     """
     from lerobot.utils.constants import HF_LEROBOT_HOME
 
@@ -102,12 +104,19 @@ def training_data_look(checkpoint: Path) -> dict:
     train_config = checkpoint / "train_config.json"
     dataset = json.loads(train_config.read_text())["dataset"]
     root = Path(dataset["root"]) if dataset.get("root") else Path(HF_LEROBOT_HOME) / dataset["repo_id"]
+    where = f"the training data of {train_config}"
+    if not root.is_dir():
+        raise FileNotFoundError(
+            f"{root.absolute()} ({where}, dataset.root={dataset.get('root')!r}) is not a directory here, so the frames "
+            "to evaluate on cannot be rendered as the training frames were: run from the directory lerobot-train "
+            "ran in, or pass the look (evaluate(..., look=...))"
+        )
     look = rendered_look(root)
     if look is None:
         raise FileNotFoundError(
-            f"{root / 'meta' / INFO_FILE} (the training data of {train_config}) does not exist, so the frames to "
-            "evaluate on cannot be rendered as the training frames were: collect the data with "
-            "arvrm-collect-metaworld, or give an edited copy its sidecars with arvrm-carry-sidecars"
+            f"{root / 'meta' / INFO_FILE} ({where}) does not exist, so the frames to evaluate on cannot be rendered "
+            "as the training frames were: collect the data with arvrm-collect-metaworld, give an edited copy its "
+            "sidecars with arvrm-carry-sidecars, or pass the look (evaluate(..., look=...))"
         )
     return look
 
@@ -117,36 +126,44 @@ def evaluate(
     eval_dir: Path,
     tasks: str,
     episodes: int,
+    *,
     seed: int = 1000,
     reuse: bool = False,
     batch_size: int = EVAL_BATCH_SIZE,
     episode_length: int | None = None,
+    look: dict | None = None,
 ) -> dict:
     """``lerobot-eval`` on ``arvrm_metaworld``; returns its eval_info.json.
 
-    The env renders as the checkpoint's training data was rendered (``training_data_look``:
-    resolution, camera, shadows, anti-aliasing, reflections). ``batch_size`` episodes of a task
-    run side by side (``--eval.batch_size``, at most ``episodes``); ``episode_length`` None keeps
-    each task's expert-derived episode cap (``envs/episode_caps.py``), 500 gives Meta-World's full
-    episodes. With ``reuse``, an eval_info.json written after the checkpoint was saved is returned
-    as it is (a rerun of a long experiment does not evaluate finished rows again).
+    The env renders with ``look`` (``arvrm_metaworld`` env fields), by default the look of the
+    checkpoint's training data (``training_data_look``: resolution, camera, shadows, anti-aliasing,
+    reflections). ``batch_size`` episodes of a task run side by side (``--eval.batch_size``, at most
+    ``episodes``); ``episode_length`` None keeps each task's expert-derived episode cap
+    (``envs/episode_caps.py``), 500 gives Meta-World's full episodes. With ``reuse``, an
+    eval_info.json written after the checkpoint was saved by the same command is returned as it is
+    (a rerun of a long experiment does not evaluate finished rows again).
     """
     from .envs.metaworld_collect import env_flags
 
-    info = eval_dir / "eval_info.json"
-    if reuse and info.is_file() and info.stat().st_mtime > (checkpoint / "model.safetensors").stat().st_mtime:
-        print(f"\n{eval_dir.name}: reusing {info}")
-        return json.loads(info.read_text())
-    look = env_flags(training_data_look(checkpoint))
-    shutil.rmtree(eval_dir, ignore_errors=True)
-    run([
+    cmd = [
         bin_path("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
-        *look, f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}",
+        *env_flags(training_data_look(checkpoint) if look is None else look),
+        f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}",
         "--eval.use_async_envs=false", "--policy.device=cpu",
         f"--seed={seed}", f"--output_dir={eval_dir}",
         *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),
-    ])  # fmt: skip
-    return json.loads((eval_dir / "eval_info.json").read_text())
+    ]  # fmt: skip
+    info, command = eval_dir / "eval_info.json", eval_dir / "arvrm_eval_command.json"
+    if (
+        reuse and info.is_file() and info.stat().st_mtime > (checkpoint / "model.safetensors").stat().st_mtime
+        and command.is_file() and json.loads(command.read_text()) == cmd[1:]
+    ):  # fmt: skip
+        print(f"\n{eval_dir.name}: reusing {info}")
+        return json.loads(info.read_text())
+    shutil.rmtree(eval_dir, ignore_errors=True)
+    run(cmd)
+    command.write_text(json.dumps(cmd[1:]))  # after the run: a killed evaluation is not reused
+    return json.loads(info.read_text())
 
 
 def parse_train_log(log: Path) -> list[dict[str, float]]:

@@ -67,7 +67,7 @@ Evaluating on the frames it trained on
 --------------------------------------
 A policy sees frames rendered with the collection's settings (resolution, camera, shadows,
 anti-aliasing, reflections); evaluated on frames rendered otherwise it acts on images it never saw
-(anti-aliasing alone cost a checkpoint 20 points of success, ``docs/evaluation.md``).
+(anti-aliasing alone cost a checkpoint 2 of 10 episodes, ``docs/evaluation.md``).
 :func:`rendered_look` reads those settings back from ``meta/arvrm_collect.json`` as
 ``arvrm_metaworld`` env fields; the collection's summary prints them as ``lerobot-eval`` flags, and
 ``pipeline.evaluate`` passes them itself. Rerunning a finished
