@@ -139,7 +139,7 @@ def test_missing_wheel_raises_install_hint(monkeypatch):
 
 
 def test_folded_batchnorms_keep_the_pinned_logits(pretrained):
-    folded = copy.deepcopy(pretrained).fold_batchnorms()
+    folded = copy.deepcopy(pretrained).fold_batchnorms().fold_batchnorms()  # twice is once
     assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.modules())
     with torch.no_grad():
         logits = folded(pin_input())

@@ -159,6 +159,8 @@ class MBConvBlock(nn.Module):
         self.has_skip = stride == 1 and c_in == c_out
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # The ReLU6s clip in place (no new tensor per activation), so a forward hook on a
+        # BatchNorm (or, folded, on a conv) sees its output after the clip.
         h = x
         if self.has_expand:
             h = F.relu6(self._bn0(self._expand_conv(h)), inplace=True)  # (B, mid, H, W)
@@ -213,10 +215,11 @@ class EfficientNetLite0(nn.Module):
         ``benchmarks/results/efficientnet_folding.md``), features equal to float rounding (3e-6
         relative). In bf16 the features stay as close to fp32 as they were (6.2%
         against 6.1% relative) but not the same as before: bf16 features moved by 7%, as much as
-        between bf16 and fp32. Afterwards the BatchNorms are ``Identity`` and the module neither
-        trains its statistics nor loads the wheel's state dict: fold after loading.
+        between bf16 and fp32. Afterwards the BatchNorms are ``Identity``, the folded weights and
+        biases do not require grad, and the module neither trains its statistics nor loads the
+        wheel's state dict: fold after loading. Folding twice is folding once.
         """
-        if self.training:
+        if any(m.training for m in self.modules() if isinstance(m, nn.BatchNorm2d)):
             raise RuntimeError("fold_batchnorms() needs eval mode: the running statistics are what it folds")
         pairs = [(self, "_conv_stem", "_bn0"), (self, "_conv_head", "_bn1")]
         for block in self._blocks:
@@ -224,8 +227,10 @@ class EfficientNetLite0(nn.Module):
                 pairs.append((block, "_expand_conv", "_bn0"))
             pairs += [(block, "_depthwise_conv", "_bn1"), (block, "_project_conv", "_bn2")]
         for owner, conv_name, bn_name in pairs:
-            setattr(owner, conv_name, fuse_conv_bn_eval(getattr(owner, conv_name), getattr(owner, bn_name)))
-            setattr(owner, bn_name, nn.Identity())
+            bn = getattr(owner, bn_name)
+            if isinstance(bn, nn.BatchNorm2d):
+                setattr(owner, conv_name, fuse_conv_bn_eval(getattr(owner, conv_name), bn).requires_grad_(False))
+                setattr(owner, bn_name, nn.Identity())
         return self
 
 
