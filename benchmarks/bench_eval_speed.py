@@ -147,8 +147,6 @@ def main() -> None:
         same_look: (args.batch_size, None, ("--env.multisamples=4",)),
         fast: (args.batch_size, None, ()),
     }
-    if args.async_envs:
-        paths[f"{same_look}, one subprocess per env"] = (args.batch_size, None, ("--env.multisamples=4", ASYNC))
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         # Every path in a fresh process (nothing warm from the path before), on this tree's code
@@ -159,6 +157,9 @@ def main() -> None:
             for name in (same_look, fast):
                 paths[f"{name}, code of {args.baseline_ref}"] = paths[name]
                 code[f"{name}, code of {args.baseline_ref}"] = baseline
+        if args.async_envs:  # last: its ten subprocesses leave the load high for a while
+            paths[f"{same_look}, one subprocess per env"] = (args.batch_size, None, ("--env.multisamples=4", ASYNC))
+            code[f"{same_look}, one subprocess per env"] = ROOT / "src"
         for name, (batch, length, extra) in paths.items():
             before = uptime()
             results[name] = run_path_on(code[name], args.checkpoint, args.tasks, args.episodes, batch, length, args.seed, extra)
