@@ -32,12 +32,10 @@ episodes/s and the success rate of each path.
 """
 
 import argparse
-import io
 import json
 import os
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -64,11 +62,12 @@ def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episo
         steps[0] += 1
         return original_step(self, action)
 
+    counted = ASYNC not in extra  # the counter does not see the steps of envs in subprocesses
     out = Path(tempfile.mkdtemp(prefix="bench_eval_"))
     argv = [
         "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
         f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}", "--policy.device=cpu",
-        *([] if ASYNC in extra else ["--eval.use_async_envs=false"]), f"--seed={seed}", f"--output_dir={out / 'eval'}",
+        *(["--eval.use_async_envs=false"] if counted else []), f"--seed={seed}", f"--output_dir={out / 'eval'}",
         *([f"--env.episode_length={episode_length}"] if episode_length is not None else []), *extra,
     ]  # fmt: skip
     env_cls.step = counted_step
@@ -84,8 +83,8 @@ def run_path(checkpoint: Path, tasks: str, episodes: int, batch_size: int, episo
     return {
         "argv": argv[1:],
         "wall_s": wall,
-        "env_steps": steps[0] if ASYNC not in extra else None,  # subprocesses' steps are not counted here
-        "env_steps_per_s": steps[0] / wall if ASYNC not in extra else None,
+        "env_steps": steps[0] if counted else None,
+        "env_steps_per_s": steps[0] / wall if counted else None,
         "episodes_per_s": info["overall"]["n_episodes"] / wall,
         "success_pc": info["overall"]["pc_success"],
         "per_task_success_pc": {t["task_group"]: 100.0 * sum(t["metrics"]["successes"]) / len(t["metrics"]["successes"]) for t in info["per_task"]},
@@ -107,19 +106,12 @@ def run_path_on(src: Path, *path_args) -> dict:
     return result
 
 
-def baseline_src(ref: str, tmp: Path) -> Path:
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref, "src"], capture_output=True, check=True)
-    with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
-        tar.extractall(tmp / "baseline", filter="data")
-    return tmp / "baseline" / "src"
-
-
 def uptime() -> str:
     return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
 
 
 def main() -> None:
-    from bench_efficientnet_folding import cpu_name
+    from provenance import cpu_name, src_at
 
     if sys.argv[1:2] == ["--worker"]:  # one path, in the process run_path_on started
         import lerobot_arvrm
@@ -153,7 +145,7 @@ def main() -> None:
         # or on the baseline's.
         code = {name: ROOT / "src" for name in paths}
         if args.baseline_ref:
-            baseline = baseline_src(args.baseline_ref, Path(tmp))
+            baseline = src_at(args.baseline_ref, Path(tmp))
             for name in (same_look, fast):
                 paths[f"{name}, code of {args.baseline_ref}"] = paths[name]
                 code[f"{name}, code of {args.baseline_ref}"] = baseline

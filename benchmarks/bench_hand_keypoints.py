@@ -222,11 +222,6 @@ def big_video_throughput(clips, sample_fps: float, size: tuple[int, int], estima
     return frames_total / seconds
 
 
-def _cpu_name() -> str:
-    with open("/proc/cpuinfo") as f:
-        return next((line.split(":", 1)[1].strip() for line in f if "model name" in line), "?")
-
-
 def _markdown(report: dict) -> str:
     lines = [
         "# MediaPipe HandLandmarker vs ground truth (generated egocentric corpus)",
@@ -330,6 +325,8 @@ def main() -> None:
 
     from importlib.metadata import version
 
+    from provenance import cpu_name
+
     from lerobot_arvrm.human import MediaPipeHandEstimator, read_ego4d
     from lerobot_arvrm.human.corpus import CorpusConfig, make_corpus
 
@@ -401,7 +398,7 @@ def main() -> None:
     report.update(
         command=command,
         machine={
-            "cpu": _cpu_name(),
+            "cpu": cpu_name(),
             "affinity": affinity,
             "cores_used": len(affinity),
             "load_average": load_at_start,

@@ -30,7 +30,6 @@ import os
 import shlex
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -255,14 +254,6 @@ def _run_task(src: Path, task: dict) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def _baseline_src(ref: str, tmp: Path) -> Path:
-    root = Path(__file__).resolve().parents[1]
-    archive = subprocess.run(["git", "-C", str(root), "archive", ref, "src"], capture_output=True, check=True)
-    with tarfile.open(fileobj=__import__("io").BytesIO(archive.stdout)) as tar:
-        tar.extractall(tmp / "baseline", filter="data")
-    return tmp / "baseline" / "src"
-
-
 def _accuracy(corpus: Path, clips, keypoints: dict) -> dict:
     from bench_hand_keypoints import _ground_truth, _score, _summary
 
@@ -408,7 +399,8 @@ def main() -> None:
 
     from importlib.metadata import version
 
-    from bench_hand_keypoints import _cpu_name, write_big_copy
+    from bench_hand_keypoints import write_big_copy
+    from provenance import cpu_name, src_at
 
     from lerobot_arvrm.human import read_ego4d
 
@@ -420,7 +412,7 @@ def main() -> None:
     clips, _ = read_ego4d(args.corpus)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        sources = {"baseline": _baseline_src(args.baseline_ref, tmp), "current": Path(__file__).resolve().parents[1] / "src"}
+        sources = {"baseline": src_at(args.baseline_ref, tmp), "current": Path(__file__).resolve().parents[1] / "src"}
         big_dir = tmp / "big"
         big_dir.mkdir()
         for clip in clips[: args.big_clips]:
@@ -457,7 +449,7 @@ def main() -> None:
             ["OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=1 taskset -c", ",".join(map(str, affinity)),
              ".venv/bin/python benchmarks/bench_keypoint_extraction.py", *map(shlex.quote, sys.argv[1:])]
         ),  # fmt: skip
-        "machine": {"cpu": _cpu_name(), "affinity": affinity, "load_start": load_start, "load_end": _load()},
+        "machine": {"cpu": cpu_name(), "affinity": affinity, "load_start": load_start, "load_end": _load()},
         "versions": {pkg: version(pkg) for pkg in ("mediapipe", "av")},
         "baseline_ref": args.baseline_ref,
         "rounds": args.rounds,
