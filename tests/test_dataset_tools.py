@@ -142,3 +142,46 @@ def test_carrying_from_the_wrong_source_is_refused(dataset, tmp_path, capsys):
     assert main(["--source", str(tmp_path / "one"), str(tmp_path / "two")]) == 2
     assert "episode 1 of" in (err := capsys.readouterr().err) and "matches no episode of" in err
     assert not (tmp_path / "two" / "meta" / "arvrm_human.json").exists()
+
+
+def test_the_feature_store_survives_metadata_edits_and_follows_frames_and_tasks(dataset, tiny_vit_dir, monkeypatch):
+    """arvrm-carry-sidecars and LeRobot's recompute_stats rewrite meta/ files no stored feature is
+    computed from: the store stays valid. New frames or task strings still give a new store."""
+    import pandas as pd
+
+    from lerobot_arvrm.model.encoders import FrozenImageEncoder, FrozenTextEncoder
+    from lerobot_arvrm.retrieval import store as store_module
+    from lerobot_arvrm.retrieval.store import HumanFeatureStore
+
+    text, image = FrozenTextEncoder("offline:minilm"), FrozenImageEncoder(tiny_vit_dir, 32)
+
+    def store():
+        return HumanFeatureStore.build_or_load(
+            REPO, dataset.root, text, image, image_encoder_spec=tiny_vit_dir, text_encoder_spec="offline:minilm",
+            batch_size=4, progress=False,
+        )  # fmt: skip
+
+    built = store().directory
+    sidecar_before = (dataset.root / "meta" / "arvrm_human.json").stat().st_mtime_ns
+    assert main(["--source", str(dataset.root), str(dataset.root)]) == 0  # arvrm-carry-sidecars, in place
+    assert (dataset.root / "meta" / "arvrm_human.json").stat().st_mtime_ns != sidecar_before
+    dataset_tools.recompute_stats(LeRobotDataset(REPO, root=dataset.root))
+    real_build = store_module._build
+    monkeypatch.setattr(store_module, "_build", lambda *a, **k: pytest.fail("the store was built again"))
+    assert store().directory == built
+
+    monkeypatch.setattr(store_module, "_build", real_build)
+    [data_file] = sorted((dataset.root / "data").rglob("*.parquet"))[:1]
+    frames = pd.read_parquet(data_file)
+    # one frame's keypoints changed, as a re-estimation would change them
+    frames[KEYPOINTS] = [k + 0.01 * (i == 0) for i, k in enumerate(frames[KEYPOINTS])]
+    frames.to_parquet(data_file)
+    after_frames = store().directory
+    assert after_frames != built and not built.exists()
+
+    tasks_file = dataset.root / "meta" / "tasks.parquet"
+    tasks = pd.read_parquet(tasks_file)
+    tasks.index = [f"{t}, slowly" for t in tasks.index]
+    tasks.to_parquet(tasks_file)
+    after_tasks = store()
+    assert after_tasks.directory not in (built, after_frames) and all(t.endswith(", slowly") for t in after_tasks.tasks)

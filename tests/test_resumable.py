@@ -201,7 +201,7 @@ def test_one_lock_per_output_root_whatever_the_tool(tmp_path):
     files = _inputs(tmp_path)
     out = tmp_path / "out"
     with output_lock(out, "arvrm-other-tool", ToyError):  # another tool writes this root
-        with pytest.raises(ToyError, match=r"being written by arvrm-other-tool \(pid \d+\)"):
+        with pytest.raises(ToyError, match=r"being written by arvrm-other-tool \(pid \d+, started 20\d\d-\d\d-\d\d \d\d:\d\d:\d\d"):
             _toy(files, out).run()
     assert not out.exists()
     _toy(files, out).run()

@@ -55,13 +55,14 @@ from .resumable import (
     dir_identity,
     file_stamps,
     fingerprint_diff,
+    installed_versions,
     output_lock,
     publish_dir,
     quiet_dataset_writing,
     quiet_video_encoders,
 )
 
-__all__ = ["JobConfig", "JobError", "ResumableJob", "die_with", "parse_config"]
+__all__ = ["JobConfig", "JobError", "ResumableJob", "die_with", "die_with_parent", "parse_config"]
 
 Result = TypeVar("Result")
 
@@ -184,15 +185,7 @@ class ResumableJob(abc.ABC, Generic[Result]):
         return tqdm(disable=not self.cfg.progress, dynamic_ncols=True, file=sys.stderr, **kwargs)
 
     def fingerprint(self) -> dict[str, Any]:
-        from importlib.metadata import PackageNotFoundError, version
-
-        versions = {}
-        for package in self.packages():
-            try:
-                versions[package] = version(package)
-            except PackageNotFoundError:
-                versions[package] = "?"
-        return {"format_version": self.format_version, **self.settings(), "versions": versions}
+        return {"format_version": self.format_version, **self.settings(), "versions": installed_versions(self.packages())}
 
     # ----------------------------------------------------------------- the recipe
     def run(self) -> Result:
@@ -375,6 +368,24 @@ def _sigterm_unwinds() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def die_with_parent() -> None:
+    """A ``preexec_fn`` for a command the job runs: the kernel SIGKILLs it when the job dies.
+
+    A command is exec'ed, so it cannot watch its parent as ``die_with`` does; Linux's
+    ``PR_SET_PDEATHSIG`` does it instead. Without it, a SIGKILLed experiment runner would leave its
+    lerobot-train writing into the directory the next runner trains in again. Elsewhere, a no-op.
+    """
+    import ctypes
+
+    parent = os.getppid()
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
 
 
 def die_with(pid: int) -> None:

@@ -8,7 +8,9 @@
 * :class:`Journal`: finished units of work, one fsynced JSON line each; a torn last line (a kill
   mid-write) is dropped when it is reopened.
 * Input stamps (:func:`file_stamps`, :func:`changed_inputs`): size and mtime of the files a unit
-  read, so a resume can tell a unit made from inputs that have changed since.
+  read, so a resume can tell a unit made from inputs that have changed since;
+  :func:`dataset_digest` stamps a whole LeRobotDataset (less the files a consumer does not read),
+  :func:`file_digest` hashes a file's content, :func:`installed_versions` names the packages.
 * The output root: its lock (:func:`output_lock`, one per root whatever the tool) and its
   publication in one rename (:func:`publish_dir`), which replaces only the directory its caller
   checked, so the output either does not exist or is complete, and nobody else's is deleted.
@@ -18,9 +20,12 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import fnmatch
+import hashlib
 import json
 import os
 import shutil
+import time
 from collections.abc import Callable, Hashable, Iterator
 from pathlib import Path
 from typing import Any
@@ -28,15 +33,19 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "SIDECAR_GLOB",
     "Journal",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_npz",
     "changed_inputs",
+    "dataset_digest",
     "dir_identity",
+    "file_digest",
     "file_stamps",
     "fingerprint_diff",
     "fsync_dir",
+    "installed_versions",
     "output_lock",
     "output_lock_path",
     "publish_dir",
@@ -172,6 +181,52 @@ def file_stamps(paths) -> dict[str, list[int] | None]:
     return stamps
 
 
+# The project's own files in a dataset's meta/ (how the data was made: sidecars.py). LeRobot's
+# dataset tools do not carry them, arvrm-carry-sidecars rewrites them; no frame depends on them.
+SIDECAR_GLOB = "arvrm_*.json"
+# Where a LeRobotDataset v3 keeps its frames, videos and metadata (the project's caches, such as
+# the feature store's arvrm_features/, live beside them and are no part of the data).
+DATASET_DIRS = ("data", "videos", "images", "meta")
+
+
+def dataset_digest(root: Path, ignore: tuple[str, ...] = ()) -> str:
+    """A hash of the stamps (:func:`file_stamps`) of every file of the LeRobotDataset at ``root``.
+
+    ``ignore``: glob patterns on the files' paths relative to ``root`` (``meta/stats.json``) that
+    the caller's result does not depend on, so that editing them keeps the digest. Any other file
+    added, removed or rewritten changes it.
+    """
+    root = Path(root)
+    files = sorted(
+        p for d in DATASET_DIRS for p in (root / d).rglob("*")
+        if p.is_file() and not any(fnmatch.fnmatch(p.relative_to(root).as_posix(), pattern) for pattern in ignore)
+    )  # fmt: skip
+    stamps = {p.relative_to(root).as_posix(): s for p, s in zip(files, file_stamps(files).values(), strict=True)}
+    return hashlib.sha1(json.dumps(stamps, sort_keys=True).encode()).hexdigest()
+
+
+def file_digest(path: Path) -> str:
+    """sha1 of a file's content (for files whose stamps are not enough: checkpoints, configs)."""
+    digest = hashlib.sha1()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def installed_versions(packages) -> dict[str, str]:
+    """``{package: installed version}`` ("?" for one that is not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {}
+    for package in packages:
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            versions[package] = "?"
+    return versions
+
+
 def changed_inputs(recorded: dict[str, list[int] | None]) -> list[str]:
     """The files of ``recorded`` (:func:`file_stamps`) whose stamp differs now, described."""
     now = file_stamps(recorded)
@@ -200,7 +255,8 @@ def output_lock(root: Path, tool: str, error: type[Exception]) -> Iterator[None]
 
     Every dataset-writing tool takes this same lock for its root, so two of them (the same tool
     or two different ones) never write or replace one root at once. The lock file names its
-    holder, so the refusal says who holds it. The kernel drops the lock when the holder dies.
+    holder (tool, pid, start time), so the refusal says who holds it. The kernel drops the lock when
+    the holder dies, however it dies, so a killed holder's lock is taken over by the next job.
     """
     path = output_lock_path(root)
     try:
@@ -223,7 +279,7 @@ def output_lock(root: Path, tool: str, error: type[Exception]) -> Iterator[None]
             ) from None
         lock.seek(0)
         lock.truncate()
-        lock.write(f"{tool} (pid {os.getpid()})\n")
+        lock.write(f"{tool} (pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S %Z')})\n")
         lock.flush()
         yield
 

@@ -29,11 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .resumable import atomic_write_json
+from .resumable import SIDECAR_GLOB, atomic_write_json
 
 __all__ = ["SidecarError", "carry_sidecars", "episode_digests", "main"]
 
-SIDECAR_GLOB = "arvrm_*.json"
 # LeRobot's bookkeeping columns: renumbered by edits, so they cannot identify an episode.
 _INDEX_COLUMNS = ("index", "episode_index", "frame_index", "task_index")
 

@@ -29,11 +29,15 @@ N frames, U distinct tasks. Size: about ``2 * P * D`` bytes per frame (Efficient
 px: 16 x 1280 -> 41 KB; MAE ViT-B/16: 196 x 768 -> 301 KB), so a corpus of Ego4D's size needs a
 subset or a smaller patch grid; the build prints the size before it starts.
 
-The store is keyed on what it encodes: the task strings (edited in place, as LeRobot's
-``modify_tasks`` does, they change the key) and the frames' identity, the size and mtime of every
-file under the dataset's ``data/``, ``videos/``, ``images/`` and ``meta/``. A changed dataset
-therefore gets a new store; once it is complete, the stores it supersedes (same format, dataset
-and encoders, other content) are deleted, so a dataset keeps one store per encoder set.
+The store is keyed on what it encodes: the encoders and their settings, the task strings
+(edited in place, as LeRobot's ``modify_tasks`` does, they change the key) and the frames'
+identity, the size and mtime of every file of the dataset (``resumable.dataset_digest``) except
+the two that no stored feature depends on: LeRobot's ``meta/stats.json`` (``recompute_stats``
+rewrites it) and the project's own ``meta/arvrm_*.json`` sidecars (``arvrm-carry-sidecars``
+rewrites them). A dataset whose frames, episodes or tasks changed therefore gets a new store, and
+a metadata edit keeps the one it has; once a new store is complete, the stores it supersedes (same
+dataset and encoders, other content or an older format) are deleted, so a dataset keeps one store
+per encoder set.
 
 Building is resumable: frames are encoded in chunks, each written atomically to ``chunks/``
 under a work directory and skipped on a rerun; the finished store is moved into place in one
@@ -53,12 +57,12 @@ import torch
 from torch import Tensor
 
 from ..human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, keypoints_from_feature
-from ..resumable import atomic_write_json, atomic_write_npz, file_stamps, fsync_dir
+from ..resumable import SIDECAR_GLOB, atomic_write_json, atomic_write_npz, dataset_digest, fsync_dir
 from .windows import HumanWindows
 
-FORMAT_VERSION = 2  # 2: keyed on content (tasks, files), not on counts
-# what identifies the frames and tasks a store encodes (the store itself lives beside them)
-CONTENT_DIRS = ("data", "videos", "images", "meta")
+FORMAT_VERSION = 3  # 2: keyed on content (tasks, files), not on counts; 3: not on stats or sidecars
+# Files of the dataset that no stored feature is computed from (module docstring).
+NOT_ENCODED = ("meta/stats.json", f"meta/{SIDECAR_GLOB}")
 CHUNK_FRAMES = 1024
 ARRAYS = ("cls", "patches", "keypoints", "present", "episode", "text_id")
 
@@ -162,19 +166,18 @@ class HumanFeatureStore:
 
 
 def _content_digest(root: Path, tasks: list[str]) -> str:
-    """A hash of the task strings and of the stamps of the dataset's files (module docstring)."""
-    files = sorted(p for d in CONTENT_DIRS for p in (root / d).rglob("*") if p.is_file())
-    stamps = {str(p.relative_to(root)): s for p, s in zip(files, file_stamps(files).values(), strict=True)}
-    return hashlib.sha1(json.dumps([tasks, stamps], sort_keys=True).encode()).hexdigest()
+    """A hash of the task strings and of the stamps of the files the features come from (module docstring)."""
+    return hashlib.sha1(json.dumps([tasks, dataset_digest(root, ignore=NOT_ENCODED)]).encode()).hexdigest()
 
 
 def _remove_superseded(base: Path, spec: dict, keep: Path) -> None:
     """Delete the complete stores of this dataset and these encoders made from other content.
 
-    Only directories whose ``spec.json`` differs from ``spec`` in ``content`` alone: stores of
-    other encoders may still be used by other configs, and anything else is not ours.
+    Only directories whose ``spec.json`` differs from ``spec`` in ``content`` or ``format_version``
+    alone: stores of other encoders may still be used by other configs, and anything else is not ours.
     """
-    same_key = {k: v for k, v in spec.items() if k != "content"}
+    superseding = ("content", "format_version")
+    same_key = {k: v for k, v in spec.items() if k not in superseding}
     for directory in base.iterdir():
         if directory == keep or directory.name.startswith(".") or not directory.is_dir():
             continue
@@ -182,7 +185,7 @@ def _remove_superseded(base: Path, spec: dict, keep: Path) -> None:
             other = json.loads((directory / "spec.json").read_text())
         except (OSError, ValueError):
             continue
-        if isinstance(other, dict) and {k: v for k, v in other.items() if k != "content"} == same_key:
+        if isinstance(other, dict) and {k: v for k, v in other.items() if k not in superseding} == same_key:
             logging.info("Removing the superseded feature store %s", directory)
             shutil.rmtree(directory, ignore_errors=True)
 
