@@ -90,3 +90,36 @@ def test_a_checkpoint_whose_statistics_lack_a_feature_is_refused(make_policy, tm
     with pytest.raises(MissingStatsError, match=r"observation\.state\.mean"):
         ARVRMPolicy.from_pretrained(tmp_path)
     assert json.loads((tmp_path / "config.json").read_text())["type"] == "arvrm"
+
+
+def truncate(path, keep: float) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+
+
+@pytest.mark.parametrize("keep", [0.0, 0.5])
+def test_a_truncated_model_safetensors_names_the_file_as_policy_path_and_as_stage_one(tiny_vit_dir, tmp_path, keep):
+    from lerobot_arvrm.checkpoint import DamagedCheckpointError
+
+    ARVRMPolicy(small_human_config(tiny_vit_dir)).save_pretrained(tmp_path / "stage1")
+    truncate(tmp_path / "stage1" / "model.safetensors", keep)
+    damaged = rf"{tmp_path / 'stage1' / 'model.safetensors'} cannot be read .* checkpoint is damaged"
+    with pytest.raises(DamagedCheckpointError, match=damaged):
+        ARVRMPolicy.from_pretrained(tmp_path / "stage1")
+    with pytest.raises(DamagedCheckpointError, match=damaged):
+        ARVRMPolicy(small_config(tiny_vit_dir, stage1_checkpoint=str(tmp_path / "stage1")))
+
+
+@pytest.mark.parametrize("processor", ["policy_preprocessor", "policy_postprocessor"])
+def test_a_truncated_statistics_file_names_the_file(make_policy, tmp_path, processor):
+    """lerobot-eval and the runner load the policy (checked here) before its processors."""
+    from lerobot_arvrm.checkpoint import DamagedCheckpointError
+
+    policy = make_policy()
+    policy.save_pretrained(tmp_path)
+    for pipeline in make_arvrm_pre_post_processors(policy.config, stats(policy.config)):
+        pipeline.save_pretrained(tmp_path)
+    [stats_file] = tmp_path.glob(f"{processor}_step_*.safetensors")
+    truncate(stats_file, 0.5)
+    with pytest.raises(DamagedCheckpointError, match=rf"{stats_file} cannot be read .* checkpoint is damaged"):
+        ARVRMPolicy.from_pretrained(tmp_path)

@@ -1,5 +1,5 @@
 """Checks of a checkpoint's files before they are used: named errors instead of NaN weights,
-raw JSON errors or a policy that silently skips its normalisation."""
+raw JSON or safetensors errors, or a policy that silently skips its normalisation."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import safetensors
+import safetensors.torch
 from torch import Tensor
 
 from .configuration_arvrm import ARVRMConfig
@@ -23,8 +24,39 @@ def refuse_non_finite(state: dict[str, Tensor], source: str) -> None:
         )
 
 
+class DamagedCheckpointError(ValueError):
+    """A checkpoint file that is truncated or otherwise not a readable safetensors file."""
+
+
+def _damaged(path: Path | str, err: Exception) -> DamagedCheckpointError:
+    return DamagedCheckpointError(
+        f"{path} cannot be read ({type(err).__name__}: {err}): the file is truncated or damaged, so this "
+        "checkpoint is damaged. Copy the file again from the training run that saved it "
+        "(outputs/<run>/checkpoints/<step>/pretrained_model), or use another checkpoint of that run."
+    )
+
+
+def safetensors_keys(path: Path | str) -> list[str]:
+    """The tensor names of a safetensors file, after checking that its header covers the whole
+    file (a truncated file is a :class:`DamagedCheckpointError` naming it). Reads no tensor."""
+    try:
+        with safetensors.safe_open(str(path), "pt") as f:
+            return list(f.keys())
+    except (safetensors.SafetensorError, OSError) as err:
+        raise _damaged(path, err) from None
+
+
+def load_safetensors(path: Path | str) -> dict[str, Tensor]:
+    """``safetensors.torch.load_file``, with a truncated or damaged file named (:class:`DamagedCheckpointError`)."""
+    try:
+        return safetensors.torch.load_file(str(path))
+    except (safetensors.SafetensorError, OSError) as err:
+        raise _damaged(path, err) from None
+
+
 def check_checkpoint_files(directory: Path) -> None:
-    """Named errors for a local checkpoint whose config.json or normaliser statistics are unusable."""
+    """Named errors for a local checkpoint whose config.json, weights or normaliser statistics are
+    unusable, before anything is built from it."""
     config_file = directory / "config.json"
     if not config_file.is_file():
         return  # a hub id, or no checkpoint: LeRobot's loading says what is missing
@@ -35,9 +67,10 @@ def check_checkpoint_files(directory: Path) -> None:
             f"{config_file} is not valid JSON ({err}); the file is truncated or was edited. Copy it again from "
             "the training run's checkpoint (checkpoints/<step>/pretrained_model/config.json)."
         ) from None
+    for state_file in sorted(directory.glob("*.safetensors")):  # the weights and the processors' statistics
+        safetensors_keys(state_file)
     stats_files = sorted(directory.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
     if stats_files:
         config = ARVRMConfig.from_pretrained(directory)
         for stats_file in stats_files:
-            with safetensors.safe_open(str(stats_file), "pt") as stats:
-                check_stats(config, stats.keys(), str(stats_file))
+            check_stats(config, safetensors_keys(stats_file), str(stats_file))

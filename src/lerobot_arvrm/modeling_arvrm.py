@@ -39,7 +39,7 @@ from .human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, keypoints_fro
 from .model import losses
 from .model.arvrm import ARVRM
 from .model.encoders import FrameFeatureCache, FrozenImageEncoder, FrozenTextEncoder
-from .checkpoint import check_checkpoint_files, refuse_non_finite
+from .checkpoint import check_checkpoint_files, load_safetensors, refuse_non_finite
 from .precision import Bf16MatmulCopy
 from .retrieval.windows import HumanWindows
 from .stage1 import load_stage1_weights
@@ -459,7 +459,7 @@ class ARVRMPolicy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model: "ARVRMPolicy", model_file: str, map_location: str, strict: bool):
-        state = safetensors.torch.load_file(model_file)
+        state = load_safetensors(model_file)
         refuse_non_finite(state, model_file)
         missing, unexpected = model.load_state_dict(state, strict=False)
         missing = [k for k in missing if not k.startswith(FROZEN_PREFIXES)]

@@ -12,10 +12,9 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import safetensors.torch
 import torch
 
-from .checkpoint import refuse_non_finite
+from .checkpoint import check_checkpoint_files, load_safetensors, refuse_non_finite
 from .configuration_arvrm import ARVRMConfig
 from .model.arvrm import ARVRM
 
@@ -74,6 +73,7 @@ def _comparable(value):
 def load_stage1_weights(model: ARVRM, config: ARVRMConfig) -> dict[str, list[str]]:
     """Copy the stage-1 weights named above into ``model``; returns the loaded/new parameter names."""
     config_file, weights_file = _checkpoint_files(config.stage1_checkpoint)
+    check_checkpoint_files(config_file.parent)
     stage1 = ARVRMConfig.from_pretrained(config_file.parent)
     if stage1.stage != "pretrain":
         raise ValueError(
@@ -91,7 +91,7 @@ def load_stage1_weights(model: ARVRM, config: ARVRMConfig) -> dict[str, list[str
             + ". Pass the checkpoint's values (e.g. --policy.<field>=<value>) so the weights can be reused."
         )
     # The policy saves its core under `model.`; the frozen encoders are not in the file.
-    state = {k.removeprefix("model."): v for k, v in safetensors.torch.load_file(str(weights_file)).items()}
+    state = {k.removeprefix("model."): v for k, v in load_safetensors(weights_file).items()}
     refuse_non_finite(state, f"--policy.stage1_checkpoint={config.stage1_checkpoint} ({weights_file})")
     wanted_groups = {"shared", "keypoint"} if config.has_keypoint_modules else {"shared"}
     own = dict(model.named_parameters())
