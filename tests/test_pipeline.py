@@ -147,3 +147,154 @@ def test_reuse_returns_only_an_evaluation_made_by_the_same_command(tmp_path, ler
     assert len(lerobot_eval_commands) == 1  # the second call reused the first
     pipeline.evaluate(checkpoint, tmp_path / "eval", "reach-v3", episodes=2, reuse=True, look={"multisamples": 4})
     assert len(lerobot_eval_commands) == 2  # another look is another evaluation
+
+
+# ------------------------------------------------------------------ trainings keyed on their recipe
+@pytest.fixture
+def lerobot_train_commands(monkeypatch):
+    """``pipeline.run`` standing in for lerobot-train: a fresh run saves its final checkpoint (its
+    weights name its command), a resume continues to ``--steps``; returns the commands run."""
+    import json
+
+    from lerobot_arvrm import pipeline
+
+    commands = []
+
+    def fake_run(cmd, log=None):
+        commands.append(cmd)
+        flags = dict(a.split("=", 1) for a in cmd[1:] if "=" in a)
+        if flags.get("--resume") == "true":
+            out = Path(flags["--config_path"]).parents[3]
+        else:
+            out = Path(flags["--output_dir"])
+            assert not out.exists(), "lerobot-train refuses an existing output_dir"
+        last = out / "checkpoints" / "last"
+        (last / "training_state").mkdir(parents=True, exist_ok=True)
+        (last / "pretrained_model").mkdir(parents=True, exist_ok=True)
+        (last / "training_state" / "training_step.json").write_text(json.dumps({"step": int(flags["--steps"])}))
+        (last / "pretrained_model" / "model.safetensors").write_text(" ".join(cmd[1:]))
+
+    monkeypatch.setattr(pipeline, "run", fake_run)
+    return commands
+
+
+def _robot_dataset(root: Path) -> Path:
+    (root / "meta").mkdir(parents=True)
+    (root / "data").mkdir()
+    (root / "meta" / "info.json").write_text("{}")
+    (root / "data" / "file-000.parquet").write_bytes(b"frames")
+    return root
+
+
+def test_a_training_of_other_settings_is_never_reused(tmp_path, lerobot_train_commands):
+    """The probe: a directory holding a 20-step training, asked for 10 steps, said "already trained"."""
+    from lerobot_arvrm.pipeline import TrainingMismatchError, train
+
+    data = _robot_dataset(tmp_path / "robot")
+    args = [f"--dataset.root={data}", "--seed=0"]
+    train(tmp_path / "run", 20, args, config=None)
+    assert train(tmp_path / "run", 20, args, config=None) and len(lerobot_train_commands) == 1  # the same: reused
+    with pytest.raises(TrainingMismatchError, match=r"run was trained with other settings.*steps: 20 \(there\) != 10 \(now\)"):
+        train(tmp_path / "run", 10, args, config=None)
+    with pytest.raises(TrainingMismatchError, match=r"args"):
+        train(tmp_path / "run", 20, [*args[:1], "--seed=1"], config=None)
+    (data / "data" / "file-000.parquet").write_bytes(b"other frames")  # the dataset changed in place
+    with pytest.raises(TrainingMismatchError, match=r"inputs\.--dataset\.root\.dataset"):
+        train(tmp_path / "run", 20, args, config=None)
+    assert len(lerobot_train_commands) == 1
+
+
+def test_a_dataset_sidecar_edit_keeps_the_training_and_a_new_stage_one_checkpoint_does_not(tmp_path, lerobot_train_commands):
+    from lerobot_arvrm.pipeline import TrainingMismatchError, train
+
+    data = _robot_dataset(tmp_path / "robot")
+    stage1 = tmp_path / "stage1"
+    stage1.mkdir()
+    (stage1 / "model.safetensors").write_bytes(b"weights")
+    args = [f"--dataset.root={data}", f"--policy.stage1_checkpoint={stage1}"]
+    train(tmp_path / "run", 4, args, config=None)
+    (data / "meta" / "arvrm_collect.json").write_text("{}")  # arvrm-carry-sidecars: no training reads it
+    train(tmp_path / "run", 4, args, config=None)
+    (stage1 / "model.safetensors").write_bytes(b"other weights")  # stage 1 trained again, same path
+    with pytest.raises(TrainingMismatchError, match=r"inputs\.--policy\.stage1_checkpoint\.files"):
+        train(tmp_path / "run", 4, args, config=None)
+    assert len(lerobot_train_commands) == 1
+
+
+def test_keyed_trainings_of_other_settings_train_beside(tmp_path, lerobot_train_commands):
+    from lerobot_arvrm.pipeline import train
+
+    data = _robot_dataset(tmp_path / "robot")
+    twenty = train(tmp_path / "run", 20, [f"--dataset.root={data}"], config=None, keyed=True)
+    ten = train(tmp_path / "run", 10, [f"--dataset.root={data}"], config=None, keyed=True)
+    assert ten != twenty and (twenty / "model.safetensors").read_text() != (ten / "model.safetensors").read_text()
+    assert train(tmp_path / "run", 20, [f"--dataset.root={data}"], config=None, keyed=True) == twenty
+    assert len(lerobot_train_commands) == 2
+
+
+def test_a_training_without_a_recipe_is_refused(tmp_path, lerobot_train_commands):
+    """A directory trained by an older lerobot-arvrm (no recipe beside it) is not taken as this run's."""
+    from lerobot_arvrm.pipeline import TrainingMismatchError, recipe_path, train
+
+    train(tmp_path / "run", 4, ["--seed=0"], config=None)
+    recipe_path(tmp_path / "run").unlink()
+    with pytest.raises(TrainingMismatchError, match=r"no record of the settings that made it"):
+        train(tmp_path / "run", 4, ["--seed=0"], config=None)
+    recipe_path(tmp_path / "run").write_text('{"steps": 4, "ar')
+    with pytest.raises(TrainingMismatchError, match=r"run\.recipe\.json is truncated or not JSON"):
+        train(tmp_path / "run", 4, ["--seed=0"], config=None)
+
+
+def test_an_interrupted_training_resumes_or_restarts_as_asked(tmp_path, lerobot_train_commands):
+    import json
+
+    from lerobot_arvrm.pipeline import train
+
+    def interrupt(run_dir: Path) -> None:  # a kill after the step-5 checkpoint of a 20-step run
+        (run_dir / "checkpoints" / "last" / "training_state" / "training_step.json").write_text(json.dumps({"step": 5}))
+
+    train(tmp_path / "a", 20, ["--seed=0"], config=None)
+    interrupt(tmp_path / "a")
+    train(tmp_path / "a", 20, ["--seed=0"], config=None)
+    assert "--resume=true" in lerobot_train_commands[-1]
+    train(tmp_path / "b", 20, ["--seed=0"], config=None, resume_interrupted=False)
+    assert "--save_freq=20" in lerobot_train_commands[-1]  # nothing to resume from is saved
+    interrupt(tmp_path / "b")
+    train(tmp_path / "b", 20, ["--seed=0"], config=None, resume_interrupted=False)
+    assert "--resume=true" not in lerobot_train_commands[-1] and f"--output_dir={tmp_path / 'b'}" in lerobot_train_commands[-1]
+
+
+def test_a_command_dies_with_the_job_that_runs_it(tmp_path):
+    """A SIGKILLed runner must not leave its lerobot-train writing on into a directory the rerun trains in again."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    from processes import alive
+
+    child_pid = tmp_path / "child.pid"
+    job = textwrap.dedent(f"""
+        import sys
+        from pathlib import Path
+        from lerobot_arvrm.pipeline import run
+        run([sys.executable, "-c", "import os, time; open({str(child_pid)!r}, 'w').write(str(os.getpid())); time.sleep(120)"],
+            log=Path({str(tmp_path / 'log')!r}))
+    """)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen([sys.executable, "-c", job], env=env)
+    deadline = time.time() + 60
+    while not (child_pid.is_file() and child_pid.read_text()) and time.time() < deadline:
+        time.sleep(0.05)
+    pid = int(child_pid.read_text())
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 10
+    while alive(pid) and time.time() < deadline:
+        time.sleep(0.05)
+    gone = not alive(pid)
+    if not gone:
+        os.kill(pid, signal.SIGKILL)
+    assert gone, "the command outlived the job that ran it"

@@ -50,13 +50,13 @@ def collect_robot_dataset(out: Path, tasks: str, episodes: int, resolution: int)
     return robot
 
 
-def pretrain(out: Path, human: Path, steps: int, batch_size: int, config: Path) -> Path:
-    """Step 4; returns the stage-1 checkpoint."""
+def pretrain(out: Path, human: Path, steps: int, batch_size: int, config: Path, **options) -> Path:
+    """Step 4; returns the stage-1 checkpoint. ``options``: ``pipeline.train``'s keyword options."""
     return train(
         out / "stage1", steps,
         ["--policy.stage=pretrain", f"--dataset.repo_id={HUMAN_REPO_ID}", f"--dataset.root={human}",
          f"--batch_size={batch_size}"],
-        config,
+        config, **options,
     )  # fmt: skip
 
 
@@ -66,14 +66,16 @@ def retrieval_shortlist(human: Path) -> int:
     return max(1, round(SHORTLIST_SHARE * frames))
 
 
-def finetune(out: Path, name: str, robot: Path, human: Path, steps: int, batch_size: int, config: Path, flags: list[str]) -> Path:
-    """Step 5 (and the ablations' variants of it); returns the checkpoint."""
+def finetune(
+    out: Path, name: str, robot: Path, human: Path, steps: int, batch_size: int, config: Path, flags: list[str], **options
+) -> Path:
+    """Step 5 (and the ablations' variants of it); returns the checkpoint. ``options``: ``pipeline.train``'s."""
     return train(
         out / name, steps,
         ["--policy.stage=finetune", f"--dataset.repo_id={ROBOT_REPO_ID}", f"--dataset.root={robot}",
          f"--policy.human_root={human}", f"--policy.human_repo_id={HUMAN_REPO_ID}", f"--batch_size={batch_size}",
          f"--policy.retrieval_shortlist={retrieval_shortlist(human)}", *flags],
-        config,
+        config, **options,
     )  # fmt: skip
 
 

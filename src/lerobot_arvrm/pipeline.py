@@ -1,13 +1,21 @@
 """The steps of AR-VRM's whole method, each one of the package's or LeRobot's own commands.
 
-Used by the main job (``arvrm-demo``) and by the ablation experiment (``examples/``). Every step
-prints its command before it runs it, so a run doubles as a recipe, and every step is resumable:
-it is skipped when its output is complete, the data commands resume from their journals and
-training resumes from its last checkpoint.
+Used by the main job (``arvrm-demo``) and by the ablation experiment (``arvrm-experiment``).
+Every step prints its command before it runs it, so a run doubles as a recipe, and every step is
+resumable: it is skipped when its output is complete, the data commands resume from their
+journals and training resumes from its last checkpoint.
+
+A training is reused or resumed only when it was made by the same recipe (``training_recipe``:
+the arguments, the step budget, the config file's content, the identity of every dataset and
+checkpoint it reads, the versions of the packages and this package's code), recorded beside its
+directory when it starts; anything else is refused with the fields that differ, or, with
+``keyed=True``, trained in a directory of its own.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import re
 import shlex
@@ -17,6 +25,7 @@ import sys
 from pathlib import Path
 
 from .config_files import config_path
+from .resumable import SIDECAR_GLOB, atomic_write_json, dataset_digest, file_digest, fingerprint_diff, installed_versions
 
 SMALL_CPU_CONFIG = config_path("arvrm_small_cpu")
 # Episodes of a task evaluated side by side: one policy call acts for all of them
@@ -33,15 +42,23 @@ def bin_path(name: str) -> str:
 
 
 def run(cmd: list[str], log: Path | None = None) -> None:
-    """Run ``cmd``, streaming its output; with ``log``, also append the output to that file."""
+    """Run ``cmd``, streaming its output; with ``log``, also append the output to that file.
+
+    The command dies with this process (``job.die_with_parent``): a killed demo or experiment
+    leaves no training running on into a directory its rerun trains in again.
+    """
+    from .job import die_with_parent
+
     print("\n$ " + shlex.join(cmd), flush=True)
     if log is None:
-        subprocess.run(cmd, check=True)
+        subprocess.run(cmd, check=True, preexec_fn=die_with_parent)
         return
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as sink:
         sink.write("$ " + shlex.join(cmd) + "\n")
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, preexec_fn=die_with_parent
+        )
         for line in proc.stdout:
             sys.stdout.write(line)
             sink.write(line)
@@ -58,31 +75,149 @@ def checkpoint_of(train_dir: Path) -> Path:
     return train_dir / "checkpoints" / "last" / "pretrained_model"
 
 
+class TrainingMismatchError(RuntimeError):
+    """A training directory that holds a training of another recipe, or of an unknown one."""
+
+
+# Packages whose code shapes a checkpoint besides this one (whose own code is hashed: code_digest).
+TRAINING_PACKAGES = ("lerobot", "torch", "torchvision", "transformers", "numpy", "safetensors")
+RECIPE_FORMAT = 1
+
+
+@functools.cache
+def code_digest() -> str:
+    """sha1 of this package's code and shipped configs (every ``*.py`` and ``*.json`` in it).
+
+    A checkpoint made by other code is not provably what this code would make, whatever the
+    version number says; the package's files are hashed once per process.
+    """
+    package = Path(__file__).parent
+    digest = hashlib.sha1()
+    for path in sorted(p for p in package.rglob("*") if p.suffix in (".py", ".json") and "__pycache__" not in p.parts):
+        digest.update(path.relative_to(package).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def input_identity(path: Path) -> dict:
+    """What a training reads at ``path``, as far as it shapes the checkpoint.
+
+    A LeRobotDataset: the stamps of its files (``dataset_digest``) less the project's sidecars,
+    which describe how the data was made and are read by no training. Any other directory (a
+    checkpoint) or file: the content of its files.
+    """
+    path = Path(path)
+    if (path / "meta" / "info.json").is_file():
+        return {"dataset": dataset_digest(path, ignore=(f"meta/{SIDECAR_GLOB}",))}
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*") if p.is_file())
+        return {"files": {p.relative_to(path).as_posix(): file_digest(p) for p in files}}
+    return {"file": file_digest(path)}
+
+
+def training_recipe(steps: int, args: list[str], config: Path | None) -> dict:
+    """Everything that shapes the checkpoint ``train(..., steps, args, config)`` makes.
+
+    The arguments as given, the step budget, the config file's content, the identity of every
+    local path an argument names (``input_identity``: the robot and human datasets, a stage-1
+    checkpoint, ...), the versions of ``TRAINING_PACKAGES`` and this package's code (``code_digest``).
+    """
+    paths = {}
+    for arg in args:
+        name, eq, value = arg.partition("=")
+        if eq and name.startswith("--") and ("/" in value) and Path(value).exists():
+            paths[name] = {"path": str(Path(value).resolve()), **input_identity(Path(value))}
+    return {
+        "format": RECIPE_FORMAT,
+        "steps": steps,
+        "config": None if config is None else file_digest(config),
+        "args": list(args),
+        "inputs": paths,
+        "versions": installed_versions(TRAINING_PACKAGES),
+        "code": code_digest(),
+    }
+
+
+def recipe_key(recipe: dict) -> str:
+    """A short hash of a recipe: the name of its training's directory with ``train(..., keyed=True)``."""
+    return hashlib.sha1(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def recipe_path(train_dir: Path) -> Path:
+    """Where the recipe of ``train_dir`` is recorded (beside it, as its log: lerobot-train creates the directory)."""
+    return train_dir.parent / f"{train_dir.name}.recipe.json"
+
+
+def _check_recipe(train_dir: Path, recipe: dict) -> None:
+    """Refuse to reuse or resume ``train_dir`` unless it was made by ``recipe``."""
+    recorded_file = recipe_path(train_dir)
+    fix = f"delete {train_dir} (and {recorded_file.name}) to train it again with these settings, or train into another directory"
+    try:
+        recorded = json.loads(recorded_file.read_text())
+    except FileNotFoundError:
+        raise TrainingMismatchError(
+            f"{train_dir} holds a training but no record of the settings that made it ({recorded_file} is missing: "
+            f"it was trained by an older lerobot-arvrm or by hand), so it cannot be reused as this run's: {fix}."
+        ) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise TrainingMismatchError(f"{recorded_file} is truncated or not JSON ({err}): {fix}.") from None
+    if recorded != recipe:
+        raise TrainingMismatchError(
+            f"{train_dir} was trained with other settings than this run's: "
+            f"{fingerprint_diff(recorded, recipe)}. It is neither reused nor resumed: {fix}."
+        )
+
+
 def train(
     train_dir: Path,
     steps: int,
     args: list[str],
     config: Path | None = SMALL_CPU_CONFIG,
+    *,
+    keyed: bool = False,
+    resume_interrupted: bool = True,
 ) -> Path:
     """``lerobot-train --config_path=config <args>`` into ``train_dir``, resumed if interrupted.
 
     ``config`` None trains from ``args`` alone (a LeRobot policy with ``--policy.type=...``).
 
+    A finished training is reused, and an interrupted one resumed, only if ``training_recipe``
+    is the one recorded when it started (``<train_dir>.recipe.json``); otherwise
+    ``TrainingMismatchError`` names the fields that differ. With ``keyed``, the directory is
+    ``<train_dir>-<recipe_key>``: another recipe trains beside, and nothing is refused.
+
+    ``resume_interrupted`` False trains an interrupted run again from step 0 (and saves only the
+    final checkpoint): a fresh training of one recipe on one machine is bit-identical from run to
+    run, a resumed one is not (LeRobot's resume restores the RNG state, then its new data iterator
+    draws from it, so the dropout and augmentation streams after the checkpoint differ; measured
+    in docs/evaluation.md "Reproducible cells"). The experiment runner needs the former.
+
     Returns the last checkpoint's ``pretrained_model`` directory. The output is logged to
     ``train_dir/../<name>.log`` (outside ``train_dir``, which lerobot-train wants to create).
     """
+    recipe = training_recipe(steps, args, config)
+    if keyed:
+        train_dir = train_dir.with_name(f"{train_dir.name}-{recipe_key(recipe)}")
     log = train_dir.parent / f"{train_dir.name}.log"
     done = trained_steps(train_dir)
-    if done >= steps:
-        print(f"\n{train_dir.name}: already trained ({done} steps)")
-    elif done == 0:
+    if done:
+        _check_recipe(train_dir, recipe)
+        if done < steps and not resume_interrupted:
+            print(f"\n{train_dir.name}: interrupted at step {done} of {steps}; training it again from step 0 "
+                  "(a resumed training is not the one an uninterrupted run makes)")  # fmt: skip
+            done = 0
+    if done == 0:
         shutil.rmtree(train_dir, ignore_errors=True)  # a run killed before its first checkpoint
         log.unlink(missing_ok=True)
+        atomic_write_json(recipe_path(train_dir), recipe)
+        save_freq = max(1, steps // 4) if resume_interrupted else steps
         run(
             [bin_path("lerobot-train"), *([f"--config_path={config}"] if config else []), f"--output_dir={train_dir}", f"--steps={steps}",
-             f"--save_freq={max(1, steps // 4)}", *args],
+             f"--save_freq={save_freq}", *args],
             log,
         )  # fmt: skip
+        return checkpoint_of(train_dir)
+    if done >= steps:
+        print(f"\n{train_dir.name}: already trained ({done} steps, same recipe)")
     else:
         last = checkpoint_of(train_dir) / "train_config.json"
         run([bin_path("lerobot-train"), f"--config_path={last}", "--resume=true", f"--steps={steps}"], log)
