@@ -9,13 +9,9 @@ import subprocess
 import tarfile
 from pathlib import Path
 
+from lerobot_arvrm.precision import cpu_name  # noqa: F401  (the benchmarks' CPU name is the package's)
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def cpu_name() -> str:
-    """The CPU's model name, as ``/proc/cpuinfo`` gives it."""
-    with open("/proc/cpuinfo") as f:
-        return next((line.split(":", 1)[1].strip() for line in f if "model name" in line), "?")
 
 
 def src_at(ref: str, tmp: Path) -> Path:

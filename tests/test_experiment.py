@@ -1,5 +1,7 @@
-"""arvrm-experiment: the intervals against hand-computed values, resuming after a kill, the held-out split."""
+"""arvrm-experiment: the intervals against hand-computed values, resuming after a kill, the held-out split,
+cells and checkpoints reused only when they are what the run would make, one runner per results directory."""
 
+import dataclasses
 import math
 import os
 import signal
@@ -7,12 +9,23 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from lerobot_arvrm import stats
-from lerobot_arvrm.experiment import ExperimentConfig, Row, run_cells, split_episodes, summarize
+from lerobot_arvrm.experiment import (
+    NOT_CELL_SETTINGS,
+    ExperimentConfig,
+    ExperimentError,
+    Row,
+    Trained,
+    cell_path,
+    run_cells,
+    split_episodes,
+    summarize,
+)
 
 
 def test_wilson_by_hand():
@@ -53,7 +66,11 @@ def _cfg(tmp_path, **kw):
     return ExperimentConfig(tasks="a-v3,b-v3", rows=rows, seeds=[0, 1], eval_episodes=4, results=tmp_path / "res", **kw)
 
 
-def fake_cell(cfg, row, seed, task):
+def fake_train(cfg, row, seed):
+    return Trained(Path(f"/nowhere/{row.name}/{seed}"), f"weights of {row.name}, seed {seed}")
+
+
+def fake_eval(cfg, row, seed, task, trained):
     # Deterministic: "full AR-VRM" succeeds on one more episode than the baseline in every cell.
     k = 1 + (row.name == "full AR-VRM") + (task == "b-v3")
     return {"successes": [i < k for i in range(cfg.eval_episodes)], "heldout_mse": [0.1 * (1 + seed), 0.2]}
@@ -61,7 +78,7 @@ def fake_cell(cfg, row, seed, task):
 
 def test_summary_matches_hand_values(tmp_path):
     cfg = _cfg(tmp_path)
-    run_cells(cfg, fake_cell)
+    run_cells(cfg, fake_train, fake_eval)
     result = summarize(cfg)
     base, full = result["rows"]["no pretraining"], result["rows"]["full AR-VRM"]
     # Baseline: cells 1/4 (a) and 2/4 (b) for both seeds -> mean 3/8; full AR-VRM: 2/4 and 3/4 -> 5/8.
@@ -81,9 +98,9 @@ def test_resumes_after_kill_without_running_a_finished_cell_again(tmp_path):
     script.write_text(textwrap.dedent(f"""
         import sys, time
         from pathlib import Path
-        from lerobot_arvrm.experiment import ExperimentConfig, Row, run_cells
+        from lerobot_arvrm.experiment import ExperimentConfig, Row, Trained, run_experiment
 
-        def cell(cfg, row, seed, task):
+        def cell(cfg, row, seed, task, trained):
             with open({str(log)!r}, "a") as f:
                 f.write(f"start {{row.name}}/{{seed}}/{{task}}\\n")
             time.sleep(float(sys.argv[1]))
@@ -92,17 +109,17 @@ def test_resumes_after_kill_without_running_a_finished_cell_again(tmp_path):
             return {{"successes": [True, False, True, False], "heldout_mse": [0.5]}}
 
         cfg = ExperimentConfig(tasks="a-v3,b-v3", rows=[Row("no pretraining"), Row("full AR-VRM")], seeds=[0, 1],
-                               eval_episodes=4, results=Path({str(tmp_path / "res")!r}))
-        run_cells(cfg, cell)
+                               eval_episodes=4, results=Path({str(tmp_path / "res")!r}), out=Path({str(tmp_path / "out")!r}))
+        run_experiment(cfg, lambda cfg, row, seed: Trained(Path("/nowhere"), f"{{row.name}}/{{seed}}"), cell)
     """))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     proc = subprocess.Popen([sys.executable, str(script), "0.4"], env=env)
     deadline = time.time() + 60
-    while len(list((tmp_path / "res").rglob("*.json"))) < 3 and time.time() < deadline:
+    while len(list((tmp_path / "res" / "cells").rglob("*.json"))) < 3 and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done_before = len(list((tmp_path / "res").rglob("*.json")))
+    done_before = len(list((tmp_path / "res" / "cells").rglob("*.json")))
     assert 3 <= done_before < 8
     subprocess.run([sys.executable, str(script), "0"], env=env, check=True)
     lines = log.read_text().splitlines()
@@ -110,7 +127,7 @@ def test_resumes_after_kill_without_running_a_finished_cell_again(tmp_path):
     starts = [line.split(" ", 1)[1] for line in lines if line.startswith("start")]
     assert sorted(ends) == sorted(set(ends)) and len(ends) == 8  # every cell finished exactly once
     assert len(starts) - len(set(starts)) <= 1  # only the cell in flight at the kill started again
-    assert len(list((tmp_path / "res").rglob("*.json"))) == 8
+    assert len(list((tmp_path / "res" / "cells").rglob("*.json"))) == 8
 
 
 def test_split_keeps_heldout_episodes_out_of_training():
@@ -149,7 +166,7 @@ def test_heldout_mse_reads_only_heldout_episodes(tmp_path):
     assert mse == pytest.approx({2: 4.0, 5: 25.0})
 
 
-def test_cli_reads_the_shipped_configs_and_refuses_a_missing_baseline():
+def test_cli_reads_the_shipped_configs_and_refuses_a_missing_baseline(capsys):
     import draccus
 
     from lerobot_arvrm.config_files import config_path
@@ -158,16 +175,106 @@ def test_cli_reads_the_shipped_configs_and_refuses_a_missing_baseline():
     ladder = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('ladder')}"])
     assert [r.name for r in ladder.rows] == ["no pretraining", "pretraining only", "+ retrieval (replay)", "full AR-VRM", "ACT"]
     assert len(ladder.seeds) >= 3 and ladder.eval_episodes >= 25
-    with pytest.raises(SystemExit, match="baseline='no pretraining'"):
-        main([f"--config_path={config_path('smoke')}", "--baseline=no pretraining", "--rows=[]"])
+    assert main([f"--config_path={config_path('smoke')}", "--baseline=no pretraining", "--rows=[]"]) == 2
+    assert "the baseline='no pretraining' is not one of them" in capsys.readouterr().err
+
+
+def test_rows_whose_directories_collide_are_refused_when_the_config_is_read(tmp_path, capsys):
+    from lerobot_arvrm.experiment import main
+
+    rows = '[{"name": "full AR-VRM"}, {"name": "full_AR-VRM"}, {"name": "no pretraining"}]'
+    argv = [f"--rows={rows}", f"--results={tmp_path / 'res'}", f"--out={tmp_path / 'out'}"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "'full AR-VRM' and 'full_AR-VRM' would share the directory cells/full_AR-VRM" in err and "other settings" not in err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "res").exists()  # refused before any work
 
 
 def test_cells_of_another_budget_are_refused(tmp_path):
     cfg = _cfg(tmp_path)
-    run_cells(cfg, fake_cell)
+    run_cells(cfg, fake_train, fake_eval)
     cfg.steps += 1
-    with pytest.raises(SystemExit, match="--results"):
-        run_cells(cfg, fake_cell)
+    with pytest.raises(ExperimentError, match=r"other settings than this run's \(steps: 600 \(there\) != 601 \(now\)\).*--results"):
+        run_cells(cfg, fake_train, fake_eval)
+
+
+def _changed(value):
+    """Another value of a config field's type."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int | float):
+        return value + 1
+    if isinstance(value, str):
+        return value + ",c-v3"
+    raise TypeError(f"no other value of {value!r}: teach _changed this type")
+
+
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(ExperimentConfig) if f.name not in NOT_CELL_SETTINGS])
+def test_every_config_field_but_the_excluded_is_a_cell_setting(tmp_path, name):
+    """A field added to the config later is covered by default: changing it refuses the cells."""
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_train, fake_eval)
+    setattr(cfg, name, _changed(getattr(cfg, name)))
+    with pytest.raises(ExperimentError, match=rf"other settings than this run's \({name}: "):
+        run_cells(cfg, fake_train, lambda *a: pytest.fail("a cell was evaluated"))
+    with pytest.raises(ExperimentError, match=rf"{name}: "):
+        summarize(cfg)
+
+
+def test_extending_the_tasks_refuses_the_cells_trained_on_fewer(tmp_path):
+    """Cells of tasks a,b (trained on a,b) beside cells trained on a,b,c would mix two trainings."""
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_train, fake_eval)
+    cfg.tasks = "a-v3,b-v3,c-v3"
+    with pytest.raises(ExperimentError, match=r"a-v3\.json was made with other settings .*tasks: 'a-v3,b-v3' \(there\) != 'a-v3,b-v3,c-v3' \(now\)"):
+        run_cells(cfg, lambda *a: pytest.fail("trained before refusing"), fake_eval)
+
+
+@pytest.mark.parametrize("content", [b"", b'{"row": "no pretraining", "seed": 0, "succ'])
+def test_a_truncated_or_empty_cell_file_is_named_by_the_runner_and_the_summary(tmp_path, content):
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_train, fake_eval)
+    path = cell_path(cfg.results, "full AR-VRM", 1, "b-v3")
+    path.write_bytes(content)
+    what = "empty" if not content else "truncated or not JSON"
+    for call in (lambda: run_cells(cfg, fake_train, fake_eval), lambda: summarize(cfg)):
+        with pytest.raises(ExperimentError, match=rf"cell file {path} is {what}.*git checkout -- {path}.*or delete it"):
+            call()
+
+
+def test_a_row_seed_trained_again_into_other_weights_has_its_older_cells_evaluated_again(tmp_path, capsys):
+    """--out lost (or another machine): the checkpoint trained again differs; the table must not mix two trainings."""
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_train, fake_eval)
+    cell_path(cfg.results, "full AR-VRM", 0, "b-v3").unlink()
+    evaluated = []
+
+    def retrained(cfg, row, seed):
+        return Trained(Path("/elsewhere"), "other weights")
+
+    def evaluate(*args):
+        evaluated.append(args[1:4])
+        return fake_eval(*args)
+
+    run_cells(cfg, retrained, evaluate)
+    assert [(r.name, s, t) for r, s, t in evaluated] == [("full AR-VRM", 0, "a-v3"), ("full AR-VRM", 0, "b-v3")]
+    assert (f"{cell_path(cfg.results, 'full AR-VRM', 0, 'a-v3')}: evaluated from weights weights of f, but this "
+            "row-seed's checkpoint is now other weight") in capsys.readouterr().out
+    assert summarize(cfg)["finished_seeds"] == [0, 1]
+    evaluated.clear()
+    run_cells(cfg, lambda *a: pytest.fail("trained with every cell finished"), evaluate)
+    assert evaluated == []
+
+
+def test_a_summary_refuses_a_row_seed_of_two_trainings(tmp_path):
+    import json
+
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_train, fake_eval)
+    path = cell_path(cfg.results, "no pretraining", 1, "a-v3")
+    path.write_text(json.dumps({**json.loads(path.read_text()), "checkpoint": "copied from another run"}))
+    with pytest.raises(ExperimentError, match=r"'no pretraining'/seed1 come from 2 different trainings"):
+        summarize(cfg)
 
 
 def test_cells_run_seed_by_seed_and_a_stopped_run_is_summarised_on_its_finished_seeds(tmp_path):
@@ -175,7 +282,7 @@ def test_cells_run_seed_by_seed_and_a_stopped_run_is_summarised_on_its_finished_
 
     order = []
 
-    def cell(cfg, row, seed, task):
+    def cell(cfg, row, seed, task, trained):
         order.append((seed, row.name, task))
         if len(order) > 6:
             raise KeyboardInterrupt  # the session ends in seed 1
@@ -184,7 +291,7 @@ def test_cells_run_seed_by_seed_and_a_stopped_run_is_summarised_on_its_finished_
     cfg = ExperimentConfig(tasks="a-v3,b-v3", rows=[Row("no pretraining"), Row("full AR-VRM")], seeds=[0, 1],
                            eval_episodes=2, results=tmp_path / "res")  # fmt: skip
     with pytest.raises(KeyboardInterrupt):
-        run_cells(cfg, cell)
+        run_cells(cfg, fake_train, cell)
     assert [seed for seed, _, _ in order] == [0, 0, 0, 0, 1, 1, 1]  # every row of seed 0 first
     table = summarize(cfg)
     assert table["finished_seeds"] == [0] and table["episodes_per_row"] == 4
@@ -227,3 +334,64 @@ def test_heldout_mse_replay_equals_the_training_windows_last_step(tmp_path, make
                 errors.setdefault(ep, []).append(err)
     assert replayed.keys() == {0, 1}
     assert replayed == pytest.approx({ep: sum(v) / len(v) for ep, v in errors.items()}, rel=1e-4)
+
+
+RUNNER = """
+import sys, time
+from pathlib import Path
+from lerobot_arvrm.experiment import ExperimentConfig, ExperimentError, Row, Trained, run_experiment
+
+tmp = Path(sys.argv[1])
+
+def train(cfg, row, seed):
+    (tmp / f"training.{{os.getpid()}}").touch()
+    time.sleep(float(sys.argv[2]))
+    return Trained(Path("/nowhere"), f"{{row.name}}/{{seed}}")
+
+def evaluate(cfg, row, seed, task, trained):
+    with open(tmp / "evaluated.log", "a") as f:
+        f.write(f"{{row.name}}/{{seed}}/{{task}}\\n")
+    return {{"successes": [True, False], "heldout_mse": [0.5]}}
+
+import os
+cfg = ExperimentConfig(tasks="a-v3", rows=[Row("no pretraining")], seeds=[0, 1], eval_episodes=2,
+                       results=tmp / "res", out=tmp / "out")
+try:
+    run_experiment(cfg, train, evaluate)
+except ExperimentError as err:
+    print(err, file=sys.stderr)
+    sys.exit(2)
+"""
+
+
+def _runner(tmp_path, seconds: float) -> subprocess.Popen:
+    script = tmp_path / "runner.py"
+    script.write_text(RUNNER.replace("{{", "{").replace("}}", "}"))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    return subprocess.Popen([sys.executable, str(script), str(tmp_path), str(seconds)], env=env, stderr=subprocess.PIPE, text=True)
+
+
+def test_two_runners_started_together_run_the_table_once(tmp_path):
+    runners = [_runner(tmp_path, 4.0), _runner(tmp_path, 4.0)]  # each trains longer than the other takes to start
+    outcomes = {r.pid: (r.wait(timeout=120), r.stderr.read()) for r in runners}
+    assert sorted(code for code, _ in outcomes.values()) == [0, 2]
+    [(winner, _)] = [(pid, err) for pid, (code, err) in outcomes.items() if code == 0]
+    [refusal] = [err for code, err in outcomes.values() if code == 2]
+    assert f"is being written by arvrm-experiment (pid {winner}, started 20" in refusal
+    assert sorted((tmp_path / "evaluated.log").read_text().splitlines()) == ["no pretraining/0/a-v3", "no pretraining/1/a-v3"]
+
+
+def test_a_runner_started_while_another_trains_is_refused_and_a_killed_runners_lock_is_taken_over(tmp_path):
+    first = _runner(tmp_path, 60.0)
+    deadline = time.time() + 60
+    while not list(tmp_path.glob("training.*")) and time.time() < deadline:
+        time.sleep(0.05)
+    second = _runner(tmp_path, 0.0)
+    assert second.wait(timeout=60) == 2
+    assert f"(pid {first.pid}, started " in second.stderr.read()
+    first.send_signal(signal.SIGKILL)  # a stale lock: its holder is gone
+    first.wait()
+    third = _runner(tmp_path, 0.0)
+    assert third.wait(timeout=60) == 0, third.stderr.read()
+    assert sorted((tmp_path / "evaluated.log").read_text().splitlines()) == ["no pretraining/0/a-v3", "no pretraining/1/a-v3"]
+    assert (tmp_path / "res" / "table.md").is_file()

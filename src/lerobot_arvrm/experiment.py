@@ -3,12 +3,31 @@
 One command runs a table: every row (a set of stage-2 flags, or LeRobot's ACT) is trained once per
 training seed on the same demonstrations and step budget, and evaluated per task on the same eval
 seeds. A cell is (row, seed, task); each finished cell is one small JSON file under
-``--results`` (``<row>/seed<s>/<task>.json``: the episodes' successes and the held-out action
-MSE), written atomically, so a killed run continues with the first unfinished cell, and a later
-session (or another machine) continues from cells committed under ``benchmarks/results/``.
-Checkpoints live under ``--out`` (not committed): a missing one is trained again (same seed).
+``--results`` (``cells/<row>/seed<s>/<task>.json``: the episodes' successes, the held-out action
+MSE, the settings it was made with and the checkpoint it was evaluated from), written atomically,
+so a killed run continues with the first unfinished cell, and a later session (or another
+machine) continues from cells committed under ``benchmarks/results/``.
 
     arvrm-experiment --config_path=configs/experiment/ladder.json --results=benchmarks/results/ladder
+
+Nothing is reused unless it is what this run would make:
+
+* **Cells** are checked against every field of the config except the few that cannot change a
+  cell (``NOT_CELL_SETTINGS``), so a field added later is covered by default; a cell made with
+  other settings, or a file that is not a whole cell, stops the run before any work with its path
+  and the fix.
+* **Checkpoints** live under ``--out`` (not committed), one directory per training recipe
+  (``pipeline.train`` with ``keyed=True``: the arguments, steps, data and stage-1 checkpoint
+  identities, package versions and code), so other settings train beside and never reuse. An
+  interrupted training is trained again from step 0, not resumed: a resumed LeRobot training is
+  not the one an uninterrupted run makes, and a fresh one is, on one machine.
+* **One training per row and seed.** Every cell records the sha1 of the weights it was evaluated
+  from; a row-seed whose checkpoint had to be trained again (``--out`` lost, another machine) and
+  came out different has its older cells evaluated again from the new one, so a table never mixes
+  two trainings of one row-seed.
+* **One runner per results directory**: ``--results`` and ``--out`` are locked for the run; a
+  second runner is refused with the first one's pid and start time; the lock of a killed runner
+  is released by the kernel and taken over by the next.
 
 Data: ``arvrm-collect-metaworld`` collects ``demos + heldout`` expert episodes per task; the first
 ``demos`` episodes of each task (collection order) are the training split
@@ -26,22 +45,33 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+import platform
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import draccus
 
 from . import stats
-from .resumable import atomic_write_json
+from .resumable import atomic_write_bytes, atomic_write_json, file_digest, output_lock
 
-__all__ = ["ExperimentConfig", "Row", "cell_path", "ladder_rows", "main", "run_cells", "split_episodes", "summarize"]
+__all__ = [
+    "ExperimentConfig", "ExperimentError", "NOT_CELL_SETTINGS", "Row", "Trained", "cell_path", "cell_settings",
+    "ladder_rows", "main", "read_cell", "run_cells", "run_experiment", "split_episodes", "summarize",
+]  # fmt: skip
+
+
+class ExperimentError(RuntimeError):
+    """A refusal of arvrm-experiment: bad config, a cell file it cannot trust, another runner."""
 
 
 @dataclass
 class Row:
     name: str
-    """Row label (also its directory name, with spaces as underscores)."""
+    """Row label (also its directory name, ``row_dir``)."""
     flags: list[str] = field(default_factory=list)
     """Stage-2 flags for lerobot-train; ``{stage1}`` is replaced by the stage-1 checkpoint."""
     policy: str = "arvrm"
@@ -95,57 +125,185 @@ class ExperimentConfig:
     results: Path = Path("benchmarks/results/experiment")
     """Cell files, table and plot (commit these)."""
 
+    def task_list(self) -> list[str]:
+        return [t.strip() for t in self.tasks.split(",") if t.strip()]
 
-def _slug(text: str) -> str:
-    return text.replace(" ", "_").replace("/", "_").replace("+", "plus").replace("(", "").replace(")", "")
+    def validate(self) -> None:
+        """Refuse a config whose rows cannot make a table: named errors, before any work."""
+        names = [r.name for r in self.rows]
+        if len(set(names)) != len(names):
+            raise ExperimentError(f"rows {names}: row names must be distinct")
+        by_dir: dict[str, list[str]] = {}
+        for name in names:
+            by_dir.setdefault(row_dir(name), []).append(name)
+        if clashes := {d: n for d, n in by_dir.items() if len(n) > 1}:
+            raise ExperimentError(
+                "rows " + "; ".join(f"{' and '.join(map(repr, n))} would share the directory cells/{d}" for d, n in clashes.items())
+                + ": rename one of them (spaces, '/', '+' and parentheses do not make names distinct)"
+            )
+        if self.baseline not in names:
+            raise ExperimentError(f"rows {names}: the baseline={self.baseline!r} is not one of them (--baseline)")
+        if not self.task_list():
+            raise ExperimentError("tasks is empty (--tasks=a-v3,b-v3)")
+
+
+def row_dir(name: str) -> str:
+    """The directory of a row's cells and checkpoints (``ExperimentConfig.validate`` refuses two rows with one)."""
+    return name.replace(" ", "_").replace("/", "_").replace("+", "plus").replace("(", "").replace(")", "")
 
 
 def cell_path(results: Path, row: str, seed: int, task: str) -> Path:
-    return Path(results) / "cells" / _slug(row) / f"seed{seed}" / f"{task}.json"
+    return Path(results) / "cells" / row_dir(row) / f"seed{seed}" / f"{task}.json"
 
 
-CellFn = Callable[[ExperimentConfig, Row, int, str], dict]
-
-# The settings a cell's result depends on (besides its row, seed and task): a cell file made with
-# other values is refused, so a continued run never mixes cells of two budgets.
-_CELL_SETTINGS = ("eval_episodes", "eval_seed", "demos", "heldout", "steps", "batch_size", "pretrain_steps",
-                  "human_variants", "resolution")  # fmt: skip
-
-
-def _settings(cfg: ExperimentConfig, row: Row) -> dict:
-    return {"row_flags": row.flags, "policy": row.policy, **{k: getattr(cfg, k) for k in _CELL_SETTINGS}}
+# Fields of ExperimentConfig that cannot change what a cell holds: where things are written, which
+# rows and seeds are run (a cell is of one row and one seed, both in its path) and which row the
+# table compares with. Every other field, including any added later, is a cell setting.
+NOT_CELL_SETTINGS = ("out", "results", "rows", "seeds", "baseline")
+CELL_FIELDS = ("row", "seed", "task", "settings", "checkpoint", "successes", "heldout_episodes", "heldout_mse")
 
 
-def run_cells(cfg: ExperimentConfig, cell_fn: CellFn) -> list[Path]:
+def cell_settings(cfg: ExperimentConfig, row: Row) -> dict:
+    """What a cell of ``row`` was made with: the row's flags and policy, every cell setting of ``cfg``."""
+    values = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in NOT_CELL_SETTINGS}
+    return json.loads(json.dumps({"row_flags": row.flags, "policy": row.policy, **values}, default=str))
+
+
+@dataclass(frozen=True)
+class Trained:
+    """A row-seed's checkpoint and the identity of its weights (which training a cell comes from)."""
+
+    path: Path
+    digest: str
+
+    @classmethod
+    def of(cls, checkpoint: Path) -> Trained:
+        return cls(Path(checkpoint), file_digest(Path(checkpoint) / "model.safetensors"))
+
+
+TrainFn = Callable[[ExperimentConfig, Row, int], Trained]
+EvalFn = Callable[[ExperimentConfig, Row, int, str, Trained], dict]
+
+
+def read_cell(path: Path) -> dict:
+    """A cell file, or an ``ExperimentError`` that names it and says how to get a whole one back."""
+    fix = f"restore it from git (git checkout -- {path}) if it was committed, or delete it and rerun to evaluate that cell again"
+    try:
+        cell = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        what = "empty" if path.stat().st_size == 0 else f"truncated or not JSON ({err})"
+        raise ExperimentError(f"cell file {path} is {what}: {fix}.") from None
+    missing = [k for k in CELL_FIELDS if not isinstance(cell, dict) or k not in cell]
+    if missing:
+        raise ExperimentError(f"cell file {path} lacks {missing} (made by an older arvrm-experiment, or edited): {fix}.")
+    return cell
+
+
+def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, path: Path) -> dict:
+    cell = read_cell(path)
+    if (cell["row"], cell["seed"], cell["task"]) != (row.name, seed, task):
+        raise ExperimentError(
+            f"cell file {path} holds the cell {cell['row']!r}/seed{cell['seed']}/{cell['task']}, not "
+            f"{row.name!r}/seed{seed}/{task}: it was moved or copied there; put it back or delete it."
+        )
+    if cell["settings"] != cell_settings(cfg, row):
+        from .resumable import fingerprint_diff
+
+        raise ExperimentError(
+            f"cell file {path} was made with other settings than this run's "
+            f"({fingerprint_diff(cell['settings'], cell_settings(cfg, row))}); use another --results directory, "
+            "or delete the cell files to rerun them."
+        )
+    if len(cell["successes"]) != cfg.eval_episodes:
+        raise ExperimentError(f"cell file {path} holds {len(cell['successes'])} episodes, expected {cfg.eval_episodes}: {fix}.")
+    return cell
+
+
+def _existing_cells(cfg: ExperimentConfig) -> dict[tuple[str, int, str], dict]:
+    """Every cell file of the table that exists, checked (``_check_cell``), by (row, seed, task)."""
+    cells = {}
+    for seed in cfg.seeds:
+        for row in cfg.rows:
+            for task in cfg.task_list():
+                path = cell_path(cfg.results, row.name, seed, task)
+                if path.is_file():
+                    cells[row.name, seed, task] = _check_cell(cfg, row, seed, task, path)
+    return cells
+
+
+def made_on() -> dict:
+    """Where a cell was made (kept with it, not compared: the same seed trained on two CPUs differs)."""
+    from .pipeline import code_digest
+    from .precision import cpu_has_bf16, cpu_name
+
+    return {"cpu": cpu_name(), "bf16_matmul": cpu_has_bf16(), "host": platform.node(), "code": code_digest(),
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
+
+
+def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list[Path]:
     """Every (row, seed, task) cell without a result file, in order; returns all cell files.
 
-    Seed by seed, every row of a seed before the next seed: a run stopped part-way (a session
-    ends) leaves whole seeds of the full table, which ``summarize`` compares row against row.
-    ``cell_fn`` returns ``{"successes": [bool, ...], "heldout_mse": [float, ...]}``; the file is
-    written atomically once it returns, so a cell is either complete on disk or run again.
+    The caller holds the results directory (``run_experiment`` does). Every existing cell is
+    checked first, so a cell made otherwise stops the run before any training. Then seed by seed,
+    every row of a seed before the next seed: a run stopped part-way (a session ends) leaves whole
+    seeds of the full table, which ``summarize`` compares row against row. A row-seed whose cells
+    all exist and come from one checkpoint is skipped without training; otherwise
+    ``train_fn`` gives its checkpoint, and every cell that is missing or was evaluated from other
+    weights is evaluated by ``eval_fn``, which returns ``{"successes": [bool, ...],
+    "heldout_episodes": [...], "heldout_mse": [float, ...]}``. The file is written atomically once
+    it returns, so a cell is either complete on disk or run again.
     """
-    tasks = [t.strip() for t in cfg.tasks.split(",") if t.strip()]
+    cfg.validate()
+    tasks = cfg.task_list()
+    existing = _existing_cells(cfg)
     paths = []
     for seed in cfg.seeds:
         for row in cfg.rows:
-            for task in tasks:
+            cells = {t: existing.get((row.name, seed, t)) for t in tasks}
+            paths += [cell_path(cfg.results, row.name, seed, t) for t in tasks]
+            digests = {c["checkpoint"] for c in cells.values() if c is not None}
+            if None not in cells.values() and len(digests) == 1:
+                continue
+            trained = train_fn(cfg, row, seed)
+            for task, cell in cells.items():
                 path = cell_path(cfg.results, row.name, seed, task)
-                paths.append(path)
-                if path.is_file():
-                    made_with = json.loads(path.read_text()).get("settings")
-                    if made_with != _settings(cfg, row):
-                        raise SystemExit(
-                            f"{path} was made with {made_with}, this run has {_settings(cfg, row)}; use another "
-                            "--results directory or delete the cell files to rerun them."
-                        )
+                if cell is not None and cell["checkpoint"] == trained.digest:
                     continue
-                result = cell_fn(cfg, row, seed, task)
+                if cell is not None:
+                    print(f"{path}: evaluated from weights {cell['checkpoint'][:12]}, but this row-seed's checkpoint is now "
+                          f"{trained.digest[:12]} (trained again since); evaluating it again", flush=True)  # fmt: skip
+                result = eval_fn(cfg, row, seed, task, trained)
                 if len(result["successes"]) != cfg.eval_episodes:
-                    raise RuntimeError(f"cell {row.name}/seed{seed}/{task}: {len(result['successes'])} episodes, expected {cfg.eval_episodes}")
-                path.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_json(path, {"row": row.name, "seed": seed, "task": task, "settings": _settings(cfg, row), **result})
+                    raise ExperimentError(f"cell {row.name}/seed{seed}/{task}: {len(result['successes'])} episodes, expected {cfg.eval_episodes}")
+                cell = {"row": row.name, "seed": seed, "task": task, "settings": cell_settings(cfg, row),
+                        "checkpoint": trained.digest, "made_on": made_on(), "heldout_episodes": [], **result}  # fmt: skip
+                atomic_write_json(path, cell)
                 print(f"cell done: {path}", flush=True)
     return paths
+
+
+@contextmanager
+def runner_lock(cfg: ExperimentConfig) -> Iterator[None]:
+    """Hold ``cfg.results`` and ``cfg.out`` for this runner (``resumable.output_lock``); refuse if another holds either."""
+    with ExitStack() as stack:
+        for root in dict.fromkeys(Path(p).resolve() for p in (cfg.results, cfg.out)):
+            stack.enter_context(output_lock(root, "arvrm-experiment", ExperimentError))
+        yield
+
+
+def _remove_torn_writes(results: Path) -> None:
+    """The temporary files of cell writes a kill interrupted (``resumable`` names them ``.<name>.tmp<pid>``)."""
+    for tmp in (results / "cells").rglob(".*.tmp*") if (results / "cells").is_dir() else ():
+        tmp.unlink(missing_ok=True)
+
+
+def run_experiment(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> dict:
+    """Under the runner lock: the unfinished cells (``run_cells``), then the table (``summarize``)."""
+    cfg.validate()
+    with runner_lock(cfg):
+        _remove_torn_writes(cfg.results)
+        run_cells(cfg, train_fn, eval_fn)
+        return summarize(cfg)
 
 
 def split_episodes(by_task: dict[str, list[int]], demos: int, heldout: int) -> tuple[list[int], list[int]]:
@@ -180,30 +338,36 @@ def _needs_human_data(row: Row) -> bool:
     return any("{stage1}" in f or f.startswith("--policy.human_branch=") and not f.endswith("=none") for f in row.flags)
 
 
-def _checkpoint(cfg: ExperimentConfig, row: Row, seed: int) -> Path:
-    """The row's policy trained with ``seed`` on the training split (trained here unless already done)."""
+def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
+    """The row's policy trained with ``seed`` on the training split, in the directory of its recipe
+    (``pipeline.train``: reused only when every input and setting is the same; an interrupted
+    training is trained again from step 0, so the weights are those an uninterrupted run makes)."""
     from .demo import ROBOT_REPO_ID, finetune, make_human_dataset, pretrain
     from .pipeline import SMALL_CPU_CONFIG, train
 
     out = cfg.out.resolve()
+    exact = {"keyed": True, "resume_interrupted": False}
     robot, by_task = _robot_data(cfg)
     train_eps, _ = split_episodes(by_task, cfg.demos, cfg.heldout)
     common = [f"--seed={seed}", f"--dataset.episodes=[{','.join(map(str, train_eps))}]", f"--batch_size={cfg.batch_size}"]
     data = [f"--dataset.repo_id={ROBOT_REPO_ID}", f"--dataset.root={robot}"]
-    name = f"{_slug(row.name)}_seed{seed}"
+    train_dir = out / "train" / f"{row_dir(row.name)}_seed{seed}"
     if row.policy != "arvrm":
-        return train(
-            out / name, cfg.steps,
+        checkpoint = train(
+            train_dir, cfg.steps,
             [f"--policy.type={row.policy}", "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false",
              "--policy.device=cpu", "--wandb.enable=false", "--num_workers=2", *data, *common, *row.flags],
-            config=None,
+            config=None, **exact,
         )  # fmt: skip
-    if not _needs_human_data(row):
-        return train(out / name, cfg.steps, ["--policy.stage=finetune", *data, *common, *row.flags])
-    human = make_human_dataset(out, cfg.human_variants, workers=2)
-    stage1 = pretrain(out, human, cfg.pretrain_steps, cfg.batch_size, SMALL_CPU_CONFIG)
-    flags = [f.replace("{stage1}", str(stage1)) for f in row.flags]
-    return finetune(out, name, robot, human, cfg.steps, cfg.batch_size, SMALL_CPU_CONFIG, [*flags, *common])
+    elif not _needs_human_data(row):
+        checkpoint = train(train_dir, cfg.steps, ["--policy.stage=finetune", *data, *common, *row.flags], **exact)
+    else:
+        human = make_human_dataset(out, cfg.human_variants, workers=2)
+        stage1 = pretrain(out, human, cfg.pretrain_steps, cfg.batch_size, SMALL_CPU_CONFIG, **exact)
+        flags = [f.replace("{stage1}", str(stage1)) for f in row.flags]
+        checkpoint = finetune(out / "train", train_dir.name, robot, human, cfg.steps, cfg.batch_size, SMALL_CPU_CONFIG,
+                              [*flags, *common], **exact)  # fmt: skip
+    return Trained.of(checkpoint)
 
 
 def heldout_action_mse(checkpoint: Path, root: Path, repo_id: str, episodes: list[int]) -> dict[int, float]:
@@ -251,19 +415,18 @@ def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -
     return {ep: sum(v) / len(v) for ep, v in sums.items()}
 
 
-def real_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str) -> dict:
-    """Train (or reuse) the row's policy for ``seed``, evaluate it on ``task``, held-out MSE on ``task``."""
+def evaluate_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, trained: Trained) -> dict:
+    """The row-seed's checkpoint evaluated on ``task`` (lerobot-eval) and its held-out MSE on ``task``."""
     from .demo import ROBOT_REPO_ID
     from .envs.paraphrases import training_instruction
     from .pipeline import evaluate
 
-    checkpoint = _checkpoint(cfg, row, seed)
     robot, by_task = _robot_data(cfg)
     _, held = split_episodes(by_task, cfg.demos, cfg.heldout)
     task_held = [e for e in held if e in set(by_task[training_instruction(task)])]
-    mse = heldout_action_mse(checkpoint, robot, ROBOT_REPO_ID, task_held)
-    eval_dir = cfg.out.resolve() / "eval" / f"{_slug(row.name)}_seed{seed}_{task}"
-    info = evaluate(checkpoint, eval_dir, task, cfg.eval_episodes, seed=cfg.eval_seed, batch_size=cfg.eval_batch_size)
+    mse = heldout_action_mse(trained.path, robot, ROBOT_REPO_ID, task_held)
+    eval_dir = cfg.out.resolve() / "eval" / f"{row_dir(row.name)}_seed{seed}_{task}"
+    info = evaluate(trained.path, eval_dir, task, cfg.eval_episodes, seed=cfg.eval_seed, batch_size=cfg.eval_batch_size)
     return {
         "successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
         "heldout_episodes": task_held,
@@ -277,41 +440,58 @@ def finished_seeds(cfg: ExperimentConfig, tasks: list[str]) -> list[int]:
     return [s for s in cfg.seeds if all(cell_path(cfg.results, r.name, s, t).is_file() for r in cfg.rows for t in tasks)]
 
 
-def _load_cells(cfg: ExperimentConfig, tasks: list[str], seeds: list[int], key: str) -> dict[str, list[list[list[float]]]]:
-    """row -> [seed][task] -> per-episode values over ``seeds``."""
-    return {
-        row.name: [[[float(v) for v in json.loads(cell_path(cfg.results, row.name, s, t).read_text())[key]] for t in tasks] for s in seeds]
-        for row in cfg.rows
-    }  # fmt: skip
+def _load_cells(cfg: ExperimentConfig, tasks: list[str], seeds: list[int]) -> dict[str, list[list[dict]]]:
+    """row -> [seed][task] -> its cell over ``seeds``; every existing cell of the config is checked
+    (``_check_cell``), and the cells of a row-seed must come from one checkpoint."""
+    existing = _existing_cells(cfg)
+    table = {}
+    for row in cfg.rows:
+        table[row.name] = []
+        for seed in seeds:
+            cells = [existing[row.name, seed, t] for t in tasks]
+            if len({c["checkpoint"] for c in cells}) > 1:
+                raise ExperimentError(
+                    f"the cells of {row.name!r}/seed{seed} come from {len({c['checkpoint'] for c in cells})} different "
+                    f"trainings ({', '.join(sorted({c['checkpoint'][:12] for c in cells}))}): rerun arvrm-experiment, "
+                    "which evaluates the older ones again from the row-seed's checkpoint."
+                )
+            table[row.name].append(cells)
+    return table
 
 
 def summarize(cfg: ExperimentConfig) -> dict:
     """table.md, table.json and success.png under ``cfg.results`` from the seeds finished for
-    every row (``finished_seeds``; a run stopped part-way is summarised on those)."""
-    tasks = [t.strip() for t in cfg.tasks.split(",") if t.strip()]
+    every row (``finished_seeds``; a run stopped part-way is summarised on those). Every cell is
+    checked as ``run_cells`` checks it: a table is never made from a cell of other settings."""
+    cfg.validate()
+    tasks = cfg.task_list()
     seeds = finished_seeds(cfg, tasks)
-    success = _load_cells(cfg, tasks, seeds, "successes") if seeds else {}
-    mse = _load_cells(cfg, tasks, seeds, "heldout_mse") if seeds else {}
+    cells = _load_cells(cfg, tasks, seeds)
+    if not seeds:
+        cells = {}
+    values = lambda key: {name: [[[float(v) for v in c[key]] for c in per_seed] for per_seed in rows] for name, rows in cells.items()}  # noqa: E731
+    success, mse = values("successes"), values("heldout_mse")
     n_row = len(seeds) * len(tasks) * cfg.eval_episodes
     base = success.get(cfg.baseline)
     rows = {}
-    for name, cells in success.items():
-        mean, low, high = stats.bootstrap_mean(cells)
+    for name, row_cells in success.items():
+        mean, low, high = stats.bootstrap_mean(row_cells)
         entry = {
             "success": [mean, low, high],
             "cells": {f"seed{s}/{t}": [sum(c), len(c), *stats.wilson(int(sum(c)), len(c))]
-                      for s, per_seed in zip(seeds, cells) for t, c in zip(tasks, per_seed)},  # fmt: skip
+                      for s, per_seed in zip(seeds, row_cells) for t, c in zip(tasks, per_seed)},  # fmt: skip
             "heldout_mse": list(stats.bootstrap_mean(mse[name])) if name in mse and all(c for s in mse[name] for c in s) else None,
+            "made_on": sorted({c.get("made_on", {}).get("cpu", "?") for per_seed in cells[name] for c in per_seed}),
         }
         if base is not None and name != cfg.baseline:
-            entry["difference_to_baseline"] = list(stats.bootstrap_paired_difference(cells, base))
+            entry["difference_to_baseline"] = list(stats.bootstrap_paired_difference(row_cells, base))
         rows[name] = entry
     detectable = stats.detectable_difference(rows[cfg.baseline]["success"][0], n_row) if cfg.baseline in rows else None
     result = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "finished_seeds": seeds, "episodes_per_row": n_row,
               "detectable_difference": detectable, "rows": rows}  # fmt: skip
     cfg.results.mkdir(parents=True, exist_ok=True)
-    (cfg.results / "table.json").write_text(json.dumps(result, indent=1) + "\n")
-    (cfg.results / "table.md").write_text(_markdown(cfg, tasks, result))
+    atomic_write_bytes(cfg.results / "table.json", (json.dumps(result, indent=1) + "\n").encode())
+    atomic_write_bytes(cfg.results / "table.md", _markdown(cfg, tasks, result).encode())
     if rows:
         _plot(rows, cfg.results / "success.png", f"{n_row} eval episodes per row, training seeds {seeds} of {cfg.seeds}")
     return result
@@ -360,6 +540,10 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
     for name, r in result["rows"].items():
         cells = [r["cells"][f"seed{s}/{t}"] for s in result["finished_seeds"] for t in tasks]
         lines.append(f"| {name} | " + " | ".join(f"{int(k)}/{n} [{100 * lo:.0f}, {100 * hi:.0f}]" for k, n, lo, hi in cells) + " |")
+    machines = {name: r["made_on"] for name, r in result["rows"].items()}
+    if machines:
+        lines += ["", "Made on (the CPUs of each row's cells; one seed trained on two CPUs gives other weights): "
+                  + "; ".join(f"{name}: {', '.join(cpus)}" for name, cpus in machines.items()) + "."]
     lines += ["", "![success](success.png)", ""]
     return "\n".join(lines)
 
@@ -385,17 +569,21 @@ def _plot(rows: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     """``arvrm-experiment [--config_path=FILE] [--field=value ...]``: run the unfinished cells, write the table."""
+    from .pipeline import TrainingMismatchError
+
     cfg = draccus.parse(ExperimentConfig, args=argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
-    names = [r.name for r in cfg.rows]
-    if len(set(names)) != len(names) or cfg.baseline not in names:
-        raise SystemExit(f"rows {names}: names must be distinct and include baseline={cfg.baseline!r} (--baseline)")
-    run_cells(cfg, real_cell)
-    print((cfg.results / "table.md").read_text() if summarize(cfg)["rows"] else "no finished row yet")
+    try:
+        table = run_experiment(cfg, train_row, evaluate_cell)
+    except (ExperimentError, TrainingMismatchError) as err:
+        print(f"arvrm-experiment: {err}", file=sys.stderr)
+        return 2
+    print((cfg.results / "table.md").read_text() if table["rows"] else "no finished row yet")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -21,6 +21,15 @@ PRECISIONS = ("auto", "bf16", "fp32")
 CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
+def cpu_name(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The CPU's model name, as ``/proc/cpuinfo`` gives it ("?" where it does not)."""
+    try:
+        with open(cpuinfo) as f:
+            return next((line.split(":", 1)[1].strip() for line in f if "model name" in line), "?")
+    except OSError:
+        return "?"
+
+
 @functools.cache
 def cpu_has_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """Whether this CPU has bf16 matmul instructions (AMX-BF16 or AVX-512-BF16)."""
