@@ -56,7 +56,7 @@ from pathlib import Path
 import draccus
 
 from . import stats
-from .resumable import atomic_write_bytes, atomic_write_json, file_digest, output_lock
+from .resumable import atomic_write_bytes, atomic_write_json, file_digest, fingerprint_diff, output_lock
 
 __all__ = [
     "ExperimentConfig", "ExperimentError", "NOT_CELL_SETTINGS", "Row", "Trained", "cell_path", "cell_settings",
@@ -207,8 +207,6 @@ def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, path: Pat
             f"{row.name!r}/seed{seed}/{task}: it was moved or copied there; put it back or delete it."
         )
     if cell["settings"] != cell_settings(cfg, row):
-        from .resumable import fingerprint_diff
-
         raise ExperimentError(
             f"cell file {path} was made with other settings than this run's "
             f"({fingerprint_diff(cell['settings'], cell_settings(cfg, row))}); use another --results directory, "
@@ -441,9 +439,11 @@ def finished_seeds(cfg: ExperimentConfig, tasks: list[str]) -> list[int]:
 
 
 def _load_cells(cfg: ExperimentConfig, tasks: list[str], seeds: list[int]) -> dict[str, list[list[dict]]]:
-    """row -> [seed][task] -> its cell over ``seeds``; every existing cell of the config is checked
-    (``_check_cell``), and the cells of a row-seed must come from one checkpoint."""
+    """row -> [seed][task] -> its cell over ``seeds`` ({} without seeds); every existing cell of the
+    config is checked (``_check_cell``), and the cells of a row-seed must come from one checkpoint."""
     existing = _existing_cells(cfg)
+    if not seeds:
+        return {}
     table = {}
     for row in cfg.rows:
         table[row.name] = []
@@ -467,8 +467,6 @@ def summarize(cfg: ExperimentConfig) -> dict:
     tasks = cfg.task_list()
     seeds = finished_seeds(cfg, tasks)
     cells = _load_cells(cfg, tasks, seeds)
-    if not seeds:
-        cells = {}
     values = lambda key: {name: [[[float(v) for v in c[key]] for c in per_seed] for per_seed in rows] for name, rows in cells.items()}  # noqa: E731
     success, mse = values("successes"), values("heldout_mse")
     n_row = len(seeds) * len(tasks) * cfg.eval_episodes
