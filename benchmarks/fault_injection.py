@@ -124,6 +124,8 @@ def experiment_job(base: Path) -> dict:
     def command(out: Path) -> list[str]:
         if not (out / "out" / "robot").exists():
             shutil.copytree(robot, out / "out" / "robot")
+        # "started" is the runner's lock file appearing: the one a killed runner left is no holder's
+        (out / ".results.lock").unlink(missing_ok=True)
         return [sys.executable, __file__, "run-experiment", f"--config_path={config}", f"--out={out / 'out'}",
                 f"--results={out / 'results'}"]  # fmt: skip
 
@@ -195,10 +197,9 @@ def _same_experiment(a: Path, b: Path, log: Path) -> str | None:
             row.pop("made_on")
     if rows_a != rows_b:
         return "table.json rows differ"
-    text = log.read_text(errors="replace")
-    written = re.findall(r"^cell done: (.*)$", text, flags=re.M)
-    if sorted(written) != sorted(set(written)) or len(written) != len(cells_b):
-        return f"cells written {len(written)} times for {len(cells_b)} cells ({len(written) - len(set(written))} twice)"
+    written = re.findall(r"^cell done: (.*)$", log.read_text(errors="replace"), flags=re.M)
+    if len(written) != len(set(written)):  # (fewer: a kill between a cell's rename and its "cell done" line)
+        return f"{len(written) - len(set(written))} cells written twice: a finished cell was evaluated again"
     return None
 
 
@@ -320,8 +321,9 @@ def run_job(name: str, trials: int, kills: int, rng: random.Random, base: Path) 
         log = base / f"{name}_{trial:02d}.log"  # the trial's runs, for the experiment's write counts
         events = []
         for k in range(kills):
-            if "cells" in job and k == 1 and trial % 2 == 1:
-                events.append(_self_kill_at_cell_write(job["command"](out), job, out, log, rng.randint(1, job["cells"])))
+            left = job.get("cells", 0) - len(list((out / "results" / "cells").rglob("*.json")))
+            if "cells" in job and k == 1 and trial % 2 == 1 and left > 0:  # a cell write still to come
+                events.append(_self_kill_at_cell_write(job["command"](out), job, out, log, rng.randint(1, left)))
             else:
                 sig = signal.SIGKILL if (trial + k) % 2 == 0 else signal.SIGTERM
                 events.append(_run_and_kill(job["command"](out), rng.uniform(0, 1.1 * duration), sig, job, out, log))

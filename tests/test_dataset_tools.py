@@ -165,7 +165,9 @@ def test_the_feature_store_survives_metadata_edits_and_follows_frames_and_tasks(
     sidecar_before = (dataset.root / "meta" / "arvrm_human.json").stat().st_mtime_ns
     assert main(["--source", str(dataset.root), str(dataset.root)]) == 0  # arvrm-carry-sidecars, in place
     assert (dataset.root / "meta" / "arvrm_human.json").stat().st_mtime_ns != sidecar_before
+    stats_before = (dataset.root / "meta" / "stats.json").stat().st_mtime_ns
     dataset_tools.recompute_stats(LeRobotDataset(REPO, root=dataset.root))
+    assert (dataset.root / "meta" / "stats.json").stat().st_mtime_ns != stats_before
     real_build = store_module._build
     monkeypatch.setattr(store_module, "_build", lambda *a, **k: pytest.fail("the store was built again"))
     assert store().directory == built

@@ -226,7 +226,7 @@ def test_extending_the_tasks_refuses_the_cells_trained_on_fewer(tmp_path):
     cfg = _cfg(tmp_path)
     run_cells(cfg, fake_train, fake_eval)
     cfg.tasks = "a-v3,b-v3,c-v3"
-    with pytest.raises(ExperimentError, match=r"a-v3\.json was made with other settings .*tasks: 'a-v3,b-v3' \(there\) != 'a-v3,b-v3,c-v3' \(now\)"):
+    with pytest.raises(ExperimentError, match=r"a-v3\.json was made with other settings .*tasks: \['a-v3', 'b-v3'\] \(there\) != \['a-v3', 'b-v3', 'c-v3'\] \(now\).*\n.*\(and 5 more cell files like these\)"):
         run_cells(cfg, lambda *a: pytest.fail("trained before refusing"), fake_eval)
 
 
@@ -337,7 +337,7 @@ def test_heldout_mse_replay_equals_the_training_windows_last_step(tmp_path, make
 
 
 RUNNER = """
-import sys, time
+import os, sys, time
 from pathlib import Path
 from lerobot_arvrm.experiment import ExperimentConfig, ExperimentError, Row, Trained, run_experiment
 
@@ -345,7 +345,8 @@ tmp = Path(sys.argv[1])
 
 def train(cfg, row, seed):
     (tmp / f"training.{{os.getpid()}}").touch()
-    time.sleep(float(sys.argv[2]))
+    while not (tmp / "release").exists():  # the test lets the training finish
+        time.sleep(0.02)
     return Trained(Path("/nowhere"), f"{{row.name}}/{{seed}}")
 
 def evaluate(cfg, row, seed, task, trained):
@@ -353,7 +354,6 @@ def evaluate(cfg, row, seed, task, trained):
         f.write(f"{{row.name}}/{{seed}}/{{task}}\\n")
     return {{"successes": [True, False], "heldout_mse": [0.5]}}
 
-import os
 cfg = ExperimentConfig(tasks="a-v3", rows=[Row("no pretraining")], seeds=[0, 1], eval_episodes=2,
                        results=tmp / "res", out=tmp / "out")
 try:
@@ -364,15 +364,19 @@ except ExperimentError as err:
 """
 
 
-def _runner(tmp_path, seconds: float) -> subprocess.Popen:
+def _runner(tmp_path) -> subprocess.Popen:
     script = tmp_path / "runner.py"
     script.write_text(RUNNER.replace("{{", "{").replace("}}", "}"))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    return subprocess.Popen([sys.executable, str(script), str(tmp_path), str(seconds)], env=env, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, str(script), str(tmp_path)], env=env, stderr=subprocess.PIPE, text=True)
 
 
 def test_two_runners_started_together_run_the_table_once(tmp_path):
-    runners = [_runner(tmp_path, 4.0), _runner(tmp_path, 4.0)]  # each trains longer than the other takes to start
+    runners = [_runner(tmp_path), _runner(tmp_path)]
+    deadline = time.time() + 120
+    while all(r.poll() is None for r in runners) and time.time() < deadline:  # the winner trains until released
+        time.sleep(0.05)
+    (tmp_path / "release").touch()
     outcomes = {r.pid: (r.wait(timeout=120), r.stderr.read()) for r in runners}
     assert sorted(code for code, _ in outcomes.values()) == [0, 2]
     [(winner, _)] = [(pid, err) for pid, (code, err) in outcomes.items() if code == 0]
@@ -382,16 +386,75 @@ def test_two_runners_started_together_run_the_table_once(tmp_path):
 
 
 def test_a_runner_started_while_another_trains_is_refused_and_a_killed_runners_lock_is_taken_over(tmp_path):
-    first = _runner(tmp_path, 60.0)
+    first = _runner(tmp_path)
     deadline = time.time() + 60
     while not list(tmp_path.glob("training.*")) and time.time() < deadline:
         time.sleep(0.05)
-    second = _runner(tmp_path, 0.0)
+    second = _runner(tmp_path)
     assert second.wait(timeout=60) == 2
     assert f"(pid {first.pid}, started " in second.stderr.read()
     first.send_signal(signal.SIGKILL)  # a stale lock: its holder is gone
     first.wait()
-    third = _runner(tmp_path, 0.0)
+    (tmp_path / "release").touch()
+    third = _runner(tmp_path)
     assert third.wait(timeout=60) == 0, third.stderr.read()
     assert sorted((tmp_path / "evaluated.log").read_text().splitlines()) == ["no pretraining/0/a-v3", "no pretraining/1/a-v3"]
     assert (tmp_path / "res" / "table.md").is_file()
+
+
+def test_row_flags_that_override_the_runners_and_nameless_rows_are_refused(tmp_path):
+    for flags in (["--steps=10"], ["--dataset.episodes=[0,1]"], ["--seed=3"], ["--policy.human_root=/elsewhere"]):
+        cfg = ExperimentConfig(rows=[Row("no pretraining", flags)], results=tmp_path / "res")
+        with pytest.raises(ExperimentError, match=r"would override what the runner sets for every row"):
+            cfg.validate()
+    with pytest.raises(ExperimentError, match=r"must name a directory"):
+        ExperimentConfig(rows=[Row("no pretraining"), Row("..")], results=tmp_path / "res").validate()
+
+
+def _edit_cells(cfg, edit, where=lambda row, seed, task: True) -> None:
+    import json
+
+    for row in cfg.rows:
+        for seed in cfg.seeds:
+            for task in cfg.task_list():
+                path = cell_path(cfg.results, row.name, seed, task)
+                if path.is_file() and where(row.name, seed, task):
+                    cell = json.loads(path.read_text())
+                    edit(cell)
+                    path.write_text(json.dumps(cell))
+
+
+def test_a_table_of_other_code_is_summarised_but_not_continued(tmp_path):
+    """Cells made by other code (or packages) than this run's: the runner adds none to them, summarize still reads them."""
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_train, fake_eval)
+    _edit_cells(cfg, lambda cell: cell["made_by"].update(code="an older code"))
+    assert summarize(cfg)["finished_seeds"] == [0, 1]
+    run_cells(cfg, lambda *a: pytest.fail("trained"), fake_eval)  # finished: nothing to add, nothing refused
+    cfg.seeds = [0, 1, 2]
+    with pytest.raises(ExperimentError, match=r"made by other code or packages than this run's \(code: 'an older code' \(there\)"):
+        run_cells(cfg, lambda *a: pytest.fail("trained before refusing"), fake_eval)
+    _edit_cells(cfg, lambda cell: cell["made_by"].update(code="yet another code"), where=lambda row, seed, task: seed == 1)
+    with pytest.raises(ExperimentError, match=r"made with 2 different code or package versions"):
+        summarize(cfg)
+
+
+def test_a_seed_is_made_on_one_machine(tmp_path):
+    """The same seed on two CPUs gives other weights: a seed's rows would not pair."""
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_train, fake_eval)
+    other = lambda cell: cell["made_on"].update(machine="Another CPU (with bf16 matmuls)")  # noqa: E731
+    _edit_cells(cfg, other, where=lambda row, seed, task: seed == 1)  # a whole seed elsewhere: fine
+    assert summarize(cfg)["rows"]["full AR-VRM"]["made_on"] == sorted({"Another CPU (with bf16 matmuls)", _this_machine()})
+    cell_path(cfg.results, "full AR-VRM", 1, "b-v3").unlink()
+    with pytest.raises(ExperimentError, match=r"seed 1's cells were made on Another CPU .*this machine is .*Finish seed 1 there"):
+        run_cells(cfg, lambda *a: pytest.fail("trained before refusing"), fake_eval)
+    _edit_cells(cfg, other, where=lambda row, seed, task: seed == 0 and row == "no pretraining")
+    with pytest.raises(ExperimentError, match=r"2 different machines in seed 0"):
+        summarize(cfg)
+
+
+def _this_machine() -> str:
+    from lerobot_arvrm.experiment import made_on
+
+    return made_on()["machine"]

@@ -60,7 +60,11 @@ def _checkpoint_trained_on(tmp_path: Path, fingerprint: dict | None) -> Path:
 
 @pytest.fixture
 def lerobot_eval_commands(monkeypatch):
+    import hashlib
     import json
+
+    import safetensors.torch
+    import torch
 
     from lerobot_arvrm import pipeline
 
@@ -154,7 +158,11 @@ def test_reuse_returns_only_an_evaluation_made_by_the_same_command(tmp_path, ler
 def lerobot_train_commands(monkeypatch):
     """``pipeline.run`` standing in for lerobot-train: a fresh run saves its final checkpoint (its
     weights name its command), a resume continues to ``--steps``; returns the commands run."""
+    import hashlib
     import json
+
+    import safetensors.torch
+    import torch
 
     from lerobot_arvrm import pipeline
 
@@ -172,7 +180,8 @@ def lerobot_train_commands(monkeypatch):
         (last / "training_state").mkdir(parents=True, exist_ok=True)
         (last / "pretrained_model").mkdir(parents=True, exist_ok=True)
         (last / "training_state" / "training_step.json").write_text(json.dumps({"step": int(flags["--steps"])}))
-        (last / "pretrained_model" / "model.safetensors").write_text(" ".join(cmd[1:]))
+        named = torch.tensor(list(hashlib.sha1(" ".join(cmd[1:]).encode()).digest()), dtype=torch.float32)
+        safetensors.torch.save_file({"weights": named}, str(last / "pretrained_model" / "model.safetensors"))
 
     monkeypatch.setattr(pipeline, "run", fake_run)
     return commands
@@ -227,7 +236,7 @@ def test_keyed_trainings_of_other_settings_train_beside(tmp_path, lerobot_train_
     data = _robot_dataset(tmp_path / "robot")
     twenty = train(tmp_path / "run", 20, [f"--dataset.root={data}"], config=None, keyed=True)
     ten = train(tmp_path / "run", 10, [f"--dataset.root={data}"], config=None, keyed=True)
-    assert ten != twenty and (twenty / "model.safetensors").read_text() != (ten / "model.safetensors").read_text()
+    assert ten != twenty and (twenty / "model.safetensors").read_bytes() != (ten / "model.safetensors").read_bytes()
     assert train(tmp_path / "run", 20, [f"--dataset.root={data}"], config=None, keyed=True) == twenty
     assert len(lerobot_train_commands) == 2
 
@@ -264,7 +273,8 @@ def test_an_interrupted_training_resumes_or_restarts_as_asked(tmp_path, lerobot_
     assert "--resume=true" not in lerobot_train_commands[-1] and f"--output_dir={tmp_path / 'b'}" in lerobot_train_commands[-1]
 
 
-def test_a_command_dies_with_the_job_that_runs_it(tmp_path):
+@pytest.mark.parametrize("logged", [True, False])
+def test_a_command_dies_with_the_job_that_runs_it(tmp_path, logged):
     """A SIGKILLed runner must not leave its lerobot-train writing on into a directory the rerun trains in again."""
     import os
     import signal
@@ -281,7 +291,7 @@ def test_a_command_dies_with_the_job_that_runs_it(tmp_path):
         from pathlib import Path
         from lerobot_arvrm.pipeline import run
         run([sys.executable, "-c", "import os, time; open({str(child_pid)!r}, 'w').write(str(os.getpid())); time.sleep(120)"],
-            log=Path({str(tmp_path / 'log')!r}))
+            log=Path({str(tmp_path / 'log')!r}) if {logged} else None)
     """)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     proc = subprocess.Popen([sys.executable, "-c", job], env=env)
@@ -298,3 +308,41 @@ def test_a_command_dies_with_the_job_that_runs_it(tmp_path):
     if not gone:
         os.kill(pid, signal.SIGKILL)
     assert gone, "the command outlived the job that ran it"
+
+
+def test_a_reused_training_with_a_truncated_checkpoint_is_refused_or_trained_again(tmp_path, lerobot_train_commands):
+    from lerobot_arvrm.pipeline import TrainingMismatchError, checkpoint_of, train
+
+    for resume_interrupted in (True, False):
+        run = tmp_path / f"run_{resume_interrupted}"
+        train(run, 4, ["--seed=0"], config=None, resume_interrupted=resume_interrupted)
+        (checkpoint_of(run) / "model.safetensors").write_bytes(b"\x10")  # a copy cut short
+        if resume_interrupted:
+            with pytest.raises(TrainingMismatchError, match=r"model\.safetensors is truncated or damaged.*delete it to train it again"):
+                train(run, 4, ["--seed=0"], config=None)
+        else:
+            before = len(lerobot_train_commands)
+            train(run, 4, ["--seed=0"], config=None, resume_interrupted=False)
+            assert len(lerobot_train_commands) == before + 1 and "--resume=true" not in lerobot_train_commands[-1]
+
+
+def test_the_code_digest_follows_what_the_code_does_not_its_docstrings(tmp_path):
+    import shutil
+
+    from lerobot_arvrm.pipeline import code_digest
+
+    package = tmp_path / "package"
+    package.mkdir()
+    module = package / "module.py"
+    module.write_text('"""A module."""\n\ndef f(x):\n    """Double."""\n    return 2 * x  # twice\n')
+    (package / "config.json").write_text('{"a": 1, "b": 2}')
+    before = code_digest(package)
+    copy = tmp_path / "copy"
+    shutil.copytree(package, copy)
+    (copy / "module.py").write_text('"""The module, documented better."""\n\n\ndef f(x):\n    """Twice x."""\n\n    return 2 * x\n')
+    (copy / "config.json").write_text('{\n  "b": 2,\n  "a": 1\n}')
+    assert code_digest(copy) == before  # docstrings, comments, layout
+    changed = tmp_path / "changed"  # another directory: the digest is computed once per process
+    shutil.copytree(package, changed)
+    (changed / "module.py").write_text('"""A module."""\n\ndef f(x):\n    """Double."""\n    return 3 * x  # twice\n')
+    assert code_digest(changed) != before

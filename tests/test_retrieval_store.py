@@ -147,3 +147,26 @@ def test_store_follows_task_strings_edited_in_place(human_root, encoders, tiny_v
     torch.testing.assert_close(torch.from_numpy(again.text_embeddings), text(list(again.tasks)).float())
     # the superseded store is deleted; the store of other encoders is not superseded by it
     assert not first.directory.exists() and other_encoders.directory.is_dir()
+
+
+def test_new_encoder_weights_under_the_same_spec_get_their_own_store(human_root, encoders, tiny_vit_dir, tmp_path):
+    """A spec names a directory (or a package) whose weights can change: the store follows the weights."""
+    from transformers import ViTMAEModel
+
+    text, _ = encoders
+    vit = tmp_path / "vit"
+    model = ViTMAEModel.from_pretrained(tiny_vit_dir)
+
+    def store():
+        model.save_pretrained(vit)
+        return HumanFeatureStore.build_or_load(
+            "local/human", human_root, text, FrozenImageEncoder(str(vit), IMAGE_SIZE), image_encoder_spec=str(vit),
+            text_encoder_spec="offline:minilm", progress=False,
+        )  # fmt: skip
+
+    first = store()
+    with torch.no_grad():
+        model.embeddings.patch_embeddings.projection.weight.mul_(2.0)  # trained on, saved to the same directory
+    second = store()
+    assert second.directory != first.directory and not first.directory.exists()  # the old weights' store is superseded
+    assert not np.allclose(np.asarray(second.patches), np.asarray(first.patches))

@@ -25,14 +25,19 @@ def refuse_non_finite(state: dict[str, Tensor], source: str) -> None:
 
 
 class DamagedCheckpointError(ValueError):
-    """A checkpoint file that is truncated or otherwise not a readable safetensors file."""
+    """A checkpoint file (``path``) that is truncated or otherwise not a readable safetensors file."""
+
+    def __init__(self, message: str, path: Path | str):
+        super().__init__(message)
+        self.path = Path(path)
 
 
 def _damaged(path: Path | str, err: Exception) -> DamagedCheckpointError:
     return DamagedCheckpointError(
         f"{path} cannot be read ({type(err).__name__}: {err}): the file is truncated or damaged, so this "
         "checkpoint is damaged. Copy the file again from the training run that saved it "
-        "(outputs/<run>/checkpoints/<step>/pretrained_model), or use another checkpoint of that run."
+        "(outputs/<run>/checkpoints/<step>/pretrained_model), or use another checkpoint of that run.",
+        path,
     )
 
 

@@ -43,9 +43,11 @@ interval, the smallest detectable difference, the held-out MSE with its interval
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -56,7 +58,7 @@ from pathlib import Path
 import draccus
 
 from . import stats
-from .resumable import atomic_write_bytes, atomic_write_json, file_digest, fingerprint_diff, output_lock
+from .resumable import atomic_write_bytes, atomic_write_json, file_digest, fingerprint_diff, installed_versions, output_lock
 
 __all__ = [
     "ExperimentConfig", "ExperimentError", "NOT_CELL_SETTINGS", "Row", "Trained", "cell_path", "cell_settings",
@@ -141,6 +143,15 @@ class ExperimentConfig:
                 "rows " + "; ".join(f"{' and '.join(map(repr, n))} would share the directory cells/{d}" for d, n in clashes.items())
                 + ": rename one of them (spaces, '/', '+' and parentheses do not make names distinct)"
             )
+        if bad := [n for n in names if row_dir(n).strip(".") == ""]:
+            raise ExperimentError(f"rows {bad}: a row name must name a directory (not empty, '.' or '..')")
+        for row in self.rows:
+            if taken := [f for f in row.flags if f.split("=", 1)[0].startswith(RUNNER_FLAGS)]:
+                raise ExperimentError(
+                    f"row {row.name!r}: {taken} would override what the runner sets for every row (training data, "
+                    "budget, seed, output, human data), and its cells would say otherwise: set them in the config "
+                    "(--steps, --batch_size, --demos, ...) instead"
+                )
         if self.baseline not in names:
             raise ExperimentError(f"rows {names}: the baseline={self.baseline!r} is not one of them (--baseline)")
         if not self.task_list():
@@ -156,29 +167,58 @@ def cell_path(results: Path, row: str, seed: int, task: str) -> Path:
     return Path(results) / "cells" / row_dir(row) / f"seed{seed}" / f"{task}.json"
 
 
+# lerobot-train flags the runner sets for every row (``train_row``); a row's flags come last, so
+# one of these in a row would silently give that row other data, budget or seed than its cells say.
+RUNNER_FLAGS = ("--steps", "--seed", "--batch_size", "--save_freq", "--output_dir", "--resume", "--config_path",
+                "--dataset.", "--policy.stage", "--policy.human_root", "--policy.human_repo_id")  # fmt: skip
+# Packages whose code makes a cell besides lerobot-train's (pipeline.TRAINING_PACKAGES): the simulator.
+EVAL_PACKAGES = ("metaworld", "mujoco", "gymnasium")
+
 # Fields of ExperimentConfig that cannot change what a cell holds: where things are written, which
 # rows and seeds are run (a cell is of one row and one seed, both in its path) and which row the
 # table compares with. Every other field, including any added later, is a cell setting.
 NOT_CELL_SETTINGS = ("out", "results", "rows", "seeds", "baseline")
-CELL_FIELDS = ("row", "seed", "task", "settings", "checkpoint", "successes", "heldout_episodes", "heldout_mse")
+CELL_FIELDS = ("row", "seed", "task", "settings", "made_by", "made_on", "checkpoint", "successes", "heldout_episodes",
+               "heldout_mse")  # fmt: skip
 
 
 def cell_settings(cfg: ExperimentConfig, row: Row) -> dict:
-    """What a cell of ``row`` was made with: the row's flags and policy, every cell setting of ``cfg``."""
+    """What a cell of ``row`` was made with: the row's flags and policy, every cell setting of ``cfg``
+    (``tasks`` as its list: "a-v3, b-v3" is "a-v3,b-v3")."""
     values = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in NOT_CELL_SETTINGS}
+    values["tasks"] = cfg.task_list()
     return json.loads(json.dumps({"row_flags": row.flags, "policy": row.policy, **values}, default=str))
+
+
+def made_by() -> dict:
+    """What makes a cell besides its settings: this package's code (``pipeline.code_digest``) and
+    the versions of the packages that train and simulate. Every cell of a table must share it."""
+    from .pipeline import TRAINING_PACKAGES, code_digest
+
+    return {"code": code_digest(), "versions": installed_versions((*TRAINING_PACKAGES, *EVAL_PACKAGES))}
+
+
+def made_on() -> dict:
+    """Where a cell was made. The ``machine`` (CPU and its bf16 matmuls) must be one per seed: the
+    same seed trained on two CPUs gives other weights, and the rows of a seed are compared paired."""
+    from .precision import cpu_has_bf16, cpu_name
+
+    return {"machine": f"{cpu_name()} ({'with' if cpu_has_bf16() else 'without'} bf16 matmuls)", "host": platform.node(),
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
 
 
 @dataclass(frozen=True)
 class Trained:
-    """A row-seed's checkpoint and the identity of its weights (which training a cell comes from)."""
+    """A row-seed's checkpoint and its identity (which training a cell comes from): a hash of its
+    weights and normaliser statistics (``*.safetensors``; config.json names paths under ``--out``)."""
 
     path: Path
     digest: str
 
     @classmethod
     def of(cls, checkpoint: Path) -> Trained:
-        return cls(Path(checkpoint), file_digest(Path(checkpoint) / "model.safetensors"))
+        files = sorted(Path(checkpoint).glob("*.safetensors"))
+        return cls(Path(checkpoint), hashlib.sha1("".join(f"{p.name}:{file_digest(p)};" for p in files).encode()).hexdigest())
 
 
 TrainFn = Callable[[ExperimentConfig, Row, int], Trained]
@@ -187,19 +227,25 @@ EvalFn = Callable[[ExperimentConfig, Row, int, str, Trained], dict]
 
 def read_cell(path: Path) -> dict:
     """A cell file, or an ``ExperimentError`` that names it and says how to get a whole one back."""
-    fix = f"restore it from git (git checkout -- {path}) if it was committed, or delete it and rerun to evaluate that cell again"
     try:
         cell = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         what = "empty" if path.stat().st_size == 0 else f"truncated or not JSON ({err})"
-        raise ExperimentError(f"cell file {path} is {what}: {fix}.") from None
+        raise ExperimentError(
+            f"cell file {path} is {what}: restore it from git (git checkout -- {path}) if it was committed, or "
+            "delete it and rerun to evaluate that cell again."
+        ) from None
     missing = [k for k in CELL_FIELDS if not isinstance(cell, dict) or k not in cell]
     if missing:
-        raise ExperimentError(f"cell file {path} lacks {missing} (made by an older arvrm-experiment, or edited): {fix}.")
+        raise ExperimentError(
+            f"cell file {path} lacks {missing}: it was made by an older arvrm-experiment (or edited), which did not "
+            f"record what made it. Start a new --results directory, or delete {path.parents[2]} to run its cells again."
+        )
     return cell
 
 
 def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, path: Path) -> dict:
+    """A cell of this config (``read_cell``, then its place, settings and episode count checked)."""
     cell = read_cell(path)
     if (cell["row"], cell["seed"], cell["task"]) != (row.name, seed, task):
         raise ExperimentError(
@@ -213,29 +259,73 @@ def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, path: Pat
             "or delete the cell files to rerun them."
         )
     if len(cell["successes"]) != cfg.eval_episodes:
-        raise ExperimentError(f"cell file {path} holds {len(cell['successes'])} episodes, expected {cfg.eval_episodes}: {fix}.")
+        raise ExperimentError(f"cell file {path} holds {len(cell['successes'])} episodes, expected {cfg.eval_episodes}: delete it to run it again.")
     return cell
 
 
 def _existing_cells(cfg: ExperimentConfig) -> dict[tuple[str, int, str], dict]:
-    """Every cell file of the table that exists, checked (``_check_cell``), by (row, seed, task)."""
-    cells = {}
+    """Every cell file of the table that exists, checked (``_check_cell``), by (row, seed, task);
+    one ``ExperimentError`` for all the files that fail, and one if the cells were made by more
+    than one ``made_by`` or a seed's cells on more than one machine."""
+    cells, errors = {}, []
     for seed in cfg.seeds:
         for row in cfg.rows:
             for task in cfg.task_list():
                 path = cell_path(cfg.results, row.name, seed, task)
                 if path.is_file():
-                    cells[row.name, seed, task] = _check_cell(cfg, row, seed, task, path)
+                    try:
+                        cells[row.name, seed, task] = _check_cell(cfg, row, seed, task, path)
+                    except ExperimentError as err:
+                        errors.append(str(err))
+    if errors:
+        more = f"\n(and {len(errors) - 3} more cell files like these)" if len(errors) > 3 else ""
+        raise ExperimentError("\n".join(errors[:3]) + more)
+    _refuse_mixed(cells, lambda key, cell: json.dumps(cell["made_by"], sort_keys=True), "code or package versions",
+                  "a table compares rows made by one code: finish it with the code it was made with, or start a new --results directory")  # fmt: skip
+    for seed in cfg.seeds:
+        _refuse_mixed({k: c for k, c in cells.items() if k[1] == seed}, lambda key, cell: cell["made_on"]["machine"],
+                      f"machines in seed {seed}", "one seed trained on two CPUs gives other weights, so its rows would "
+                      "not pair: finish the seed on the machine it was started on, or delete its cells to run them here")  # fmt: skip
     return cells
 
 
-def made_on() -> dict:
-    """Where a cell was made (kept with it, not compared: the same seed trained on two CPUs differs)."""
-    from .pipeline import code_digest
-    from .precision import cpu_has_bf16, cpu_name
+def _refuse_mixed(cells: dict, key, what: str, why: str) -> None:
+    """An ``ExperimentError`` when ``key(cell)`` takes more than one value over ``cells``, naming a cell of each."""
+    groups: dict[str, list] = {}
+    for k, cell in cells.items():
+        groups.setdefault(key(k, cell), []).append(k)
+    if len(groups) > 1:
+        shown = "; ".join(f"{len(ks)} cells like {ks[0][0]!r}/seed{ks[0][1]}/{ks[0][2]} with {value[:160]}" for value, ks in groups.items())
+        raise ExperimentError(f"the cells were made with {len(groups)} different {what} ({shown}): {why}.")
 
-    return {"cpu": cpu_name(), "bf16_matmul": cpu_has_bf16(), "host": platform.node(), "code": code_digest(),
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
+
+def _row_seed_is_done(cells: list[dict | None]) -> bool:
+    """Every cell of a row-seed exists and they come from one checkpoint: nothing to train or evaluate."""
+    return None not in cells and len({c["checkpoint"] for c in cells}) == 1
+
+
+def _refuse_other_origin(cfg: ExperimentConfig, cells: dict) -> None:
+    """Before the runner adds to ``cells``: they must have been made by this code and packages, and
+    each seed it still has work in on this machine (a finished table is left as it is)."""
+    tasks = cfg.task_list()
+    todo = [s for s in cfg.seeds if not all(_row_seed_is_done([cells.get((r.name, s, t)) for t in tasks]) for r in cfg.rows)]
+    if not todo or not cells:
+        return
+    now_by, now_on = made_by(), made_on()["machine"]
+    if (there := next(iter(cells.values()))["made_by"]) != now_by:
+        raise ExperimentError(
+            f"the cells under {cfg.results} were made by other code or packages than this run's "
+            f"({fingerprint_diff(there, now_by)}): a table compares rows made by one code. Finish it with the code "
+            "and packages it was made with (a cell's made_on.time helps find the commit), or start a new --results directory."
+        )
+    for seed in todo:
+        seed_cells = [c for k, c in cells.items() if k[1] == seed]
+        if seed_cells and seed_cells[0]["made_on"]["machine"] != now_on:
+            raise ExperimentError(
+                f"seed {seed}'s cells were made on {seed_cells[0]['made_on']['machine']}, this machine is {now_on}: one "
+                "seed trained on two CPUs gives other weights, so its rows would not pair. Finish seed "
+                f"{seed} there, or delete its cells ({cfg.results}/cells/*/seed{seed}) to run them all here."
+            )
 
 
 def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list[Path]:
@@ -254,13 +344,13 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
     cfg.validate()
     tasks = cfg.task_list()
     existing = _existing_cells(cfg)
+    _refuse_other_origin(cfg, existing)
     paths = []
     for seed in cfg.seeds:
         for row in cfg.rows:
             cells = {t: existing.get((row.name, seed, t)) for t in tasks}
             paths += [cell_path(cfg.results, row.name, seed, t) for t in tasks]
-            digests = {c["checkpoint"] for c in cells.values() if c is not None}
-            if None not in cells.values() and len(digests) == 1:
+            if _row_seed_is_done(list(cells.values())):
                 continue
             trained = train_fn(cfg, row, seed)
             for task, cell in cells.items():
@@ -273,8 +363,8 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
                 result = eval_fn(cfg, row, seed, task, trained)
                 if len(result["successes"]) != cfg.eval_episodes:
                     raise ExperimentError(f"cell {row.name}/seed{seed}/{task}: {len(result['successes'])} episodes, expected {cfg.eval_episodes}")
-                cell = {"row": row.name, "seed": seed, "task": task, "settings": cell_settings(cfg, row),
-                        "checkpoint": trained.digest, "made_on": made_on(), "heldout_episodes": [], **result}  # fmt: skip
+                cell = {"row": row.name, "seed": seed, "task": task, "settings": cell_settings(cfg, row), "made_by": made_by(),
+                        "made_on": made_on(), "checkpoint": trained.digest, "heldout_episodes": [], **result}  # fmt: skip
                 atomic_write_json(path, cell)
                 print(f"cell done: {path}", flush=True)
     return paths
@@ -290,8 +380,8 @@ def runner_lock(cfg: ExperimentConfig) -> Iterator[None]:
 
 
 def _remove_torn_writes(results: Path) -> None:
-    """The temporary files of cell writes a kill interrupted (``resumable`` names them ``.<name>.tmp<pid>``)."""
-    for tmp in (results / "cells").rglob(".*.tmp*") if (results / "cells").is_dir() else ():
+    """The temporary files of cell and table writes a kill interrupted (``resumable`` names them ``.<name>.tmp<pid>``)."""
+    for tmp in results.rglob(".*.tmp*") if results.is_dir() else ():
         tmp.unlink(missing_ok=True)
 
 
@@ -479,7 +569,7 @@ def summarize(cfg: ExperimentConfig) -> dict:
             "cells": {f"seed{s}/{t}": [sum(c), len(c), *stats.wilson(int(sum(c)), len(c))]
                       for s, per_seed in zip(seeds, row_cells) for t, c in zip(tasks, per_seed)},  # fmt: skip
             "heldout_mse": list(stats.bootstrap_mean(mse[name])) if name in mse and all(c for s in mse[name] for c in s) else None,
-            "made_on": sorted({c.get("made_on", {}).get("cpu", "?") for per_seed in cells[name] for c in per_seed}),
+            "made_on": sorted({c["made_on"]["machine"] for per_seed in cells[name] for c in per_seed}),
         }
         if base is not None and name != cfg.baseline:
             entry["difference_to_baseline"] = list(stats.bootstrap_paired_difference(row_cells, base))
@@ -579,6 +669,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ExperimentError, TrainingMismatchError) as err:
         print(f"arvrm-experiment: {err}", file=sys.stderr)
         return 2
+    except subprocess.CalledProcessError as err:
+        print(f"arvrm-experiment: {err.cmd[0]} exited {err.returncode} (its output is above); the finished cells are "
+              "kept, rerun to continue", file=sys.stderr)  # fmt: skip
+        return 1
     print((cfg.results / "table.md").read_text() if table["rows"] else "no finished row yet")
     return 0
 

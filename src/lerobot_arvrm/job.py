@@ -370,22 +370,30 @@ def _sigterm_unwinds() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def die_with_parent() -> None:
-    """A ``preexec_fn`` for a command the job runs: the kernel SIGKILLs it when the job dies.
+def die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` for a command the job runs: the kernel SIGKILLs the command when the job dies.
 
     A command is exec'ed, so it cannot watch its parent as ``die_with`` does; Linux's
     ``PR_SET_PDEATHSIG`` does it instead. Without it, a SIGKILLed experiment runner would leave its
-    lerobot-train writing into the directory the next runner trains in again. Elsewhere, a no-op.
+    lerobot-train writing into the directory the next runner trains in again. ``prctl`` is looked
+    up here, in the parent (the child of a threaded process should not load libraries), and the
+    child checks that the parent it was started by is still there once the request holds. ``None``
+    where there is no ``prctl`` (not Linux).
     """
     import ctypes
 
-    parent = os.getppid()
     try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
     except (OSError, AttributeError):
-        return
-    if os.getppid() != parent:  # the parent died before the request took effect
-        os._exit(1)
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died before the request took effect
+            os._exit(1)
+
+    return preexec
 
 
 def die_with(pid: int) -> None:

@@ -14,6 +14,7 @@ directory when it starts; anything else is refused with the fields that differ, 
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import json
@@ -51,13 +52,13 @@ def run(cmd: list[str], log: Path | None = None) -> None:
 
     print("\n$ " + shlex.join(cmd), flush=True)
     if log is None:
-        subprocess.run(cmd, check=True, preexec_fn=die_with_parent)
+        subprocess.run(cmd, check=True, preexec_fn=die_with_parent())
         return
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as sink:
         sink.write("$ " + shlex.join(cmd) + "\n")
         proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, preexec_fn=die_with_parent
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, preexec_fn=die_with_parent()
         )
         for line in proc.stdout:
             sys.stdout.write(line)
@@ -84,18 +85,37 @@ TRAINING_PACKAGES = ("lerobot", "torch", "torchvision", "transformers", "numpy",
 RECIPE_FORMAT = 1
 
 
-@functools.cache
-def code_digest() -> str:
-    """sha1 of this package's code and shipped configs (every ``*.py`` and ``*.json`` in it).
+PACKAGE = Path(__file__).parent
 
-    A checkpoint made by other code is not provably what this code would make, whatever the
-    version number says; the package's files are hashed once per process.
+
+@functools.cache
+def code_digest(package: Path = PACKAGE) -> str:
+    """sha1 of what this package's code does: every module's syntax tree without its docstrings,
+    and every shipped JSON file's content.
+
+    A checkpoint or cell made by other code is not provably what this code would make, whatever
+    the version number says; an edit of comments, docstrings or formatting changes nothing here.
+    Computed once per process.
     """
-    package = Path(__file__).parent
     digest = hashlib.sha1()
     for path in sorted(p for p in package.rglob("*") if p.suffix in (".py", ".json") and "__pycache__" not in p.parts):
-        digest.update(path.relative_to(package).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+        if path.suffix == ".py":
+            content = ast.dump(_without_docstrings(ast.parse(path.read_bytes())))
+        else:
+            content = json.dumps(json.loads(path.read_text()), sort_keys=True)
+        digest.update(f"{path.relative_to(package).as_posix()}\0{content}\0".encode())
     return digest.hexdigest()
+
+
+def _without_docstrings(tree: ast.AST) -> ast.AST:
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) and body
+            and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)
+        ):  # fmt: skip
+            node.body = body[1:] or [ast.Pass()]
+    return tree
 
 
 def input_identity(path: Path) -> dict:
@@ -167,6 +187,21 @@ def _check_recipe(train_dir: Path, recipe: dict) -> None:
         )
 
 
+def _damaged_checkpoint(pretrained: Path) -> str | None:
+    """What is wrong with a saved checkpoint's weight and statistics files (``None``: readable)."""
+    from .checkpoint import DamagedCheckpointError, safetensors_keys
+
+    files = sorted(pretrained.glob("*.safetensors"))
+    if not files:
+        return f"{pretrained} has no .safetensors file"
+    try:
+        for path in files:
+            safetensors_keys(path)
+    except DamagedCheckpointError as err:
+        return f"{err.path} is truncated or damaged"
+    return None
+
+
 def train(
     train_dir: Path,
     steps: int,
@@ -185,6 +220,9 @@ def train(
     ``TrainingMismatchError`` names the fields that differ. With ``keyed``, the directory is
     ``<train_dir>-<recipe_key>``: another recipe trains beside, and nothing is refused.
 
+    A reused training whose checkpoint files are truncated is refused, or with
+    ``resume_interrupted`` False trained again.
+
     ``resume_interrupted`` False trains an interrupted run again from step 0 (and saves only the
     final checkpoint): a fresh training of one recipe on one machine is bit-identical from run to
     run, a resumed one is not (LeRobot's resume restores the RNG state, then its new data iterator
@@ -201,9 +239,13 @@ def train(
     done = trained_steps(train_dir)
     if done:
         _check_recipe(train_dir, recipe)
-        if done < steps and not resume_interrupted:
-            print(f"\n{train_dir.name}: interrupted at step {done} of {steps}; training it again from step 0 "
-                  "(a resumed training is not the one an uninterrupted run makes)")  # fmt: skip
+        damaged = _damaged_checkpoint(checkpoint_of(train_dir))
+        if damaged and resume_interrupted:
+            raise TrainingMismatchError(f"{damaged}. The training in {train_dir} cannot be used: delete it to train it again.")
+        if damaged or (done < steps and not resume_interrupted):
+            why = "its last checkpoint is damaged" if damaged else "a resumed training is not the one an uninterrupted run makes"
+            print(f"\n{train_dir.name}: {'damaged' if damaged else f'interrupted at step {done} of {steps}'}; "
+                  f"training it again from step 0 ({why})")  # fmt: skip
             done = 0
     if done == 0:
         shutil.rmtree(train_dir, ignore_errors=True)  # a run killed before its first checkpoint

@@ -271,8 +271,13 @@ def output_lock(root: Path, tool: str, error: type[Exception]) -> Iterator[None]
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            lock.seek(0)
-            holder = lock.read().strip() or "another job"
+            holder = ""
+            for _ in range(20):  # the holder truncates, then writes its line: an empty read is that moment
+                lock.seek(0)
+                if holder := lock.read().strip():
+                    break
+                time.sleep(0.01)
+            holder = holder or "another job"
             raise error(
                 f"{root} is being written by {holder} (lock {path}); wait for it to finish, or "
                 "choose another output directory"

@@ -29,7 +29,8 @@ N frames, U distinct tasks. Size: about ``2 * P * D`` bytes per frame (Efficient
 px: 16 x 1280 -> 41 KB; MAE ViT-B/16: 196 x 768 -> 301 KB), so a corpus of Ego4D's size needs a
 subset or a smaller patch grid; the build prints the size before it starts.
 
-The store is keyed on what it encodes: the encoders and their settings, the task strings
+The store is keyed on what it encodes: the encoders (their specs, settings and a hash of their
+weights, so new weights in a named directory or package count), the task strings
 (edited in place, as LeRobot's ``modify_tasks`` does, they change the key) and the frames'
 identity, the size and mtime of every file of the dataset (``resumable.dataset_digest``) except
 the two that no stored feature depends on: LeRobot's ``meta/stats.json`` (``recompute_stats``
@@ -60,7 +61,7 @@ from ..human.keypoints import HAND_KEYPOINTS_KEY, HAND_PRESENT_KEY, keypoints_fr
 from ..resumable import SIDECAR_GLOB, atomic_write_json, atomic_write_npz, dataset_digest, fsync_dir
 from .windows import HumanWindows
 
-FORMAT_VERSION = 3  # 2: keyed on content (tasks, files), not on counts; 3: not on stats or sidecars
+FORMAT_VERSION = 3  # 2: keyed on content (tasks, files), not on counts; 3: not on stats or sidecars, on weights
 # Files of the dataset that no stored feature is computed from (module docstring).
 NOT_ENCODED = ("meta/stats.json", f"meta/{SIDECAR_GLOB}")
 CHUNK_FRAMES = 1024
@@ -146,6 +147,8 @@ class HumanFeatureStore:
             "image_encoder": image_encoder_spec,
             "image_encoder_size": image_encoder.image_size,
             "text_encoder": text_encoder_spec,
+            # the weights themselves: a spec names a directory or a package, whose content may change
+            "encoder_weights": [_weights_digest(image_encoder), _weights_digest(text_encoder)],
             "content": _content_digest(Path(dataset.root), _task_strings(dataset)),
             "encoder_dtype": str(image_encoder.compute_dtype),  # bf16 features differ from fp32 ones
         }
@@ -165,6 +168,15 @@ class HumanFeatureStore:
         return cls(final)
 
 
+def _weights_digest(module) -> str:
+    """sha1 of a module's parameters and buffers (names, dtypes, shapes, bytes): which weights encoded the features."""
+    digest = hashlib.sha1()
+    for name, tensor in sorted(module.state_dict().items()):
+        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
+        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
+    return digest.hexdigest()
+
+
 def _content_digest(root: Path, tasks: list[str]) -> str:
     """A hash of the task strings and of the stamps of the files the features come from (module docstring)."""
     return hashlib.sha1(json.dumps([tasks, dataset_digest(root, ignore=NOT_ENCODED)]).encode()).hexdigest()
@@ -173,10 +185,11 @@ def _content_digest(root: Path, tasks: list[str]) -> str:
 def _remove_superseded(base: Path, spec: dict, keep: Path) -> None:
     """Delete the complete stores of this dataset and these encoders made from other content.
 
-    Only directories whose ``spec.json`` differs from ``spec`` in ``content`` or ``format_version``
-    alone: stores of other encoders may still be used by other configs, and anything else is not ours.
+    Only directories whose ``spec.json`` differs from ``spec`` in ``content``, ``format_version`` or
+    ``encoder_weights`` alone (the weights a spec named before it was overwritten): stores of other
+    encoders may still be used by other configs, and anything else is not ours.
     """
-    superseding = ("content", "format_version")
+    superseding = ("content", "format_version", "encoder_weights")
     same_key = {k: v for k, v in spec.items() if k not in superseding}
     for directory in base.iterdir():
         if directory == keep or directory.name.startswith(".") or not directory.is_dir():
