@@ -8,7 +8,8 @@ For each job (``arvrm-collect-metaworld``, ``arvrm-convert-human`` with ``--work
    only imports);
 2. each of ``--trials`` trials starts the script on a fresh output, sends its main process a
    signal (SIGKILL or SIGTERM, alternately: the OOM killer's and Slurm's) at a uniform random
-   moment in [0, 1.1 W] after its work directory appears, checks that every process it started
+   moment in [0, 1.1 W] after its work directory appears (for the experiment, [0, 1.1 W x the
+   share of its cells not yet written]), checks that every process it started
    (forkserver, resource tracker, workers, lerobot-train, lerobot-eval) ends with it, records where
    the job was (starting, k units journaled, building, training, evaluating, finished), and
    repeats with a new random moment up to ``--kills`` times; then one run without a kill finishes
@@ -326,7 +327,9 @@ def run_job(name: str, trials: int, kills: int, rng: random.Random, base: Path) 
                 events.append(_self_kill_at_cell_write(job["command"](out), job, out, log, rng.randint(1, left)))
             else:
                 sig = signal.SIGKILL if (trial + k) % 2 == 0 else signal.SIGTERM
-                events.append(_run_and_kill(job["command"](out), rng.uniform(0, 1.1 * duration), sig, job, out, log))
+                # a resumed experiment has only its unwritten cells' work left: draw the moment within that
+                share = left / job["cells"] if "cells" in job else 1.0
+                events.append(_run_and_kill(job["command"](out), rng.uniform(0, 1.1 * duration * share), sig, job, out, log))
             if not events[-1]["killed"]:
                 break
         rc, _ = _run(job["command"](out), log, job, out)
@@ -403,6 +406,7 @@ def run_experiment_driver(argv: list[str]) -> int:
         writes += 1
         if writes == kill_at:
             tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+            tmp.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(obj)[:100])  # what a kill mid-write leaves
             os.kill(os.getpid(), signal.SIGKILL)
         resumable.atomic_write_json(path, obj)

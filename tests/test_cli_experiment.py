@@ -5,6 +5,8 @@ import json
 import pytest
 from cli import run_cli
 
+from lerobot_arvrm.experiment import Trained
+
 pytestmark = pytest.mark.slow
 
 TINY = {
@@ -29,10 +31,8 @@ def test_a_run_of_another_budget_on_the_same_out_trains_again_and_a_finished_tab
     assert two["settings"]["steps"] == 2 and two["checkpoint"] != four["checkpoint"]
     recipes = {json.loads(p.read_text())["steps"]: p for p in (tmp_path / "out" / "train").glob("*.recipe.json")}
     assert sorted(recipes) == [2, 4]
-    weights = recipes[2].with_name(recipes[2].name.removesuffix(".recipe.json")) / "checkpoints/last/pretrained_model/model.safetensors"
-    import hashlib
-
-    assert hashlib.sha1(weights.read_bytes()).hexdigest() == two["checkpoint"]  # the 2-step training was evaluated
+    two_steps = recipes[2].with_name(recipes[2].name.removesuffix(".recipe.json")) / "checkpoints/last/pretrained_model"
+    assert Trained.of(two_steps).digest == two["checkpoint"]  # the 2-step training was evaluated
     again = run_cli("arvrm-experiment", *common, f"--results={tmp_path / 'four'}")
     assert "lerobot-train" not in again and "lerobot-eval" not in again and "cell done" not in again
     assert json.loads((tmp_path / "four" / cell).read_text()) == four
