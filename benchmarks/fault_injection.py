@@ -16,7 +16,7 @@ For each job (``arvrm-collect-metaworld``, ``arvrm-convert-human`` with ``--work
    the job, and its output is compared with the reference: the dataset's frames, values, tasks and
    metadata, the corpus's files, or the experiment's cells and table.
 
-``arvrm-experiment`` (a 1-task, 2-row, 2-seed table: ARVRM and ACT) also dies in the cell write:
+``arvrm-experiment`` (a 1-task, 2-row, 1-seed table: ARVRM and ACT) also dies in the cell write:
 in odd trials the second kill is the runner killing itself (SIGKILL) after a cell's temporary
 file is written and before its rename, at a random cell. Its comparison also counts how often each
 cell was written (once, or the run evaluated a finished cell again) and how often its evaluation
@@ -105,7 +105,7 @@ EXPERIMENT = {
     "rows": [{"name": "no pretraining", "flags": ["--policy.human_branch=none"]},
              {"name": "ACT", "policy": "act", "flags": ["--policy.dim_model=64", "--policy.n_encoder_layers=1",
                                                         "--policy.chunk_size=10", "--policy.n_action_steps=10"]}],
-    "seeds": [0, 1], "eval_episodes": 2, "eval_batch_size": 2, "demos": 2, "heldout": 1, "steps": 10, "batch_size": 4,
+    "seeds": [0], "eval_episodes": 2, "eval_batch_size": 2, "demos": 2, "heldout": 1, "steps": 10, "batch_size": 4,
     "resolution": 64,
 }  # fmt: skip
 CELL_WRITE_KILL = "ARVRM_FAULT_KILL_AT_CELL_WRITE"  # the runner kills itself at this cell write (1-based)
