@@ -60,11 +60,7 @@ def _checkpoint_trained_on(tmp_path: Path, fingerprint: dict | None) -> Path:
 
 @pytest.fixture
 def lerobot_eval_commands(monkeypatch):
-    import hashlib
     import json
-
-    import safetensors.torch
-    import torch
 
     from lerobot_arvrm import pipeline
 
