@@ -59,6 +59,13 @@ def load_safetensors(path: Path | str) -> dict[str, Tensor]:
         raise _damaged(path, err) from None
 
 
+def check_state_files(directory: Path) -> None:
+    """Every ``*.safetensors`` of a checkpoint directory (the weights and the processors' statistics)
+    has a header covering its whole file; else :class:`DamagedCheckpointError` naming the first that does not."""
+    for state_file in sorted(Path(directory).glob("*.safetensors")):
+        safetensors_keys(state_file)
+
+
 def check_checkpoint_files(directory: Path) -> None:
     """Named errors for a local checkpoint whose config.json, weights or normaliser statistics are
     unusable, before anything is built from it."""
@@ -72,8 +79,7 @@ def check_checkpoint_files(directory: Path) -> None:
             f"{config_file} is not valid JSON ({err}); the file is truncated or was edited. Copy it again from "
             "the training run's checkpoint (checkpoints/<step>/pretrained_model/config.json)."
         ) from None
-    for state_file in sorted(directory.glob("*.safetensors")):  # the weights and the processors' statistics
-        safetensors_keys(state_file)
+    check_state_files(directory)
     stats_files = sorted(directory.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
     if stats_files:
         config = ARVRMConfig.from_pretrained(directory)

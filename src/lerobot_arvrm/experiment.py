@@ -252,10 +252,10 @@ def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, path: Pat
             f"cell file {path} holds the cell {cell['row']!r}/seed{cell['seed']}/{cell['task']}, not "
             f"{row.name!r}/seed{seed}/{task}: it was moved or copied there; put it back or delete it."
         )
-    if cell["settings"] != cell_settings(cfg, row):
+    if cell["settings"] != (settings := cell_settings(cfg, row)):
         raise ExperimentError(
             f"cell file {path} was made with other settings than this run's "
-            f"({fingerprint_diff(cell['settings'], cell_settings(cfg, row))}); use another --results directory, "
+            f"({fingerprint_diff(cell['settings'], settings)}); use another --results directory, "
             "or delete the cell files to rerun them."
         )
     if len(cell["successes"]) != cfg.eval_episodes:

@@ -189,14 +189,12 @@ def _check_recipe(train_dir: Path, recipe: dict) -> None:
 
 def _damaged_checkpoint(pretrained: Path) -> str | None:
     """What is wrong with a saved checkpoint's weight and statistics files (``None``: readable)."""
-    from .checkpoint import DamagedCheckpointError, safetensors_keys
+    from .checkpoint import DamagedCheckpointError, check_state_files
 
-    files = sorted(pretrained.glob("*.safetensors"))
-    if not files:
+    if not any(pretrained.glob("*.safetensors")):
         return f"{pretrained} has no .safetensors file"
     try:
-        for path in files:
-            safetensors_keys(path)
+        check_state_files(pretrained)
     except DamagedCheckpointError as err:
         return f"{err.path} is truncated or damaged"
     return None
