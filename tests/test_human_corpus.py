@@ -232,3 +232,52 @@ def test_a_corpus_of_the_previous_layout_is_refused_then_rebuilt_with_overwrite(
         make_corpus(_config(root))
     result = make_corpus(_config(root, overwrite=True))
     assert result.videos == 2 and (root / ".arvrm-corpus" / "info.json").is_file()
+
+
+def test_the_metadata_names_each_narrated_action_and_its_moments(corpus):
+    from lerobot_arvrm.human.corpus import action_at, corpus_actions
+
+    specs, actions = _specs(), corpus_actions(corpus)
+    clips, _ = read_ego4d(corpus)
+    for clip in clips:
+        spec, index = specs[clip.video_path.stem], int(clip.clip_id.rsplit("_", 1)[1])
+        t_start, t_contact, t_release, t_end = spec.timeline[index]
+        action, progress = action_at(actions[spec.video_uid], clip.start_sec + clip.duration_sec / 2)
+        assert (action["performs"], action["name"]) == (spec.actions[index].performs, spec.actions[index].name)
+        assert 0 < progress < 1.5
+        # (the metadata rounds the moments to 0.1 ms)
+        assert action_at(actions[spec.video_uid], t_start + 1e-3)[1] == pytest.approx(0, abs=2e-3)
+        assert action_at(actions[spec.video_uid], t_release)[1] == pytest.approx(1, abs=2e-3)
+    # push alternates pushing and pulling back: two actions, each named for itself
+    push = next(s for s in specs.values() if s.task == "push")
+    assert [a["performs"] for a in actions[push.video_uid]] == ["push", "push-back", "push"]
+    assert action_at(actions[push.video_uid], push.timeline[0][3] + 0.01) is None  # between actions
+
+
+def test_plate_slide_moves_the_plate_into_its_cabinet_under_the_hand():
+    spec = draw_video_spec("plate-slide", 0, SEED, num_actions=2, acting="right", idle_hand="away")
+    assert [a.performs for a in spec.actions] == ["plate-slide", "plate-slide-back"]
+    assert all("into" in t for t in spec.actions[0].texts) and all("out" in t for t in spec.actions[1].texts)
+    renderer = VideoRenderer(spec, 96, 96)
+    cabinet = renderer.model.body("plate_cabinet").pos
+    slide = spec.actions[0]
+    _, t_contact, t_release, _ = spec.timeline[0]
+    tips = [8, 12]  # the "relaxed" grip's fingertips
+    right = renderer._sites[RIGHT]
+    for t in np.linspace(t_contact, t_release, 5):
+        renderer.pose(t)
+        plate = renderer.data.body("plate").xpos.copy()
+        grip = renderer.data.site_xpos[right[tips]].mean(0)
+        assert np.linalg.norm(grip - (plate + slide.contact)) < 0.02, t
+    assert abs(plate[1] - cabinet[1]) < 0.03 and abs(plate[0] - cabinet[0]) < 0.05  # inside at the release
+    renderer.pose(spec.timeline[0][0])
+    assert renderer.data.body("plate").xpos[1] < cabinet[1] - 0.15  # out in front at the start
+    renderer.close()
+
+
+def test_a_corpus_without_action_ground_truth_is_named(tmp_path):
+    from lerobot_arvrm.human.corpus import corpus_actions
+
+    (tmp_path / "ego4d.json").write_text(json.dumps({"videos": [{"video_uid": "a", "arvrm_corpus": {"task": "push"}}]}))
+    with pytest.raises(CorpusError, match=r"ego4d.json: no action ground truth .*make the corpus again"):
+        corpus_actions(tmp_path)

@@ -8,7 +8,7 @@
 Importing this package imports NumPy only; MuJoCo and PyAV are imported when rendering.
 """
 
-from .generate import CorpusConfig, CorpusError, CorpusResult, make_corpus
+from .generate import CorpusConfig, CorpusError, CorpusResult, action_at, corpus_actions, make_corpus
 from .render import FrameTruth, VideoRenderer
 from .scenes import MT10_TASKS, TASKS, VideoSpec, draw_video_spec, is_dropped_narration
 
@@ -21,6 +21,8 @@ __all__ = [
     "FrameTruth",
     "VideoRenderer",
     "VideoSpec",
+    "action_at",
+    "corpus_actions",
     "draw_video_spec",
     "is_dropped_narration",
     "make_corpus",

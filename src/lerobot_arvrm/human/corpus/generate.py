@@ -15,7 +15,10 @@ Layout under ``--root``::
                                    "video_metadata": {"fps", "num_frames", "video_duration_sec",
                                    "display_resolution_width", "display_resolution_height",
                                    "video_codec"}, "arvrm_corpus": {"task", "variant", "acting",
-                                   "idle_hand"}}, ...]}
+                                   "idle_hand", "actions": [{"performs", "name", "start_sec",
+                                   "contact_sec", "release_sec", "end_sec"}, ...]}}, ...]}: the
+                                   ground truth of each narrated action (``performs``: the
+                                   Meta-World task its motion is; :func:`action_at`)
     v2/full_scale/<video_uid>.mp4  H.264 (yuv420p, CRF 18), ``--fps``, ``--resolution``
     ground_truth/<video_uid>.npz   per video frame i (time i / fps):
                                      keypoints float32 (N, 2, 21, 3)  canonical coordinates
@@ -48,6 +51,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import io
+import json
 import multiprocessing
 import os
 import sys
@@ -72,22 +76,27 @@ from .scenes import (
 )
 
 __all__ = [
+    "ACTION_PHASES",
     "CorpusConfig",
     "CorpusError",
     "CorpusJob",
     "CorpusResult",
+    "action_at",
+    "corpus_actions",
     "main",
     "make_corpus",
     "parse_resolution",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: ego4d.json records each action's ground truth (arvrm_corpus.actions)
 NARRATION_FILE = "v2/annotations/narration.json"
 METADATA_FILE = "ego4d.json"
 VIDEOS_DIR = "v2/full_scale"
 GROUND_TRUTH_DIR = "ground_truth"
 INFO_FILE = ".arvrm-corpus/info.json"
 VIDEO_CRF = 18  # visually lossless for these flat-shaded scenes, ~0.5 MB per 10 s at 256x256
+# The moments of an action that ego4d.json records (``<phase>_sec``), ``VideoSpec.timeline``'s order.
+ACTION_PHASES = ("start", "contact", "release", "end")
 
 
 class CorpusError(JobError):
@@ -280,8 +289,48 @@ def _metadata(spec: VideoSpec, width: int, height: int, fps: float) -> dict:
             "variant": spec.variant,
             "acting": spec.acting,
             "idle_hand": spec.idle_hand,
+            "actions": [
+                {
+                    "performs": action.performs,
+                    "name": action.name,
+                    **{f"{phase}_sec": round(t, 4) for phase, t in zip(ACTION_PHASES, times, strict=True)},
+                }
+                for action, times in zip(spec.actions, spec.timeline, strict=True)
+            ],
         },
     }
+
+
+def corpus_actions(root: Path | str) -> dict[str, list[dict]]:
+    """Each video's narrated actions (``arvrm_corpus.actions`` of ``ego4d.json``), by video uid.
+
+    Raises:
+        CorpusError: ``root`` is not a corpus of this generator, or one written before the
+            actions were recorded.
+    """
+    path = Path(root) / METADATA_FILE
+    try:
+        videos = json.loads(path.read_text())["videos"]
+        return {v["video_uid"]: v["arvrm_corpus"]["actions"] for v in videos}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise CorpusError(
+            f"{path}: no action ground truth ({type(err).__name__}: {err}); it is read from a corpus made by "
+            "arvrm-make-human-corpus (format 2 or later): make the corpus again with it."
+        ) from None
+
+
+def action_at(actions: list[dict], t: float) -> tuple[dict, float] | None:
+    """The action on screen at time ``t`` (seconds) of a video whose ``corpus_actions`` are
+    ``actions``, and how far the hand is through it: 0 when it sets off toward the part, 1 when it
+    lets go (release), above 1 while it retreats. None between actions.
+
+    The scale matches a Meta-World expert episode's normalised progress (frame / last frame): the
+    robot too sets off at 0 and reaches the task's success near 1.
+    """
+    for action in actions:
+        if action["start_sec"] <= t <= action["end_sec"]:
+            return action, (t - action["start_sec"]) / (action["release_sec"] - action["start_sec"])
+    return None
 
 
 # ---------------------------------------------------------------------------------------------

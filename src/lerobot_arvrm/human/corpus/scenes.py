@@ -19,8 +19,11 @@ object stay exactly in contact and every frame is a pure function of time.
 
 Tasks follow Meta-World MT10 (``reach``, ``push``, ``pick-place``, ``door-open``,
 ``drawer-open``, ``drawer-close``, ``button-press-topdown``, ``peg-insert-side``,
-``window-open``, ``window-close``) plus ``dial-turn``. A task's video alternates its action
-with the action that undoes it (open, close, open, ...), each narrated with its own words.
+``window-open``, ``window-close``) plus ``dial-turn`` and ``plate-slide``. A task's video
+alternates its action with the action that undoes it (open, close, open, ...), each narrated with
+its own words; each action records the Meta-World task its motion performs (``Action.performs``:
+a drawer video's closing performs ``drawer-close``), which the corpus's metadata keeps as ground
+truth.
 What varies per video (from the seed): which hand acts and whether the other one rests in view
 or stays out of it, object colours and positions, table and wall looks, lighting, skin tone,
 sleeves, camera height and field of view, head motion, timing and the narration's words.
@@ -64,8 +67,9 @@ MT10_TASKS = (
     "window-open",
     "window-close",
 )
-#: Every task the generator knows: MT10 plus dial-turn (Meta-World MT50).
-TASKS = (*MT10_TASKS, "dial-turn")
+#: Every task the generator knows: MT10 plus dial-turn and plate-slide (Meta-World MT50). New
+#: tasks go at the end: a video's seed stream and its dropped narrations depend on the index.
+TASKS = (*MT10_TASKS, "dial-turn", "plate-slide")
 ACTIONS_PER_VIDEO = 3
 
 # Object colours narrations name ("the red cube"). Nothing orange/brown: those hues are skin's.
@@ -213,6 +217,9 @@ class Action:
 
     Attributes:
         name: what happens ("open", "place", ...), for logs and tests.
+        performs: the Meta-World task (MT50 name, no ``-v3``) whose motion this is: a drawer video's
+            "close" performs ``drawer-close`` whichever task the video is of. The corpus records it
+            per action, so retrieval can be scored at the level of the action, not only the scene.
         part: the body the hand holds; its frame carries the hand while the joint moves.
         joint: the joint the action moves, or None (the hand only touches the part).
         path: keyframes ``((s, value), ...)`` of the joint over the manipulation, ``s`` from 0
@@ -230,6 +237,7 @@ class Action:
     """
 
     name: str
+    performs: str
     part: str
     joint: str | None
     path: tuple
@@ -364,6 +372,7 @@ def _build_pick_place(rng, s, n, start_open):
     }
     place = Action(
         name="place",
+        performs="pick-place",
         path=((0.0, cube), (0.3, cube + lift), (0.75, goal + lift), (1.0, goal)),
         texts=(
             f"picks up the {colour} {noun}",
@@ -375,6 +384,7 @@ def _build_pick_place(rng, s, n, start_open):
     )
     put_back = Action(
         name="put_back",
+        performs="pick-place",
         path=((0.0, goal), (0.25, goal + lift), (0.7, cube + lift), (1.0, cube)),
         texts=(
             f"moves the {colour} {noun} back",
@@ -400,6 +410,7 @@ def _build_push(rng, s, n, start_open):
     ]
     push = Action(
         name="push",
+        performs="push",
         part="puck",
         joint="puck",
         path=((0.0, puck), (1.0, far)),
@@ -419,6 +430,7 @@ def _build_push(rng, s, n, start_open):
     )
     pull = Action(
         name="pull_back",
+        performs="push-back",
         part="puck",
         joint="puck",
         path=((0.0, far), (1.0, puck)),
@@ -449,6 +461,7 @@ def _build_reach(rng, s, n, start_open):
         actions.append(
             Action(
                 name=f"reach{i}",
+                performs="reach",
                 part=f"ball{i}",
                 joint=None,
                 path=(),
@@ -535,6 +548,7 @@ def _build_drawer(rng, s, n, start_open):
     travel = 0.13
     open_ = Action(
         name="open",
+        performs="drawer-open",
         part="drawer",
         joint="drawer",
         path=((0.0, 0.0), (1.0, travel)),
@@ -554,6 +568,7 @@ def _build_drawer(rng, s, n, start_open):
     )
     close = Action(
         name="close",
+        performs="drawer-close",
         part="drawer",
         joint="drawer",
         path=((0.0, travel), (1.0, 0.0)),
@@ -617,6 +632,7 @@ def _build_door(rng, s, n, start_open):
     }
     open_ = Action(
         name="open",
+        performs="door-open",
         path=((0.0, 0.0), (1.0, angle)),
         texts=(
             "opens the cabinet door",
@@ -628,6 +644,7 @@ def _build_door(rng, s, n, start_open):
     )
     close = Action(
         name="close",
+        performs="door-close",
         path=((0.0, angle), (1.0, 0.0)),
         texts=("closes the cabinet door", "shuts the door", "pushes the door closed"),
         **common,
@@ -652,6 +669,7 @@ def _build_button(rng, s, n, start_open):
     ]
     press = Action(
         name="press",
+        performs="button-press-topdown",
         part="button",
         joint="button",
         path=((0.0, 0.0), (0.4, 0.01), (0.7, 0.01), (1.0, 0.0)),
@@ -707,6 +725,7 @@ def _build_dial(rng, s, n, start_open):
     }
     turn = Action(
         name="turn",
+        performs="dial-turn",
         path=((0.0, 0.0), (1.0, angle)),
         texts=(
             f"turns the {noun}",
@@ -719,6 +738,7 @@ def _build_dial(rng, s, n, start_open):
     )
     back = Action(
         name="turn_back",
+        performs="dial-turn",
         path=((0.0, angle), (1.0, 0.0)),
         texts=(f"turns the {noun} back", f"rotates the {colour} {noun} back"),
         **common,
@@ -772,6 +792,7 @@ def _build_peg(rng, s, n, start_open):
     }
     insert = Action(
         name="insert",
+        performs="peg-insert-side",
         path=((0.0, peg), (0.25, lifted), (0.65, aligned), (1.0, inserted)),
         texts=(
             "inserts the peg into the hole",
@@ -783,6 +804,7 @@ def _build_peg(rng, s, n, start_open):
     )
     remove = Action(
         name="remove",
+        performs="peg-unplug-side",
         path=((0.0, inserted), (0.35, aligned), (0.75, lifted), (1.0, peg)),
         texts=(
             "pulls the peg out of the block",
@@ -859,18 +881,81 @@ def _build_window(rng, s, n, start_open):
     }
     open_ = Action(
         name="open",
+        performs="window-open",
         path=((0.0, 0.0), (1.0, travel)),
         texts=("opens the window", "slides the window open", "pushes the window open"),
         **common,
     )
     close = Action(
         name="close",
+        performs="window-close",
         path=((0.0, travel), (1.0, 0.0)),
         texts=("closes the window", "slides the window shut", "slides the window closed"),
         **common,
     )
     first, second = (close, open_) if start_open else (open_, close)
     return assets, bodies, {"pane": travel if start_open else 0.0}, _cycle(first, second, n)
+
+
+def _build_plate_slide(rng, s, n, start_open):
+    (colour,) = _colours(rng, 1)
+    noun = _pick(rng, ("plate", "dish"))
+    # A low open-front cabinet on the table; the plate slides along the table into it.
+    w, d, h = 0.20, 0.14, 0.10
+    base = np.array([s * 0.04 + _jitter(rng, 0.03), 0.21 + _jitter(rng, 0.02), 0.0])
+    plate = np.array([base[0] + _jitter(rng, 0.02), -0.02 + _jitter(rng, 0.02), 0.006])
+    inside = np.array([base[0], base[1] - 0.01, 0.006 + 0.006])  # on the cabinet's bottom slab
+    assets = [
+        _material("cabinet", _pick(rng, FURNITURE_COLOURS), specular=0.15),
+        _material("plate", NAMED_COLOURS[colour], specular=0.4),
+    ]
+    bodies = [
+        f'<body name="plate_cabinet" pos="{_f(base)}">{_cabinet_walls("cabinet", w, d, h)}</body>',
+        (
+            f'<body name="plate" pos="{_f(plate)}"><freejoint name="plate"/>'
+            '<geom type="cylinder" size="0.045 0.006" material="plate"/></body>'
+        ),
+    ]
+    slide_in = Action(
+        name="slide_in",
+        performs="plate-slide",
+        part="plate",
+        joint="plate",
+        path=((0.0, plate), (1.0, inside)),
+        grip="relaxed",
+        contact=(0.0, -0.05, 0.008),
+        approach=(0.0, -0.05, 0.04),
+        pitch=0.05,
+        roll=0.15,
+        heading_gain=0.3,
+        duration_s=1.4,
+        texts=(
+            f"slides the {noun} into the cabinet",
+            f"pushes the {noun} into the cabinet",
+            f"slides the {colour} {noun} into the cabinet",
+            f"pushes the {colour} {noun} into the slot",
+        ),
+    )
+    take_out = Action(
+        name="take_out",
+        performs="plate-slide-back",
+        part="plate",
+        joint="plate",
+        path=((0.0, inside), (1.0, plate)),
+        grip="press",
+        contact=(0.0, 0.0, 0.008),
+        approach=(0.0, -0.06, 0.03),
+        pitch=-0.2,
+        roll=0.15,
+        heading_gain=0.3,
+        duration_s=1.4,
+        texts=(
+            f"takes the {noun} out of the cabinet",
+            f"pulls the {noun} out of the cabinet",
+            f"drags the {colour} {noun} back out",
+        ),
+    )
+    return assets, bodies, {"plate": plate}, _cycle(slide_in, take_out, n)
 
 
 # task -> (builder, starts open)
@@ -886,6 +971,7 @@ _TASK_BUILDERS = {
     "window-open": (_build_window, False),
     "window-close": (_build_window, True),
     "dial-turn": (_build_dial, False),
+    "plate-slide": (_build_plate_slide, False),
 }
 
 
