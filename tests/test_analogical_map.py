@@ -89,8 +89,13 @@ def test_the_analogical_map_recovers_a_planted_sparse_map(tiny_vit_dir, tiny_hum
     torch.manual_seed(0)
     _, l_ar_fixed_m = planted_map_run(ARVRMPolicy(small_config(tiny_vit_dir, **fields)), steps=150, train_m=False)
 
-    column_normalised = learned.abs() / learned.abs().sum(0, keepdim=True)
-    assert column_normalised.argmax(1).tolist() == list(JOINT_OF), column_normalised
+    # Each robot component's largest entry is its planted joint, and m as a whole is m*. (Not the
+    # argmax of column-normalised |m|: a joint no component follows has a column near 0, and
+    # dividing by its sum inflates noise: it failed at 2 of 6 seeds whose m has corr 0.97-0.995 to m*.)
+    assert learned.argmax(1).tolist() == list(JOINT_OF), learned
+    m_star = torch.zeros(S, K)
+    m_star[torch.arange(S), torch.tensor(JOINT_OF)] = 1.0
+    assert torch.corrcoef(torch.stack([learned.flatten(), m_star.flatten()]))[0, 1] > 0.9
     # What the same budget reaches with m held at its start: only m can go below it.
     assert l_ar < 0.5 * l_ar_fixed_m, (l_ar, l_ar_fixed_m)
 

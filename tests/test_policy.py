@@ -78,7 +78,7 @@ def test_a_few_optimizer_steps_lower_the_loss_on_a_fixed_batch(make_policy):
     batch = random_batch(policy.config, batch_size=4)
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     losses = []
-    for _ in range(60):
+    for _ in range(100):  # 60 sufficed at some initialisations only (0.57 of the start at seed 0)
         loss, _ = policy.forward(batch)
         optimizer.zero_grad()
         loss.backward()

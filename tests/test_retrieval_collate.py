@@ -160,3 +160,103 @@ def test_pictures_need_an_ar_checkpoint(make_policy, tmp_path):
     make_policy().save_pretrained(tmp_path / "checkpoint")
     with pytest.raises(SystemExit, match="human_branch='ar'"):
         write_pictures(tmp_path / "checkpoint", tmp_path / "pictures")
+
+
+def test_random_retrieval_ignores_the_query_and_draws_from_its_own_stream(tiny_vit_dir, human_root):
+    """The random-retrieval control: J windows uniform over the retrievable ones, the same for one
+    seed, whatever the instruction and frames, and the global random stream untouched."""
+
+    def random_policy(seed: int) -> ARVRMPolicy:
+        torch.manual_seed(seed)
+        config = small_config(
+            tiny_vit_dir, cameras=("observation.image",), human_branch="ar", human_root=str(human_root),
+            human_repo_id="local/human", allow_untrained_keypoint_modules=True, retrieval_mode="random",
+        )  # fmt: skip
+        return ARVRMPolicy(config).eval()
+
+    policy = random_policy(0)
+    queries = [coloured_window(policy, HUMAN_COLOURS[e], HUMAN_TASKS[e], batch_size=4) for e in range(3)]
+    stream = torch.get_rng_state()
+    drawn = [policy.retrieve_human_windows(q).frame_index for q in queries]
+    assert torch.equal(torch.get_rng_state(), stream)
+    again = random_policy(0)
+    assert all(torch.equal(again.retrieve_human_windows(q).frame_index, d) for q, d in zip(queries, drawn))
+    frames = torch.cat([d.flatten() for d in drawn])
+    # 24 draws over 3 clips: the query's own clip (the similarity search's every pick) is not preferred
+    clips = frames // HUMAN_FRAMES
+    assert len(set(clips.tolist())) == 3
+    own = sum(int((d // HUMAN_FRAMES == e).sum()) for e, d in enumerate(drawn))
+    assert own < len(frames) * 0.7
+    assert not torch.equal(random_policy(1).retrieve_human_windows(queries[0]).frame_index, drawn[0])
+
+
+def test_random_retrieval_needs_a_human_branch(make_policy):
+    with pytest.raises(ValueError, match="retrieval_mode='random' chooses the human windows"):
+        make_policy(retrieval_mode="random")
+
+
+def write_oracle_truth(human_root, corpus_root):
+    """Ground truth for make_human_dataset's 4 episodes: two drawer videos, each cut into a clip of
+    its opening (from 0 s) and one of its closing (from 2 s); 6 frames at 3 fps per clip."""
+    import json
+
+    actions = [
+        {"performs": "drawer-open", "name": "open", "start_sec": 0.0, "contact_sec": 0.5, "release_sec": 1.5, "end_sec": 1.9},
+        {"performs": "drawer-close", "name": "close", "start_sec": 2.0, "contact_sec": 2.5, "release_sec": 3.5, "end_sec": 3.9},
+    ]
+    videos = ["0000-a", "0000-b"]
+    corpus_root.mkdir(parents=True, exist_ok=True)
+    (corpus_root / "ego4d.json").write_text(json.dumps(
+        {"version": "v2", "videos": [{"video_uid": v, "arvrm_corpus": {"task": "drawer-open", "actions": actions}} for v in videos]}
+    ))  # fmt: skip
+    episodes = [
+        {"episode_index": e, "video": f"/corpus/v2/full_scale/{videos[e // 2]}.mp4", "start_sec": 2.0 * (e % 2)}
+        for e in range(4)
+    ]
+    (human_root / "meta" / "arvrm_human.json").write_text(json.dumps({"fps": 3, "episodes": episodes}))
+
+
+def test_oracle_retrieval_returns_the_task_s_action_at_the_robot_s_progress(tiny_vit_dir, tmp_path):
+    from types import SimpleNamespace
+
+    from lerobot_arvrm.envs.paraphrases import training_instruction
+    from lerobot_arvrm.retrieval.oracle import OracleError
+
+    human_root, corpus_root = tmp_path / "human", tmp_path / "corpus"
+    make_human_dataset(human_root, episodes=4, frames=HUMAN_FRAMES)
+    write_oracle_truth(human_root, corpus_root)
+    config = small_config(
+        tiny_vit_dir, cameras=("observation.image",), human_branch="ar", human_root=str(human_root),
+        human_repo_id="local/human", allow_untrained_keypoint_modules=True, retrieval_mode="oracle",
+        oracle_corpus_root=str(corpus_root),
+    )  # fmt: skip
+    robot_meta = SimpleNamespace(episodes={"episode_index": [7, 8], "dataset_from_index": [0, 10], "length": [10, 6]})
+    policy = ARVRMPolicy(config, dataset_meta=robot_meta).eval()
+
+    def windows(task: str, episode: int, frame: int):
+        batch = random_batch(policy.config, batch_size=1)
+        first = robot_meta.episodes["dataset_from_index"][episode - 7]
+        batch.update(task=[training_instruction(task)], episode_index=torch.tensor([episode]), index=torch.tensor([first + frame]))
+        return policy.retrieve_human_windows(batch).frame_index[0]
+
+    # progress 4/9 = 0.44: both opening clips (episodes 0 and 2, rows 0-5 and 12-17), at their
+    # frame 2 (t = 0.67 s, 0.67 / 1.5 = 0.44 of the way to the release)
+    assert sorted(windows("drawer-open-v3", 7, 4).tolist()) == [2, 14]
+    # the closing clips (episodes 1 and 3) at progress 4/5 = 0.8: their frame 4 (t = 3.33 s, 0.89) is the nearest
+    assert sorted(windows("drawer-close-v3", 8, 4).tolist()) == [6 + 4, 18 + 4]
+    with pytest.raises(OracleError, match="no human clip of the corpus shows 'button-press-topdown-v3'"):
+        windows("button-press-topdown-v3", 7, 0)
+    batch = random_batch(policy.config, batch_size=1)
+    batch.update(task=["open the drawer please"], episode_index=torch.tensor([7]), index=torch.tensor([0]))
+    with pytest.raises(OracleError, match="not the training instruction of a Meta-World task"):
+        policy.retrieve_human_windows(batch)
+
+
+def test_oracle_retrieval_needs_its_corpus_and_acts_with_the_state_head(tiny_vit_dir, human_root, tmp_path):
+    fields = dict(human_branch="ar", human_root=str(human_root), allow_untrained_keypoint_modules=True)
+    with pytest.raises(ValueError, match="pass --policy.oracle_corpus_root"):
+        small_config(tiny_vit_dir, retrieval_mode="oracle", **fields)
+    with pytest.raises(ValueError, match="oracle retrieval is a training control"):
+        small_config(tiny_vit_dir, retrieval_mode="oracle", oracle_corpus_root=str(tmp_path), inference_head="ar", **fields)
+    with pytest.raises(FileNotFoundError, match="no ego4d.json there"):
+        ARVRMPolicy(small_config(tiny_vit_dir, retrieval_mode="oracle", oracle_corpus_root=str(tmp_path), **fields))

@@ -254,3 +254,161 @@ def test_repeated_retrieved_windows_give_what_running_every_copy_gives(tiny_vit_
     for name, grad in grads_shared.items():
         torch.testing.assert_close(grad, grads_apart[name], rtol=1e-4, atol=1e-5, msg=name)
     assert not torch.allclose(out_shared[2, 0], out_shared[0, 0])  # distinct windows stay distinct
+
+
+# ---------------------------------------------------------------------------------------------
+# seeds that pair: one training seed gives every row the same start and the same random draws
+
+PAIRED_FIELDS = dict(dropout=0.1, random_shift_ratio=0.05, optimizer_lr=1e-2)
+
+
+def row_policy(tiny_vit_dir, stage1_dir, human_root, branch: str, seed: int = 3, **overrides) -> ARVRMPolicy:
+    """The policy a row of the ladder builds at one training seed (lerobot-train seeds first)."""
+    torch.manual_seed(seed)
+    stage1 = {} if branch == "scratch" else dict(stage1_checkpoint=str(stage1_dir))
+    human = dict(human_root=str(human_root)) if branch in ("ar", "replay") else {}
+    fields = dict(human_branch="none" if branch in ("scratch", "none") else branch, **stage1, **human, **PAIRED_FIELDS)
+    return ARVRMPolicy(small_config(tiny_vit_dir, **{**fields, **overrides}))
+
+
+def robot_weights(policy: ARVRMPolicy) -> dict[str, torch.Tensor]:
+    """The shared modules and the state head (every parameter but the keypoint modules and the
+    analogical map)."""
+    return {
+        name: p.detach().clone()
+        for name, p in policy.model.named_parameters()
+        if policy.model.parameter_group(name) != "keypoint" and not name.startswith("analogy.")
+    }
+
+
+def assert_same_weights(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    differ = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not differ, differ
+
+
+def test_building_a_policy_draws_nothing_from_the_global_random_stream(tiny_vit_dir, stage1_dir, tiny_human_root):
+    for branch in ("scratch", "none", "replay", "ar"):
+        torch.manual_seed(3)
+        before = torch.get_rng_state()
+        row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, branch)
+        assert torch.equal(torch.get_rng_state(), before), branch
+
+
+def test_rows_of_one_seed_start_stage_two_from_the_same_weights(tiny_vit_dir, stage1_dir, tiny_human_root):
+    pretrained = robot_weights(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "none"))
+    for branch in ("replay", "ar"):
+        assert_same_weights(robot_weights(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, branch)), pretrained)
+    # No pretraining has no keypoint modules built before its state head, and the same state head.
+    scratch = robot_weights(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "scratch"))
+    for name in ("embed_arm_state.weight", "embed_state.weight", "heads.state.node_embed", "heads.state.out.weight"):
+        assert torch.equal(scratch[name], pretrained[name]), name
+    assert not torch.equal(scratch["transformer.blocks.0.attn.qkv.weight"], pretrained["transformer.blocks.0.attn.qkv.weight"])
+    # Another seed starts elsewhere.
+    other = robot_weights(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "none", seed=4))
+    assert not torch.equal(other["heads.state.out.weight"], pretrained["heads.state.out.weight"])
+
+
+def train_steps(policy: ARVRMPolicy, steps: int = 3) -> dict[str, torch.Tensor]:
+    """``steps`` AdamW steps on fixed batches (their human windows attached), with dropout and
+    random shifts on; the robot weights after them."""
+    policy.train()
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    for step in range(steps):
+        loss, _ = policy.forward(with_human_windows(policy, batch_size=2, seed=step))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return robot_weights(policy)
+
+
+def test_a_row_trained_twice_at_one_seed_gives_the_same_weights(tiny_vit_dir, stage1_dir, tiny_human_root):
+    first = train_steps(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar"))
+    assert_same_weights(train_steps(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar")), first)
+
+
+def test_ar_at_beta_zero_trains_exactly_what_pretraining_only_trains(tiny_vit_dir, stage1_dir, tiny_human_root):
+    """The null control: L_AR weighted 0 keeps the analogical branch's modules, retrieval and human
+    windows (their dropout included) and changes nothing else, so its robot weights, and the global
+    random stream its later steps draw from, are those of pretraining only."""
+    pretrained_only = row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "none")
+    expected = train_steps(pretrained_only)
+    expected_stream = torch.get_rng_state()
+    null = row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar", ar_loss_weight=0.0)
+    assert_same_weights(train_steps(null), expected)
+    assert torch.equal(torch.get_rng_state(), expected_stream)
+    # ... while beta = 1 trains other weights from the same start.
+    full = train_steps(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar"))
+    assert not torch.equal(full["transformer.blocks.0.attn.qkv.weight"], expected["transformer.blocks.0.attn.qkv.weight"])
+
+
+# ---------------------------------------------------------------------------------------------
+# the controls of the analogical branch: where L_AR's gradient stops, its learning rate
+
+
+def gradients(policy: ARVRMPolicy) -> dict[str, torch.Tensor]:
+    """Every trainable parameter's gradient of one training loss on a fixed batch (zeros where
+    the loss does not reach it)."""
+    policy.train()
+    torch.manual_seed(5)  # the same robot dropout masks and shifts for every policy compared
+    policy.zero_grad()
+    loss, _ = policy.forward(with_human_windows(policy, batch_size=2, seed=0))
+    loss.backward()
+    return {n: (p.grad if p.grad is not None else torch.zeros_like(p)).clone() for n, p in policy.model.named_parameters() if p.requires_grad}
+
+
+def ar_gradients(tiny_vit_dir, stage1_dir, human_root, **overrides) -> dict[str, torch.Tensor]:
+    return gradients(row_policy(tiny_vit_dir, stage1_dir, human_root, "ar", **overrides))
+
+
+def differing(a: dict, b: dict, prefixes: tuple[str, ...]) -> list[str]:
+    return [n for n in a if n.startswith(prefixes) and not torch.allclose(a[n], b[n], atol=1e-7, rtol=0)]
+
+
+ROBOT_PATH = ("heads.state.", "embed_arm_state.", "embed_gripper_state.", "embed_state.", "action_query")
+SHARED = ("transformer.", "embed_img.0.", "embed_patch.0.", "resampler.", "embed_lang.")
+
+
+def test_l_ar_stopped_at_both_ends_trains_the_map_alone(tiny_vit_dir, stage1_dir, tiny_human_root):
+    null = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_loss_weight=0.0)
+    full = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root)
+    both = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_stop_gradient="both")
+    assert differing(full, null, ROBOT_PATH + SHARED)  # without a stop, L_AR reaches them
+    assert not differing(both, null, tuple(n for n in both if not n.startswith("analogy.")))
+    assert all(both[n].abs().sum() > 0 for n in ("analogy.m", "analogy.alpha", "analogy.readout.weight"))
+
+
+def test_l_ar_stopped_at_f_s_reaches_the_shared_modules_through_the_human_windows_only(tiny_vit_dir, stage1_dir, tiny_human_root):
+    null = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_loss_weight=0.0)
+    stopped = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_stop_gradient="state_nodes")
+    assert not differing(stopped, null, ROBOT_PATH)
+    assert differing(stopped, null, ("transformer.",))
+
+
+def test_l_ar_stopped_at_the_human_windows_leaves_what_only_they_reach(tiny_vit_dir, stage1_dir, tiny_human_root):
+    # With trainable keypoint modules, the keypoint encoder is reached by the human windows alone.
+    fields = dict(freeze_keypoint_modules=False)
+    full = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, **fields)
+    stopped = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_stop_gradient="human_windows", **fields)
+    encoder = [n for n in full if n.startswith("keypoint_encoder.")]
+    assert any(full[n].abs().sum() > 0 for n in encoder)
+    assert all(stopped[n].abs().sum() == 0 for n in encoder)
+    assert stopped["heads.keypoint.node_embed"].abs().sum() > 0  # the head reads the detached outputs
+    assert differing(stopped, full, ("transformer.",))
+
+
+def test_the_analogy_learning_rate_applies_to_the_map_alone(tiny_vit_dir, stage1_dir, tiny_human_root):
+    policy = row_policy(
+        tiny_vit_dir, stage1_dir, tiny_human_root, "ar", new_module_lr_multiplier=1.0, analogy_lr_multiplier=10.0
+    )
+    lr_of = {id(p): group["lr"] for group in policy.get_optim_params() for p in group["params"]}
+    base = policy.config.peak_lr
+    for name, param in policy.model.named_parameters():
+        if param.requires_grad:
+            assert lr_of[id(param)] == pytest.approx(base * (10.0 if name.startswith("analogy.") else 1.0)), name
+
+
+@pytest.mark.parametrize("field", [dict(ar_stop_gradient="both"), dict(analogy_lr_multiplier=3.0)])
+def test_analogy_controls_without_the_analogical_branch_are_refused(tiny_vit_dir, stage1_dir, tiny_human_root, field):
+    with pytest.raises(ValueError, match="only act on the analogical branch"):
+        row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "replay", **field)

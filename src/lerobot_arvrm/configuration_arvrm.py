@@ -24,6 +24,8 @@ STAGES = ("pretrain", "finetune")
 HUMAN_BRANCHES = ("auto", "none", "replay", "ar")
 INFERENCE_HEADS = ("state", "ar", "mean")
 AR_LOSS_STEPS = ("all", "last")
+AR_STOP_GRADIENTS = ("none", "state_nodes", "human_windows", "both")
+RETRIEVAL_MODES = ("similarity", "random", "oracle")
 
 @PreTrainedConfig.register_subclass("arvrm")
 @dataclass
@@ -198,8 +200,28 @@ class ARVRMConfig(PreTrainedConfig):
     # while a human window at 3 fps holds a motion (47% of the keypoint variance), so "all" pairs
     # a constant target with a moving hand (benchmarks/results/retrieval_precision.md).
     ar_loss_steps: str = "last"
-    # beta in L_finetune = L_state + beta * L_AR (not given by the paper).
+    # beta in L_finetune = L_state + beta * L_AR (not given by the paper). 0 is the null control:
+    # every module, random draw and retrieval of the full method, and the weights pretraining
+    # only trains (tests/test_stages.py).
     ar_loss_weight: float = 1.0
+    # Where L_AR's gradient stops (a control; the paper does not say). "none": L_AR trains m,
+    # alpha and the AR readout, and through the state head's node features f_s the state head
+    # and the whole robot path, and through the human windows the shared transformer and
+    # camera-0 projections. "state_nodes": f_s detached in L_AR; "human_windows": the human
+    # windows' transformer outputs detached (their pass then runs without a graph); "both": L_AR
+    # trains m, alpha and the AR readout alone. L_state is untouched by all of them.
+    ar_stop_gradient: str = "none"
+    # Which human windows stage 2 gets: "similarity" (the paper's retrieval: language shortlist,
+    # then language + visual score), "random" (a control: J windows drawn uniformly from the
+    # retrievable ones, from a random stream of their own, whatever the instruction and frames) or
+    # "oracle" (a control: J clips whose ground truth shows the robot task's own action, each
+    # ending at its frame at the robot sample's progress through its episode; retrieval.oracle).
+    # "oracle" needs oracle_corpus_root, Meta-World training instructions and the robot dataset's
+    # episode lengths (lerobot-train passes them), and trains only (no retrieval at rollout).
+    retrieval_mode: str = "similarity"
+    # The arvrm-make-human-corpus root that human_root was converted from, whose ground truth
+    # labels the human frames for retrieval_mode "oracle".
+    oracle_corpus_root: str | None = None
     # gamma in L_state + gamma * L_kpt of human_branch "replay".
     replay_loss_weight: float = 1.0
     # Freeze the keypoint encoder and keypoint head in stage 2 (the paper's best row). With freeze_backbone this gives the paper's four frozen/trainable combinations.
@@ -245,6 +267,10 @@ class ARVRMConfig(PreTrainedConfig):
     # problem (150 steps at lr 3e-4) x1 and x3 leave L_AR at 0.86-0.99 and 0.68-0.77 of its start,
     # x10 recovers m* (corr 0.99, L_AR 0.005-0.008); x30 fits faster but recovers m* less well.
     new_module_lr_multiplier: float = 10.0
+    # The learning-rate multiplier of the analogical map's own weights (m, alpha, the AR readout)
+    # alone; None gives them new_module_lr_multiplier with the other new modules. With
+    # new_module_lr_multiplier=1 it trains the map fast and the state head at the base rate.
+    analogy_lr_multiplier: float | None = None
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 0.01
@@ -262,6 +288,8 @@ class ARVRMConfig(PreTrainedConfig):
             ("inference_head", INFERENCE_HEADS),
             ("retrieval_backend", RETRIEVAL_BACKENDS),
             ("ar_loss_steps", AR_LOSS_STEPS),
+            ("ar_stop_gradient", AR_STOP_GRADIENTS),
+            ("retrieval_mode", RETRIEVAL_MODES),
             ("frozen_encoder_precision", PRECISIONS),
             ("inference_precision", PRECISIONS),
         ):
@@ -279,6 +307,33 @@ class ARVRMConfig(PreTrainedConfig):
                 f"inference_head={self.inference_head!r} reads the analogical map, which only "
                 f"human_branch='ar' trains (got human_branch={self.human_branch!r})."
             )
+        analogy_only = {
+            "ar_stop_gradient": self.ar_stop_gradient != "none",
+            "analogy_lr_multiplier": self.analogy_lr_multiplier is not None,
+        }
+        if self.human_branch != "ar" and (set_here := [name for name, is_set in analogy_only.items() if is_set]):
+            raise ValueError(
+                f"{', '.join(f'`{n}`' for n in set_here)} only act on the analogical branch, which "
+                f"human_branch={self.human_branch!r} does not have: use --policy.human_branch=ar or leave them unset."
+            )
+        if self.retrieval_mode != "similarity" and not self.uses_human_clips:
+            raise ValueError(
+                f"retrieval_mode={self.retrieval_mode!r} chooses the human windows of human_branch 'ar' or 'replay' "
+                f"(got human_branch={self.human_branch!r}, stage={self.stage!r})."
+            )
+        if (self.retrieval_mode == "oracle") != bool(self.oracle_corpus_root):
+            raise ValueError(
+                "retrieval_mode='oracle' labels the human frames from the generator's ground truth: pass "
+                "--policy.oracle_corpus_root=<arvrm-make-human-corpus root> with it, and only with it "
+                f"(got retrieval_mode={self.retrieval_mode!r}, oracle_corpus_root={self.oracle_corpus_root!r})."
+            )
+        if self.retrieval_mode == "oracle" and self.inference_head != "state":
+            raise ValueError(
+                f"inference_head={self.inference_head!r} retrieves at every control step, where oracle retrieval has "
+                "no episode progress to go by: oracle retrieval is a training control; act with inference_head=state."
+            )
+        if self.analogy_lr_multiplier is not None and self.analogy_lr_multiplier <= 0:
+            raise ValueError(f"`analogy_lr_multiplier` must be > 0, got {self.analogy_lr_multiplier}.")
         if self.stage == "pretrain" and self.stage1_checkpoint:
             raise ValueError("`stage1_checkpoint` initialises stage 2 (finetune); stage 'pretrain' starts fresh.")
         if self.keypoint_window < 1:

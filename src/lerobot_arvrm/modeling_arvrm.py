@@ -27,6 +27,7 @@ import contextvars
 from collections import deque
 from pathlib import Path
 
+import numpy as np
 import safetensors.torch
 import torch
 import torch.nn.functional as F
@@ -63,8 +64,12 @@ class ARVRMPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         precision = config.frozen_encoder_precision
-        self.text_encoder = FrozenTextEncoder(config.text_encoder, precision=precision)
-        self.image_encoder = FrozenImageEncoder(config.image_encoder, config.image_encoder_size, precision=precision)
+        # Building draws nothing from the global random stream (the core's modules have streams of
+        # their own, ``random_streams.own_random_stream``): every row of one seed then draws its robot
+        # windows' dropout masks and random shifts from the same stream.
+        with torch.random.fork_rng(devices=[]):
+            self.text_encoder = FrozenTextEncoder(config.text_encoder, precision=precision)
+            self.image_encoder = FrozenImageEncoder(config.image_encoder, config.image_encoder_size, precision=precision)
         self.camera_keys = config.camera_keys
         robot = config.stage == "finetune"
         self.model = ARVRM(
@@ -76,6 +81,10 @@ class ARVRMPolicy(PreTrainedPolicy):
             action_dim=config.action_feature.shape[0] if robot else None,
         )
         self._feature_cache = FrameFeatureCache(config.feature_cache_mb * 2**20) if config.feature_cache_mb else None
+        # Oracle retrieval: each robot episode's first dataset index and length, for its samples'
+        # progress (LeRobot's make_policy passes the training dataset's metadata).
+        oracle = config.retrieval_mode == "oracle"
+        self._episode_spans = _episode_spans(kwargs.get("dataset_meta")) if oracle else None
         if not _LOADING_CHECKPOINT.get():
             # A fresh training run (a checkpoint brings its own weights and may be evaluated
             # where neither the stage-1 checkpoint nor the human data exist).
@@ -109,18 +118,23 @@ class ARVRMPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------ LeRobot interface
     def get_optim_params(self) -> list[dict]:
-        """Parameter groups: the modules stage 2 adds (``model.parameter_group`` "robot") train at
-        ``new_module_lr_multiplier`` times the stage's learning rate, the pretrained ones at it."""
-        groups: dict[bool, list[Tensor]] = {False: [], True: []}
+        """Parameter groups by learning rate: the modules stage 2 adds (``model.parameter_group``
+        "robot") train at ``new_module_lr_multiplier`` times the stage's learning rate (the
+        analogical map's own weights at ``analogy_lr_multiplier`` when it is set), the pretrained
+        ones at it."""
+        groups: dict[float, list[Tensor]] = {}
         for name, param in self.model.named_parameters():
             if param.requires_grad:
-                groups[self.config.stage == "finetune" and self.model.parameter_group(name) == "robot"].append(param)
-        lr = self.config.peak_lr
-        return [
-            {"params": params, "lr": lr * self.config.new_module_lr_multiplier if new else lr}
-            for new, params in groups.items()
-            if params
-        ]
+                groups.setdefault(self._lr_multiplier(name), []).append(param)
+        return [{"params": params, "lr": self.config.peak_lr * multiplier} for multiplier, params in groups.items()]
+
+    def _lr_multiplier(self, name: str) -> float:
+        cfg = self.config
+        if cfg.stage != "finetune" or self.model.parameter_group(name) != "robot":
+            return 1.0
+        if name.startswith("analogy.") and cfg.analogy_lr_multiplier is not None:
+            return cfg.analogy_lr_multiplier
+        return cfg.new_module_lr_multiplier
 
     def reset(self):
         """Forget the rollout history (call at every episode start)."""
@@ -304,7 +318,32 @@ class ARVRMPolicy(PreTrainedPolicy):
     def _human_windows(self, batch: dict, lang: Tensor, primary_cls: Tensor, step_valid: Tensor) -> HumanWindows:
         """The batch's attached human windows (``RetrievalCollate``), else retrieved here."""
         human = HumanWindows.from_batch(batch)
-        return human if human is not None else self.human_source().retrieve(lang, primary_cls, step_valid)
+        if human is not None:
+            return human
+        if self.config.retrieval_mode == "oracle":
+            return self._oracle_windows(batch, lang.device)
+        return self.human_source().retrieve(lang, primary_cls, step_valid)
+
+    def _oracle_windows(self, batch: dict, device: torch.device) -> HumanWindows:
+        """retrieval_mode "oracle": the windows of the robot samples' Meta-World tasks (from their
+        instructions) at their progress through their episodes (frame / last frame; the frame from
+        the sample's dataset ``index``, which LeRobot's processors keep)."""
+        from .envs.paraphrases import task_of_instruction
+        from .retrieval.oracle import OracleError
+
+        if self._episode_spans is None:
+            raise OracleError(
+                "retrieval_mode='oracle' needs the robot dataset's episodes: build the policy with "
+                "dataset_meta=<LeRobotDataset>.meta (lerobot-train's make_policy does)."
+            )
+        try:
+            tasks = [task_of_instruction(text) for text in batch["task"]]
+            spans = np.array([self._episode_spans[int(e)] for e in batch["episode_index"].reshape(-1)]).reshape(-1, 2)
+        except KeyError as err:
+            raise OracleError(f"retrieval_mode='oracle' cannot place a robot sample: {err.args[0]}") from None
+        frame = batch["index"].reshape(-1).cpu().numpy() - spans[:, 0]
+        progress = frame / np.maximum(spans[:, 1] - 1, 1)
+        return self.human_source().retrieve_oracle(tasks, progress, device)
 
     @torch.no_grad()
     def retrieval_query(self, batch: dict) -> tuple[Tensor, Tensor, Tensor]:
@@ -318,7 +357,10 @@ class ARVRMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def retrieve_human_windows(self, batch: dict) -> HumanWindows:
-        """The top-J human windows of each robot window of ``batch`` (language + camera 0)."""
+        """The top-J human windows of each robot window of ``batch`` (language + camera 0, or
+        ``retrieval_mode``'s control)."""
+        if self.config.retrieval_mode == "oracle":
+            return self._oracle_windows(batch, batch[OBS_STATE].device)
         return self.human_source().retrieve(*self.retrieval_query(batch))
 
     def human_source(self):
@@ -472,6 +514,15 @@ class ARVRMPolicy(PreTrainedPolicy):
         return model
 
 
+def _episode_spans(dataset_meta) -> dict[int, tuple[int, int]] | None:
+    """{episode index: (first dataset index, frames)} of a LeRobotDatasetMetadata, or None."""
+    if dataset_meta is None:
+        return None
+    episodes = dataset_meta.episodes
+    columns = (episodes["episode_index"], episodes["dataset_from_index"], episodes["length"])
+    return {int(e): (int(first), int(n)) for e, first, n in zip(*columns, strict=True)}
+
+
 def _check_fresh_run(config: ARVRMConfig) -> None:
     """Refuse a training run whose human branch could not work, before any data is read."""
     if not config.uses_human_clips:
@@ -481,6 +532,11 @@ def _check_fresh_run(config: ARVRMConfig) -> None:
             f"human_branch={config.human_branch!r} retrieves human clips, but no human dataset is "
             "given: pass --policy.human_root=<dir> (and --policy.human_repo_id=<id>) of a dataset made "
             "by arvrm-convert-human, or --policy.human_branch=none to train on robot data only."
+        )
+    if config.oracle_corpus_root and not (Path(config.oracle_corpus_root) / "ego4d.json").is_file():
+        raise FileNotFoundError(
+            f"--policy.oracle_corpus_root={config.oracle_corpus_root}: no ego4d.json there. Point it at the --root of "
+            "the arvrm-make-human-corpus run that the human dataset was converted from."
         )
     if config.human_root and not (Path(config.human_root) / "meta" / "info.json").is_file():
         raise FileNotFoundError(

@@ -29,6 +29,7 @@ __all__ = [
     "TRAINING_OVERRIDES",
     "paraphrase_for_seed",
     "paraphrases_of",
+    "task_of_instruction",
     "training_instruction",
 ]
 
@@ -349,6 +350,23 @@ def training_instruction(task: str) -> str:
 
     name = task.removeprefix("metaworld-")
     return TRAINING_OVERRIDES.get(name) or TASK_DESCRIPTIONS[name]
+
+
+def task_of_instruction(text: str) -> str:
+    """The Meta-World task (``drawer-open-v3``) whose training instruction is ``text``.
+
+    Raises:
+        KeyError: ``text`` is no task's training instruction.
+    """
+    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+
+    for task in TASK_DESCRIPTIONS:
+        if training_instruction(task) == text:
+            return task
+    raise KeyError(
+        f"{text!r} is not the training instruction of a Meta-World task (lerobot.envs.metaworld.TASK_DESCRIPTIONS, "
+        "with lerobot_arvrm.envs.paraphrases.TRAINING_OVERRIDES)."
+    )
 
 
 def paraphrases_of(task: str) -> tuple[str, ...]:

@@ -23,20 +23,28 @@ Modules and who owns them (docs/design.md, "Module groups"):
   stage 2 when it uses human clips; frozen there by default).
 * robot-only: state encoders, projections of cameras 1.., action query, state head, analogical
   map (stage 2). Human frames stand in for camera 0 (the first of ``ARVRMConfig.camera_keys``).
+
+Each module is initialised from a random stream of its own, so that one training seed gives every
+row of the ladder the same start wherever the rows share a module (docs/design.md, "Seeds that
+pair").
 """
 
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from ..configuration_arvrm import ARVRMConfig
+from ..random_streams import drawing_from, own_random_stream, stream_seed
 from .analogy import AnalogicalMap
 from .backbone import CausalTransformer, attention_mask
 from .heads import KeypointHead, StateHead
 from ..retrieval.windows import HumanWindows
 from .keypoint_encoder import HandKeypointEncoder, KeypointTokenCache
 from .resampler import PerceiverResampler
+
 
 # Parameter-name prefixes of each module group (used for freezing and stage-1 -> stage-2 loading).
 SHARED_PREFIXES = (
@@ -88,58 +96,80 @@ class ARVRM(nn.Module):
         self.num_cameras = num_cameras
         self.gripper_dims = config.gripper_state_dims
         self.camera_tokens = config.resampler_num_latents + 1
+        # Every module is built inside ``own_random_stream(<its name>)``: see there.
 
         # --- shared
-        self.embed_lang = nn.Linear(text_dim, d)
+        with own_random_stream("embed_lang"):
+            self.embed_lang = nn.Linear(text_dim, d)
         # Cameras share the resampler (as GR-1 shares it between static and gripper views) but
         # each has its own projections.
         width = config.resampler_width or image_dim
-        self.project_patches = nn.Linear(image_dim, width) if width != image_dim else nn.Identity()
-        self.resampler = PerceiverResampler(
-            dim=width,
-            depth=config.resampler_depth,
-            dim_head=config.resampler_dim_head,
-            heads=config.resampler_heads,
-            num_latents=config.resampler_num_latents,
-            ff_mult=config.resampler_ff_mult,
-        )
-        self.embed_img = nn.ModuleList(nn.Linear(image_dim, d) for _ in range(num_cameras))
-        self.embed_patch = nn.ModuleList(nn.Linear(width, d) for _ in range(num_cameras))
-        self.embed_timestep = nn.Embedding(config.history_length, d)
-        self.transformer = CausalTransformer(
-            d, config.n_layers, config.n_heads, config.feedforward_mult, config.dropout
-        )
+        with own_random_stream("project_patches"):
+            self.project_patches = nn.Linear(image_dim, width) if width != image_dim else nn.Identity()
+        with own_random_stream("resampler"):
+            self.resampler = PerceiverResampler(
+                dim=width,
+                depth=config.resampler_depth,
+                dim_head=config.resampler_dim_head,
+                heads=config.resampler_heads,
+                num_latents=config.resampler_num_latents,
+                ff_mult=config.resampler_ff_mult,
+            )
+        self.embed_img = nn.ModuleList()
+        self.embed_patch = nn.ModuleList()
+        for cam in range(num_cameras):
+            with own_random_stream(f"embed_img.{cam}"):
+                self.embed_img.append(nn.Linear(image_dim, d))
+            with own_random_stream(f"embed_patch.{cam}"):
+                self.embed_patch.append(nn.Linear(width, d))
+        with own_random_stream("embed_timestep"):
+            self.embed_timestep = nn.Embedding(config.history_length, d)
+        with own_random_stream("transformer"):
+            self.transformer = CausalTransformer(
+                d, config.n_layers, config.n_heads, config.feedforward_mult, config.dropout
+            )
         self.heads = nn.ModuleDict()
 
         # --- keypoint modules
         if config.has_keypoint_modules:
-            self.keypoint_encoder = HandKeypointEncoder(
-                d,
-                window=config.keypoint_window,
-                channels=tuple(config.keypoint_encoder_channels),
-                blocks_per_stage=config.keypoint_encoder_blocks,
-            )
-            self.keypoint_query = nn.Parameter(torch.randn(1, d) * 0.02)
-            self.heads["keypoint"] = KeypointHead(d, config.num_keypoint_nodes, config.node_init_std)
+            with own_random_stream("keypoint_encoder"):
+                self.keypoint_encoder = HandKeypointEncoder(
+                    d,
+                    window=config.keypoint_window,
+                    channels=tuple(config.keypoint_encoder_channels),
+                    blocks_per_stage=config.keypoint_encoder_blocks,
+                )
+            with own_random_stream("keypoint_query"):
+                self.keypoint_query = nn.Parameter(torch.randn(1, d) * 0.02)
+            with own_random_stream("heads.keypoint"):
+                self.heads["keypoint"] = KeypointHead(d, config.num_keypoint_nodes, config.node_init_std)
         # Keypoint tokens per human frame, while the keypoint encoder is frozen (see ``freeze``).
         self.keypoint_token_cache: KeypointTokenCache | None = None
         self.frozen_groups: frozenset[str] = frozenset()
+        # The human windows' dropout masks (see ``human_window``).
+        self.human_dropout_generator = torch.Generator().manual_seed(stream_seed("human windows' dropout"))
 
         # --- robot-only modules
         if config.stage == "finetune":
             if state_dim is None or action_dim is None:
                 raise ValueError("stage 'finetune' needs state_dim and action_dim")
             # State: GR-1 encodes arm and gripper separately, then fuses (plain Linear layers).
-            self.embed_arm_state = nn.Linear(state_dim - self.gripper_dims, d)
-            self.embed_gripper_state = nn.Linear(self.gripper_dims, d) if self.gripper_dims else None
-            self.embed_state = nn.Linear(2 * d if self.gripper_dims else d, d)
-            self.action_query = nn.Parameter(torch.randn(1, d) * 0.02)
-            self.heads["state"] = StateHead(d, config.num_robot_nodes, action_dim, config.node_init_std)
+            with own_random_stream("embed_arm_state"):
+                self.embed_arm_state = nn.Linear(state_dim - self.gripper_dims, d)
+            with own_random_stream("embed_gripper_state"):
+                self.embed_gripper_state = nn.Linear(self.gripper_dims, d) if self.gripper_dims else None
+            with own_random_stream("embed_state"):
+                self.embed_state = nn.Linear(2 * d if self.gripper_dims else d, d)
+            with own_random_stream("action_query"):
+                self.action_query = nn.Parameter(torch.randn(1, d) * 0.02)
+            with own_random_stream("heads.state"):
+                self.heads["state"] = StateHead(d, config.num_robot_nodes, action_dim, config.node_init_std)
             if config.human_branch == "ar":
-                self.analogy = AnalogicalMap(
-                    d, config.num_robot_nodes, config.num_keypoint_nodes, action_dim, config.alpha_init,
-                    config.analogy_init_noise,
-                )  # fmt: skip
+                with own_random_stream("analogy"):
+                    self.analogy = AnalogicalMap(
+                        d, config.num_robot_nodes, config.num_keypoint_nodes, action_dim, config.alpha_init,
+                        config.analogy_init_noise,
+                    )  # fmt: skip
 
     # ------------------------------------------------------------------ the two stages
     def forward(
@@ -164,9 +194,15 @@ class ARVRM(nn.Module):
         actions, state_nodes = self.heads["state"](act_out)
         if human is None:
             return RobotPrediction(actions, state_nodes)
-        human_keypoints, keypoint_nodes = self.predict_keypoints(self.human_window(human))  # (B, J, T, ...)
-        if self.config.human_branch == "ar":
-            return RobotPrediction(actions, state_nodes, ar_actions=self.analogy(keypoint_nodes, state_nodes[:, None]))
+        ar = self.config.human_branch == "ar"
+        stop = self.config.ar_stop_gradient if ar else "none"
+        # Detached human windows need no graph (their dropout masks are drawn all the same).
+        with torch.no_grad() if stop in ("human_windows", "both") else nullcontext():
+            kpt_out = self.human_window(human)
+        human_keypoints, keypoint_nodes = self.predict_keypoints(kpt_out)  # (B, J, T, ...)
+        if ar:
+            f_s = state_nodes.detach() if stop in ("state_nodes", "both") else state_nodes
+            return RobotPrediction(actions, state_nodes, ar_actions=self.analogy(keypoint_nodes, f_s[:, None]))
         return RobotPrediction(actions, state_nodes, human_keypoints=human_keypoints)
 
     def forward_pretrain(
@@ -205,7 +241,24 @@ class ARVRM(nn.Module):
             keypoint_tokens = self.encode_keypoints(flat.keypoints, flat.present)
         tokens = self.embed_human_observations(keypoint_tokens, flat.cls, flat.patches)
         lang = flat.text_embedding.to(self.embed_lang.weight.dtype)
-        return self.run(lang, tokens, flat.step_valid, self.keypoint_query)[copies].view(b, j, t, -1)
+        with self._human_dropout_stream(tokens.device):
+            out = self.run(lang, tokens, flat.step_valid, self.keypoint_query)
+        return out[copies].view(b, j, t, -1)
+
+    @contextmanager
+    def _human_dropout_stream(self, device: torch.device) -> Iterator[None]:
+        """In training, the human windows' dropout masks come from a stream of their own
+        (``human_dropout_generator``), and the global stream is left where it was.
+
+        The global stream draws the robot windows' dropout masks and random shifts; without this,
+        turning the human branch on (or changing J) would change every later one of them, and
+        two rows of one seed would not pair.
+        """
+        if not self.training:
+            yield
+            return
+        with drawing_from(self.human_dropout_generator, device):
+            yield
 
     # ------------------------------------------------------------------ observation tokens
     def embed_cameras(self, cls: torch.Tensor, patches: torch.Tensor) -> torch.Tensor:

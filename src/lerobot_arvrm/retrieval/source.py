@@ -7,9 +7,12 @@ import logging
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from ..random_streams import stream_seed
+from .oracle import OracleRetrieval
 from .search import HumanWindowIndex
 from .store import HumanFeatureStore
 from .windows import HumanWindows
@@ -20,9 +23,21 @@ logger = logging.getLogger(__name__)
 class HumanClipSource:
     """Retrieves the top-J human windows for robot windows and gathers them."""
 
-    def __init__(self, store: HumanFeatureStore, index: HumanWindowIndex, num_retrieved: int, window: int):
+    def __init__(
+        self,
+        store: HumanFeatureStore,
+        index: HumanWindowIndex,
+        num_retrieved: int,
+        window: int,
+        mode: str = "similarity",
+        oracle: OracleRetrieval | None = None,
+    ):
         self.store, self.index = store, index
         self.num_retrieved, self.window = num_retrieved, window
+        self.mode = mode  # ARVRMConfig.retrieval_mode
+        self.oracle = oracle  # mode "oracle": the ground truth of every human frame
+        # "random": the draws come from a stream of their own (the global one stays the rows' own).
+        self._random_generator = torch.Generator().manual_seed(stream_seed("random retrieval"))
 
     @classmethod
     def open(cls, config, text_encoder, image_encoder) -> HumanClipSource:
@@ -33,7 +48,7 @@ class HumanClipSource:
                 "dataset made by arvrm-convert-human."
             )
         repo_id = config.human_repo_id or f"local/{Path(config.human_root).name}"
-        with _building_lock(config.human_root, repo_id):
+        with _building_lock(_dataset_root(config.human_root, repo_id)):
             return cls._open(config, repo_id, text_encoder, image_encoder)
 
     @classmethod
@@ -70,7 +85,12 @@ class HumanClipSource:
                 index.shortlist, index.num_units, config.human_root or repo_id, config.history_length,
                 max(config.num_retrieved, index.num_units // 10),
             )  # fmt: skip
-        return cls(store, index, config.num_retrieved, config.history_length)
+        oracle = None
+        if config.retrieval_mode == "oracle":
+            oracle = OracleRetrieval(
+                store, _dataset_root(config.human_root, repo_id), config.oracle_corpus_root, store.present.any(-1)
+            )
+        return cls(store, index, config.num_retrieved, config.history_length, config.retrieval_mode, oracle)
 
     @torch.no_grad()
     def retrieve(self, lang: Tensor, robot_cls: Tensor, step_valid: Tensor) -> HumanWindows:
@@ -81,22 +101,39 @@ class HumanClipSource:
             robot_cls: (B, T, D_img) camera 0's frozen global feature per step.
             step_valid: (B, T) bool, False at padded steps.
         Returns:
-            :class:`HumanWindows` with J = ``num_retrieved``, on the device of ``lang``.
+            :class:`HumanWindows` with J = ``num_retrieved``, on the device of ``lang``. In mode
+            "random" they are drawn uniformly (with replacement) from the retrievable windows, and
+            their scores are 0.
         """
-        found = self.index.search(lang.float().cpu(), robot_cls.float().cpu(), step_valid.cpu(), k=self.num_retrieved)
-        windows = self.store.windows(found.frame_indices.numpy(), self.window, found.scores.numpy())
-        return windows.to(lang.device)
+        if self.mode == "random":
+            units = self.index.units_by_text
+            drawn = torch.randint(len(units), (len(lang), self.num_retrieved), generator=self._random_generator)
+            frames, scores = units[drawn].numpy(), np.zeros(drawn.shape, dtype=np.float32)
+        else:
+            found = self.index.search(lang.float().cpu(), robot_cls.float().cpu(), step_valid.cpu(), k=self.num_retrieved)
+            frames, scores = found.frame_indices.numpy(), found.scores.numpy()
+        return self.store.windows(frames, self.window, scores).to(lang.device)
+
+    def retrieve_oracle(self, tasks: list[str], progress: np.ndarray, device: torch.device) -> HumanWindows:
+        """Mode "oracle": J windows for robot samples of Meta-World ``tasks`` at ``progress`` (B,)
+        through their episodes (``OracleRetrieval.frames``); their scores are 0."""
+        frames = self.oracle.frames(tasks, progress, self.num_retrieved)
+        return self.store.windows(frames, self.window, np.zeros(frames.shape, dtype=np.float32)).to(device)
+
+
+def _dataset_root(human_root: str | None, repo_id: str) -> Path:
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    return Path(human_root) if human_root else HF_LEROBOT_HOME / repo_id
 
 
 @contextmanager
-def _building_lock(human_root: str | None, repo_id: str):
+def _building_lock(dataset_root: Path):
     """Hold the human dataset's feature-building lock: the processes of a multi-process run (and
     separate runs on one human dataset) open the source at the same time, and the first builds
     the store and index while the others wait, then load them. Without it each process would
     build them, and one's clean-up deleted another's work in progress."""
-    from lerobot.utils.constants import HF_LEROBOT_HOME
-
-    features = (Path(human_root) if human_root else HF_LEROBOT_HOME / repo_id) / "arvrm_features"
+    features = dataset_root / "arvrm_features"
     features.mkdir(parents=True, exist_ok=True)
     with open(features / ".build.lock", "a") as handle:
         try:
