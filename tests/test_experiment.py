@@ -458,3 +458,29 @@ def _this_machine() -> str:
     from lerobot_arvrm.experiment import made_on
 
     return made_on()["machine"]
+
+
+def test_a_row_s_placeholders_name_the_stage1_checkpoint_and_the_corpus(tmp_path, monkeypatch):
+    """``{stage1}`` and ``{corpus}`` in a row's flags become the run's stage-1 checkpoint and the
+    generated corpus (oracle retrieval reads its ground truth)."""
+    from lerobot_arvrm import demo, experiment
+
+    seen = {}
+    monkeypatch.setattr(experiment, "_robot_data", lambda cfg: (tmp_path / "robot", {"Open a drawer": [0, 1, 2]}))
+    monkeypatch.setattr(demo, "make_human_dataset", lambda out, variants, workers: out / "human")
+    monkeypatch.setattr(demo, "pretrain", lambda out, *args, **kwargs: out / "stage1")
+
+    def finetune(root, name, robot, human, steps, batch_size, config, flags, **kwargs):
+        seen["flags"] = flags
+        (root / name).mkdir(parents=True)
+        return root / name
+
+    monkeypatch.setattr(demo, "finetune", finetune)
+    row = Row("oracle", ["--policy.stage1_checkpoint={stage1}", "--policy.oracle_corpus_root={corpus}", "--policy.human_branch=ar"])
+    cfg = ExperimentConfig(rows=[row], baseline="oracle", demos=2, heldout=1, out=tmp_path / "out")
+    experiment.train_row(cfg, row, 0)
+    out = (tmp_path / "out").resolve()
+    assert seen["flags"][:3] == [
+        f"--policy.stage1_checkpoint={out / 'stage1'}", f"--policy.oracle_corpus_root={demo.human_corpus_root(out)}",
+        "--policy.human_branch=ar",
+    ]  # fmt: skip

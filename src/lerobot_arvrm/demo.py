@@ -33,9 +33,14 @@ ROBOT_REPO_ID = "local/arvrm_demo"
 SHORTLIST_SHARE = 0.1
 
 
+def human_corpus_root(out: Path) -> Path:
+    """Where ``make_human_dataset`` generates the corpus (its ground truth serves oracle retrieval)."""
+    return out / "human_corpus"
+
+
 def make_human_dataset(out: Path, variants: int, workers: int) -> Path:
     """Steps 1-2: the generated corpus and its converted LeRobotDataset; returns the dataset root."""
-    corpus, human = out / "human_corpus", out / "human"
+    corpus, human = human_corpus_root(out), out / "human"
     run([bin_path("arvrm-make-human-corpus"), "--root", str(corpus), "--variants-per-task", str(variants),
          "--workers", str(workers)])  # fmt: skip
     run([bin_path("arvrm-convert-human"), "--ego4d-root", str(corpus), "--output", str(human), "--repo-id",

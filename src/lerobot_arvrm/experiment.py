@@ -75,7 +75,8 @@ class Row:
     name: str
     """Row label (also its directory name, ``row_dir``)."""
     flags: list[str] = field(default_factory=list)
-    """Stage-2 flags for lerobot-train; ``{stage1}`` is replaced by the stage-1 checkpoint."""
+    """Stage-2 flags for lerobot-train; ``{stage1}`` is replaced by the stage-1 checkpoint, ``{corpus}``
+    by the generated human corpus (``--policy.oracle_corpus_root={corpus}``: oracle retrieval)."""
     policy: str = "arvrm"
     """``arvrm`` (the small CPU config) or a LeRobot policy type trained with its defaults (``act``)."""
 
@@ -423,14 +424,17 @@ _ROBOT: dict[Path, tuple[Path, dict[str, list[int]]]] = {}
 
 
 def _needs_human_data(row: Row) -> bool:
-    return any("{stage1}" in f or f.startswith("--policy.human_branch=") and not f.endswith("=none") for f in row.flags)
+    return any(
+        "{stage1}" in f or "{corpus}" in f or f.startswith("--policy.human_branch=") and not f.endswith("=none")
+        for f in row.flags
+    )
 
 
 def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
     """The row's policy trained with ``seed`` on the training split, in the directory of its recipe
     (``pipeline.train``: reused only when every input and setting is the same; an interrupted
     training is trained again from step 0, so the weights are those an uninterrupted run makes)."""
-    from .demo import ROBOT_REPO_ID, finetune, make_human_dataset, pretrain
+    from .demo import ROBOT_REPO_ID, finetune, human_corpus_root, make_human_dataset, pretrain
     from .pipeline import SMALL_CPU_CONFIG, train
 
     out = cfg.out.resolve()
@@ -452,7 +456,7 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
     else:
         human = make_human_dataset(out, cfg.human_variants, workers=2)
         stage1 = pretrain(out, human, cfg.pretrain_steps, cfg.batch_size, SMALL_CPU_CONFIG, **exact)
-        flags = [f.replace("{stage1}", str(stage1)) for f in row.flags]
+        flags = [f.replace("{stage1}", str(stage1)).replace("{corpus}", str(human_corpus_root(out))) for f in row.flags]
         checkpoint = finetune(out / "train", train_dir.name, robot, human, cfg.steps, cfg.batch_size, SMALL_CPU_CONFIG,
                               [*flags, *common], **exact)  # fmt: skip
     return Trained.of(checkpoint)
