@@ -484,3 +484,28 @@ def test_a_row_s_placeholders_name_the_stage1_checkpoint_and_the_corpus(tmp_path
         f"--policy.stage1_checkpoint={out / 'stage1'}", f"--policy.oracle_corpus_root={demo.human_corpus_root(out)}",
         "--policy.human_branch=ar",
     ]  # fmt: skip
+
+
+def test_eval_tasks_evaluate_some_of_the_training_tasks(tmp_path):
+    trained_on, evaluated = [], []
+
+    def train_fn(cfg, row, seed):
+        trained_on.append(cfg.task_list())
+        return Trained(tmp_path / "ckpt", "weights")
+
+    def eval_fn(cfg, row, seed, task, trained):
+        evaluated.append(task)
+        return {"successes": [True] * cfg.eval_episodes, "heldout_episodes": [], "heldout_mse": []}
+
+    rows = [Row("a", ["--x=1"])]
+    cfg = ExperimentConfig(tasks="t1-v3,t2-v3,t3-v3", eval_tasks="t2-v3", rows=rows, baseline="a", seeds=[0],
+                           eval_episodes=2, results=tmp_path / "results", out=tmp_path / "out")  # fmt: skip
+    run_cells(cfg, train_fn, eval_fn)
+    assert trained_on == [["t1-v3", "t2-v3", "t3-v3"]] and evaluated == ["t2-v3"]
+    assert summarize(cfg)["rows"]["a"]["cells"].keys() == {"seed0/t2-v3"}
+    assert "Trained on t1-v3, t2-v3, t3-v3, evaluated on t2-v3" in (tmp_path / "results" / "table.md").read_text()
+    # Evaluating one more task later reuses the cell: which tasks are evaluated is not a cell setting.
+    run_cells(dataclasses.replace(cfg, eval_tasks="t2-v3,t3-v3"), train_fn, eval_fn)
+    assert evaluated == ["t2-v3", "t3-v3"]
+    with pytest.raises(ExperimentError, match=r"eval_tasks \['t9-v3'\] are not among tasks"):
+        dataclasses.replace(cfg, eval_tasks="t9-v3").validate()

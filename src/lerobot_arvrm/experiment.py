@@ -97,6 +97,8 @@ def ladder_rows() -> list[Row]:
 class ExperimentConfig:
     tasks: str = "button-press-topdown-v3,drawer-open-v3,drawer-close-v3,door-open-v3"
     """Meta-World tasks (comma list); every row trains one policy on all of them."""
+    eval_tasks: str = ""
+    """The tasks evaluated, a cell each (comma list, some of ``tasks``); empty: every one of ``tasks``."""
     rows: list[Row] = field(default_factory=ladder_rows)
     """The rows compared (default: ``ladder_rows``, the paper's ablation ladder and ACT)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
@@ -129,7 +131,12 @@ class ExperimentConfig:
     """Cell files, table and plot (commit these)."""
 
     def task_list(self) -> list[str]:
+        """The training tasks."""
         return [t.strip() for t in self.tasks.split(",") if t.strip()]
+
+    def eval_task_list(self) -> list[str]:
+        """The evaluated tasks: a cell per row, seed and one of these."""
+        return [t.strip() for t in self.eval_tasks.split(",") if t.strip()] or self.task_list()
 
     def validate(self) -> None:
         """Refuse a config whose rows cannot make a table: named errors, before any work."""
@@ -157,6 +164,8 @@ class ExperimentConfig:
             raise ExperimentError(f"rows {names}: the baseline={self.baseline!r} is not one of them (--baseline)")
         if not self.task_list():
             raise ExperimentError("tasks is empty (--tasks=a-v3,b-v3)")
+        if extra := [t for t in self.eval_task_list() if t not in self.task_list()]:
+            raise ExperimentError(f"eval_tasks {extra} are not among tasks {self.task_list()}: a row is evaluated on tasks it was trained on")
 
 
 def row_dir(name: str) -> str:
@@ -176,9 +185,9 @@ RUNNER_FLAGS = ("--steps", "--seed", "--batch_size", "--save_freq", "--output_di
 EVAL_PACKAGES = ("metaworld", "mujoco", "gymnasium")
 
 # Fields of ExperimentConfig that cannot change what a cell holds: where things are written, which
-# rows and seeds are run (a cell is of one row and one seed, both in its path) and which row the
-# table compares with. Every other field, including any added later, is a cell setting.
-NOT_CELL_SETTINGS = ("out", "results", "rows", "seeds", "baseline")
+# rows, seeds and evaluated tasks are run (a cell is of one row, seed and task, all in its path)
+# and which row the table compares with. Every other field, including any added later, is a cell setting.
+NOT_CELL_SETTINGS = ("out", "results", "rows", "seeds", "baseline", "eval_tasks")
 CELL_FIELDS = ("row", "seed", "task", "settings", "made_by", "made_on", "checkpoint", "successes", "heldout_episodes",
                "heldout_mse")  # fmt: skip
 
@@ -271,7 +280,7 @@ def _existing_cells(cfg: ExperimentConfig) -> dict[tuple[str, int, str], dict]:
     cells, errors = {}, []
     for seed in cfg.seeds:
         for row in cfg.rows:
-            for task in cfg.task_list():
+            for task in cfg.eval_task_list():
                 path = cell_path(cfg.results, row.name, seed, task)
                 if path.is_file():
                     try:
@@ -308,7 +317,7 @@ def _row_seed_is_done(cells: list[dict | None]) -> bool:
 def _refuse_other_origin(cfg: ExperimentConfig, cells: dict) -> None:
     """Before the runner adds to ``cells``: they must have been made by this code and packages, and
     each seed it still has work in on this machine (a finished table is left as it is)."""
-    tasks = cfg.task_list()
+    tasks = cfg.eval_task_list()
     todo = [s for s in cfg.seeds if not all(_row_seed_is_done([cells.get((r.name, s, t)) for t in tasks]) for r in cfg.rows)]
     if not todo or not cells:
         return
@@ -343,7 +352,7 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
     it returns, so a cell is either complete on disk or run again.
     """
     cfg.validate()
-    tasks = cfg.task_list()
+    tasks = cfg.eval_task_list()
     existing = _existing_cells(cfg)
     _refuse_other_origin(cfg, existing)
     paths = []
@@ -558,7 +567,7 @@ def summarize(cfg: ExperimentConfig) -> dict:
     every row (``finished_seeds``; a run stopped part-way is summarised on those). Every cell is
     checked as ``run_cells`` checks it: a table is never made from a cell of other settings."""
     cfg.validate()
-    tasks = cfg.task_list()
+    tasks = cfg.eval_task_list()
     seeds = finished_seeds(cfg, tasks)
     cells = _load_cells(cfg, tasks, seeds)
     values = lambda key: {name: [[[float(v) for v in c[key]] for c in per_seed] for per_seed in rows] for name, rows in cells.items()}  # noqa: E731
@@ -598,7 +607,9 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
     lines = [
         "# Ablation ladder, few-shot Meta-World",
         "",
-        f"Tasks {', '.join(tasks)}; {cfg.demos} training demos per task ({cfg.heldout} more held out), "
+        (f"Tasks {', '.join(tasks)}" if tasks == cfg.task_list() else
+         f"Trained on {', '.join(cfg.task_list())}, evaluated on {', '.join(tasks)}")
+        + f"; {cfg.demos} training demos per task ({cfg.heldout} more held out), "
         f"{cfg.steps} training steps x batch {cfg.batch_size}, training seeds {result['finished_seeds']} (finished for "
         f"every row, of {cfg.seeds}), {cfg.eval_episodes} eval "
         f"episodes per task per seed (eval seeds {cfg.eval_seed}+, the same for every row): "
