@@ -1,5 +1,6 @@
 """The main job's helpers: lerobot-train log parsing, the success table, the loss plot, the eval command."""
 
+import signal
 from pathlib import Path
 
 import pytest
@@ -269,11 +270,13 @@ def test_an_interrupted_training_resumes_or_restarts_as_asked(tmp_path, lerobot_
     assert "--resume=true" not in lerobot_train_commands[-1] and f"--output_dir={tmp_path / 'b'}" in lerobot_train_commands[-1]
 
 
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM])
 @pytest.mark.parametrize("logged", [True, False])
-def test_a_command_dies_with_the_job_that_runs_it(tmp_path, logged):
-    """A SIGKILLed runner must not leave its lerobot-train writing on into a directory the rerun trains in again."""
+def test_a_command_and_what_it_started_die_with_the_job_that_runs_it(tmp_path, logged, signum):
+    """A killed runner must not leave its lerobot-train writing on into a directory the rerun trains
+    in again, nor the processes lerobot-train started (its DataLoader workers block in their queues
+    when it dies): here a child that starts a grandchild ignoring SIGTERM and its parent's death."""
     import os
-    import signal
     import subprocess
     import sys
     import textwrap
@@ -281,29 +284,45 @@ def test_a_command_dies_with_the_job_that_runs_it(tmp_path, logged):
 
     from processes import alive
 
-    child_pid = tmp_path / "child.pid"
+    pids = tmp_path / "pids"
+    grandchild = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(120)"
+    child = (
+        f"import os, subprocess, sys, time; g = subprocess.Popen([sys.executable, '-c', {grandchild!r}]); "
+        f"open({str(pids)!r}, 'w').write(f'{{os.getpid()}} {{g.pid}}'); time.sleep(120)"
+    )
     job = textwrap.dedent(f"""
         import sys
         from pathlib import Path
         from lerobot_arvrm.pipeline import run
-        run([sys.executable, "-c", "import os, time; open({str(child_pid)!r}, 'w').write(str(os.getpid())); time.sleep(120)"],
-            log=Path({str(tmp_path / 'log')!r}) if {logged} else None)
+        run([sys.executable, "-c", {child!r}], log=Path({str(tmp_path / 'log')!r}) if {logged} else None)
     """)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     proc = subprocess.Popen([sys.executable, "-c", job], env=env)
     deadline = time.time() + 60
-    while not (child_pid.is_file() and child_pid.read_text()) and time.time() < deadline:
+    while not (pids.is_file() and len(pids.read_text().split()) == 2) and time.time() < deadline:
         time.sleep(0.05)
-    pid = int(child_pid.read_text())
-    proc.send_signal(signal.SIGKILL)
+    started = [int(p) for p in pids.read_text().split()]
+    proc.send_signal(signum)
     proc.wait()
     deadline = time.time() + 10
-    while alive(pid) and time.time() < deadline:
+    while any(alive(p) for p in started) and time.time() < deadline:
         time.sleep(0.05)
-    gone = not alive(pid)
-    if not gone:
-        os.kill(pid, signal.SIGKILL)
-    assert gone, "the command outlived the job that ran it"
+    left = [p for p in started if alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"{len(left)} of the command's processes (the command, its child) outlived the job that ran it"
+
+
+def test_a_failing_command_is_named_by_its_own_command_line(tmp_path):
+    import subprocess
+    import sys
+
+    from lerobot_arvrm.pipeline import run
+
+    for log in (None, tmp_path / "log"):
+        with pytest.raises(subprocess.CalledProcessError) as failed:
+            run([sys.executable, "-c", "raise SystemExit(3)"], log=log)
+        assert failed.value.returncode == 3 and failed.value.cmd == [sys.executable, "-c", "raise SystemExit(3)"]
 
 
 def test_a_reused_training_with_a_truncated_checkpoint_is_refused_or_trained_again(tmp_path, lerobot_train_commands):

@@ -62,7 +62,7 @@ from .resumable import (
     quiet_video_encoders,
 )
 
-__all__ = ["JobConfig", "JobError", "ResumableJob", "die_with", "die_with_parent", "parse_config"]
+__all__ = ["JobConfig", "JobError", "ResumableJob", "die_with", "in_own_process_group", "parse_config"]
 
 Result = TypeVar("Result")
 
@@ -370,30 +370,16 @@ def _sigterm_unwinds() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def die_with_parent() -> Callable[[], None] | None:
-    """A ``preexec_fn`` for a command the job runs: the kernel SIGKILLs the command when the job dies.
+def in_own_process_group(command: list[str]) -> list[str]:
+    """``command`` run under ``process_group.py``: in a process group of its own that is SIGKILLed
+    when the command exits or this process dies.
 
-    A command is exec'ed, so it cannot watch its parent as ``die_with`` does; Linux's
-    ``PR_SET_PDEATHSIG`` does it instead. Without it, a SIGKILLed experiment runner would leave its
-    lerobot-train writing into the directory the next runner trains in again. ``prctl`` is looked
-    up here, in the parent (the child of a threaded process should not load libraries), and the
-    child checks that the parent it was started by is still there once the request holds. ``None``
-    where there is no ``prctl`` (not Linux).
+    A command is exec'ed, so it cannot watch its parent as ``die_with`` does, and what it starts
+    (lerobot-train's DataLoader workers) outlives it when it is killed. Without this, a SIGKILLed
+    experiment runner would leave its lerobot-train writing into the directory the next runner
+    trains in again, and the workers of a killed lerobot-train running for good.
     """
-    import ctypes
-
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    parent = os.getpid()
-
-    def preexec() -> None:
-        prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
-        if os.getppid() != parent:  # the parent died before the request took effect
-            os._exit(1)
-
-    return preexec
+    return [sys.executable, str(Path(__file__).with_name("process_group.py")), str(os.getpid()), *command]
 
 
 def die_with(pid: int) -> None:

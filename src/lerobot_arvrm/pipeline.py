@@ -45,20 +45,22 @@ def bin_path(name: str) -> str:
 def run(cmd: list[str], log: Path | None = None) -> None:
     """Run ``cmd``, streaming its output; with ``log``, also append the output to that file.
 
-    The command dies with this process (``job.die_with_parent``): a killed demo or experiment
-    leaves no training running on into a directory its rerun trains in again.
+    The command and everything it starts die with this process (``job.in_own_process_group``): a
+    killed demo or experiment leaves no training running on into a directory its rerun trains in
+    again, and no DataLoader worker behind.
     """
-    from .job import die_with_parent
+    from .job import in_own_process_group
 
     print("\n$ " + shlex.join(cmd), flush=True)
     if log is None:
-        subprocess.run(cmd, check=True, preexec_fn=die_with_parent())
+        if rc := subprocess.run(in_own_process_group(cmd)).returncode:
+            raise subprocess.CalledProcessError(rc, cmd)
         return
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as sink:
         sink.write("$ " + shlex.join(cmd) + "\n")
         proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, preexec_fn=die_with_parent()
+            in_own_process_group(cmd), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
         )
         for line in proc.stdout:
             sys.stdout.write(line)
