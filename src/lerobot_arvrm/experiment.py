@@ -154,7 +154,7 @@ class ExperimentConfig:
         if bad := [n for n in names if row_dir(n).strip(".") == ""]:
             raise ExperimentError(f"rows {bad}: a row name must name a directory (not empty, '.' or '..')")
         for row in self.rows:
-            if taken := [f for f in row.flags if f.split("=", 1)[0].startswith(RUNNER_FLAGS)]:
+            if taken := [f for f in row.flags if _sets_runner_flag(f)]:
                 raise ExperimentError(
                     f"row {row.name!r}: {taken} would override what the runner sets for every row (training data, "
                     "budget, seed, output, human data), and its cells would say otherwise: set them in the config "
@@ -179,8 +179,14 @@ def cell_path(results: Path, row: str, seed: int, task: str) -> Path:
 
 # lerobot-train flags the runner sets for every row (``train_row``); a row's flags come last, so
 # one of these in a row would silently give that row other data, budget or seed than its cells say.
+# A name ending in "." stands for every flag under it (--dataset.root, --dataset.episodes, ...).
 RUNNER_FLAGS = ("--steps", "--seed", "--batch_size", "--save_freq", "--output_dir", "--resume", "--config_path",
                 "--dataset.", "--policy.stage", "--policy.human_root", "--policy.human_repo_id")  # fmt: skip
+
+
+def _sets_runner_flag(flag: str) -> bool:
+    name = flag.split("=", 1)[0]
+    return any(name == f or f.endswith(".") and name.startswith(f) for f in RUNNER_FLAGS)
 # Packages whose code makes a cell besides lerobot-train's (pipeline.TRAINING_PACKAGES): the simulator.
 EVAL_PACKAGES = ("metaworld", "mujoco", "gymnasium")
 
