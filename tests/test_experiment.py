@@ -403,10 +403,14 @@ def test_a_runner_started_while_another_trains_is_refused_and_a_killed_runners_l
 
 
 def test_row_flags_that_override_the_runners_and_nameless_rows_are_refused(tmp_path):
-    for flags in (["--steps=10"], ["--dataset.episodes=[0,1]"], ["--seed=3"], ["--policy.human_root=/elsewhere"]):
+    for flags in (["--steps=10"], ["--dataset.episodes=[0,1]"], ["--seed=3"], ["--policy.human_root=/elsewhere"],
+                  ["--policy.stage=pretrain"]):  # fmt: skip
         cfg = ExperimentConfig(rows=[Row("no pretraining", flags)], results=tmp_path / "res")
         with pytest.raises(ExperimentError, match=r"would override what the runner sets for every row"):
             cfg.validate()
+    # ... and flags that only share a prefix with them are a row's own (the ladder's pretrained rows)
+    ExperimentConfig(rows=[Row("no pretraining", ["--policy.stage1_checkpoint={stage1}", "--steps_extra=1"])]).validate()
+    ExperimentConfig().validate()  # the default rows: the ladder
     with pytest.raises(ExperimentError, match=r"must name a directory"):
         ExperimentConfig(rows=[Row("no pretraining"), Row("..")], results=tmp_path / "res").validate()
 
@@ -509,3 +513,20 @@ def test_eval_tasks_evaluate_some_of_the_training_tasks(tmp_path):
     assert evaluated == ["t2-v3", "t3-v3"]
     with pytest.raises(ExperimentError, match=r"eval_tasks \['t9-v3'\] are not among tasks"):
         dataclasses.replace(cfg, eval_tasks="t9-v3").validate()
+
+
+def test_the_human_branch_screen_config_parses_and_its_rows_are_valid_policy_flags(tmp_path):
+    """A typo in a row's flags would surface hours into the run: each row's flags parse as ARVRMConfig."""
+    import draccus
+
+    from lerobot_arvrm.config_files import config_path
+    from lerobot_arvrm.configuration_arvrm import ARVRMConfig
+
+    screen = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('screen_human_branch')}"])
+    screen.validate()
+    assert len(screen.seeds) >= 3 and screen.eval_episodes >= 25 and screen.baseline == "pretraining only"
+    assert set(screen.eval_task_list()) < set(screen.task_list())
+    for row in screen.rows:
+        flags = [f.replace("{stage1}", str(tmp_path)).replace("{corpus}", str(tmp_path)).removeprefix("--policy.") for f in row.flags]
+        config = draccus.parse(ARVRMConfig, args=[f"--{f}" for f in flags] + [f"--human_root={tmp_path}"])
+        assert config.human_branch in ("none", "ar"), row.name
