@@ -3,9 +3,9 @@
 For each job (``arvrm-collect-metaworld``, ``arvrm-convert-human`` with ``--workers 2``,
 ``arvrm-make-human-corpus`` with ``--workers 2``, ``arvrm-experiment``) on a small input:
 
-1. an uninterrupted run of the console script gives the reference output and the duration W of
-   its work (from the moment its work directory, or the runner's lock, appears: before that it
-   only imports);
+1. an uninterrupted run of the console script warms what it fills once per machine, and a
+   second gives the reference output and the duration W of its work (from the moment its work
+   directory, or the runner's lock, appears: before that it only imports);
 2. each of ``--trials`` trials starts the script on a fresh output, sends its main process a
    signal (SIGKILL or SIGTERM, alternately: the OOM killer's and Slurm's) at a uniform random
    moment in [0, 1.1 W] after its work directory appears (for the experiment, [0, 1.1 W x the
@@ -275,12 +275,13 @@ def _run_and_kill(command: list[str], delay: float, sig: int, job: dict, out: Pa
     while not job["started"](out) and proc.poll() is None:
         helpers |= descendants(proc.pid)
         time.sleep(0.02)
-    deadline = time.monotonic() + delay
+    started = time.monotonic()
+    deadline = started + delay
     while time.monotonic() < deadline and proc.poll() is None:
         helpers |= descendants(proc.pid)  # gathered while it runs: orphans are nobody's descendants
         time.sleep(0.05)
-    if proc.poll() is not None:
-        return {"killed": False, "rc": proc.returncode}
+    if proc.poll() is not None:  # its work took less than the drawn moment
+        return {"killed": False, "rc": proc.returncode, "drawn_s": round(delay, 1), "work_s": round(time.monotonic() - started, 1)}
     helpers |= descendants(proc.pid)
     phase = job["phase"](out)
     os.kill(proc.pid, sig)
@@ -310,12 +311,19 @@ def _self_kill_at_cell_write(command: list[str], job: dict, out: Path, log: Path
 
 def run_job(name: str, trials: int, kills: int, rng: random.Random, base: Path) -> dict:
     job = JOBS[name](base)
-    reference = base / f"{name}_reference"
-    log = base / f"{name}_reference.log"
-    rc, duration = _run(job["command"](reference), log, job, reference)
-    if rc != 0:
-        raise SystemExit(f"{name}: the uninterrupted run failed (rc {rc}); see {log}:\n{log.read_text()[-3000:]}")
-    print(f"{name}: uninterrupted run, {duration:.1f} s of work", flush=True)
+    # Two uninterrupted runs: the first fills what a job fills once per machine (caches of the
+    # encoders, the simulator, Python's bytecode), so that the second's duration is a trial's.
+    # Measured on a single run, W was 131 s and 4 of 8 first kills, drawn within [0, 1.1 W], came
+    # after the trial's job had finished (the experiment, 2026-12-20).
+    durations = []
+    for run_name in ("warm-up", "reference"):
+        reference = base / f"{name}_{run_name}"
+        log = base / f"{name}_{run_name}.log"
+        rc, duration = _run(job["command"](reference), log, job, reference)
+        if rc != 0:
+            raise SystemExit(f"{name}: the uninterrupted {run_name} run failed (rc {rc}); see {log}:\n{log.read_text()[-3000:]}")
+        durations.append(duration)
+    print(f"{name}: uninterrupted runs, {durations[0]:.1f} s (warm-up) and {duration:.1f} s of work", flush=True)
     results = []
     for trial in range(trials):
         out = base / f"{name}_{trial:02d}"
@@ -371,12 +379,15 @@ def write_report(out: Path, name: str, summary: dict) -> None:
         "every process it started ends with it, then finishes the job with one more run and "
         "compares the output with an uninterrupted run's.",
         "",
-        "| job | work of an uninterrupted run | trials | kills delivered (SIGKILL / SIGTERM) | orphaned processes | identical to the uninterrupted run |",
-        "|---|---|---|---|---|---|",
+        "| job | work of an uninterrupted run (W) | work of the runs a kill missed (how many) | trials | kills delivered (SIGKILL / SIGTERM) "
+        "| orphaned processes | identical to the uninterrupted run |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in summary["jobs"]:
         by = r["kills_by_signal"]
-        lines.append(f"| {r['job']} | {r['work_s']} s | {r['trials']} | {r['kills_delivered']} "
+        finals = [e["work_s"] for t in r["results"] for e in t["kills"] if "work_s" in e]
+        final = f"{min(finals):.1f}-{max(finals):.1f} s ({len(finals)})" if finals else "-"
+        lines.append(f"| {r['job']} | {r['work_s']} s | {final} | {r['trials']} | {r['kills_delivered']} "
                      f"({by['SIGKILL']} / {by['SIGTERM']}) | {r['orphans']} | {r['identical']} / {r['trials']} |")  # fmt: skip
     lines += ["", "Where the kills landed (state on disk at the signal):", ""]
     for r in summary["jobs"]:
