@@ -86,8 +86,10 @@ def test_evaluate_batches_episodes_and_passes_the_episode_cap(tmp_path, lerobot_
     commands = lerobot_eval_commands
     checkpoint = _checkpoint_trained_on(tmp_path, LOOK)
     pipeline.evaluate(checkpoint, tmp_path / "a", "reach-v3", episodes=25)
-    pipeline.evaluate(checkpoint, tmp_path / "b", "reach-v3", episodes=3, episode_length=500)
+    pipeline.evaluate(checkpoint, tmp_path / "b", "reach-v3", episodes=3, episode_length=500,
+                      policy_flags=("--policy.inference_head=ar",))  # fmt: skip
     assert f"--eval.batch_size={pipeline.EVAL_BATCH_SIZE}" in commands[0]
+    assert "--policy.inference_head=ar" in commands[1] and not any("inference_head" in a for a in commands[0])
     assert not any(a.startswith("--env.episode_length") for a in commands[0])  # the task's own cap
     assert "--eval.batch_size=3" in commands[1] and "--env.episode_length=500" in commands[1]
     assert all("--eval.use_async_envs=false" in c for c in commands)

@@ -309,8 +309,11 @@ def evaluate(
     batch_size: int = EVAL_BATCH_SIZE,
     episode_length: int | None = None,
     look: dict | None = None,
+    policy_flags: tuple[str, ...] = (),
 ) -> dict:
     """``lerobot-eval`` on ``arvrm_metaworld``; returns its eval_info.json.
+
+    ``policy_flags`` override the checkpoint's config (``--policy.inference_head=ar``).
 
     The env renders with ``look`` (``arvrm_metaworld`` env fields), by default the look of the
     checkpoint's training data (``training_data_look``: resolution, camera, shadows, anti-aliasing,
@@ -328,7 +331,7 @@ def evaluate(
         f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}",
         "--eval.use_async_envs=false", "--policy.device=cpu",
         f"--seed={seed}", f"--output_dir={eval_dir}",
-        *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),
+        *([f"--env.episode_length={episode_length}"] if episode_length is not None else []), *policy_flags,
     ]  # fmt: skip
     info, command = eval_dir / "eval_info.json", eval_dir / "arvrm_eval_command.json"
     if (
