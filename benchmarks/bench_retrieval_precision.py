@@ -3,7 +3,11 @@
 The generated human corpus (``arvrm-make-human-corpus``) knows the task of every video, so each
 retrieved human window has a task label; a robot window's task is its Meta-World task. Precision
 is the share of the top-J windows (J = 2, the default ``num_retrieved``) whose video task is the
-robot sample's task; ``any`` is the share of robot samples with at least one such window.
+robot sample's task; ``any`` is the share of robot samples with at least one such window. The
+corpus also records what each narrated action performs (``human.corpus.corpus_actions``), so a
+window is also scored on the action its last frame shows: *action precision* counts the windows
+ending on the robot task's own action (drawer-open: a drawer being opened, from a drawer-open or a
+drawer-close video), *other action* those ending on another action of the same scene (closing).
 
 Every robot window (T = 10 steps ``stride`` frames apart, ending at every frame of the robot
 dataset) is scored against every retrievable human window (its last frame has a hand; windows
@@ -54,6 +58,9 @@ def encoders():
 
 
 def human_side(human_root: Path, corpus: Path, repo_id: str, cfg, text_encoder, image_encoder):
+    """The feature store and, per stored human frame, the task of its video, the action on screen
+    (``performs``, "" between actions) and how far through that action the hand is."""
+    from lerobot_arvrm.human.corpus import action_at, corpus_actions
     from lerobot_arvrm.retrieval.store import HumanFeatureStore
 
     store = HumanFeatureStore.build_or_load(
@@ -62,8 +69,17 @@ def human_side(human_root: Path, corpus: Path, repo_id: str, cfg, text_encoder, 
     )  # fmt: skip
     sidecar = json.loads((human_root / "meta" / "arvrm_human.json").read_text())
     video_task = {v["video_uid"]: v["arvrm_corpus"]["task"] for v in json.loads((corpus / "ego4d.json").read_text())["videos"]}
-    episode_task = {e["episode_index"]: video_task[Path(e["video"]).stem] for e in sidecar["episodes"]}
-    return store, np.array([episode_task[int(e)] for e in store.episode[:, 0]])
+    actions = corpus_actions(corpus)
+    episodes = {e["episode_index"]: e for e in sidecar["episodes"]}
+    task, performs, phase = [], [], []
+    for row, (episode, first, _) in enumerate(np.asarray(store.episode)):
+        clip = episodes[int(episode)]
+        video = Path(clip["video"]).stem
+        truth = action_at(actions[video], clip["start_sec"] + (row - first) / sidecar["fps"])
+        task.append(video_task[video])
+        performs.append(truth[0]["performs"] if truth else "")
+        phase.append(truth[1] if truth else np.nan)
+    return store, np.array(task), np.array(performs), np.array(phase)
 
 
 def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
@@ -120,11 +136,19 @@ def main() -> None:
     parser.add_argument("--robot-repo-id", default="local/arvrm_demo")
     parser.add_argument("--strides", default="1,4,8", help="robot history strides to compare")
     parser.add_argument("--top", type=int, default=2, help="J")
+    parser.add_argument("--name", default="retrieval_precision", help="the report's file names (<name>.json, <name>.md)")
     args = parser.parse_args()
+    results = measure(args)
+    results["command"] = "python " + " ".join(sys.argv)
+    write_report(results, args.name)
+
+
+def measure(args: argparse.Namespace) -> dict:
+    """The precision rows (and the within-window variance) for ``main``'s arguments."""
     torch.set_grad_enabled(False)
     cfg, text_encoder, image_encoder = encoders()
     t = cfg.history_length
-    store, human_task = human_side(args.human_root, args.corpus, args.human_repo_id, cfg, text_encoder, image_encoder)
+    store, human_task, human_action, _ = human_side(args.human_root, args.corpus, args.human_repo_id, cfg, text_encoder, image_encoder)
     robot_cls, robot_episode, robot_task, robot_lang = robot_side(args.robot_root, args.robot_repo_id, text_encoder, image_encoder)
 
     human_cls = F.normalize(torch.from_numpy(np.asarray(store.cls, dtype=np.float32)), dim=-1)
@@ -132,13 +156,17 @@ def main() -> None:
     units = np.flatnonzero(np.asarray(store.present).any(-1))  # retrievable: the last frame has a hand
     h_steps, h_valid = window_steps(human_episode, units, t, 1)
     h_lang = torch.from_numpy(store.text_embeddings[store.text_id[units]]).float()
-    unit_task = human_task[units]
+    unit_task, unit_action = human_task[units], human_action[units]
+    # The other actions of a robot task's scene (a door video's "door-close" for door-open).
+    scene_actions = {task: set(human_action[human_task == task]) - {task, ""} for task in set(human_task)}
     shortlists = {"whole corpus": len(units), "a tenth": max(args.top, len(units) // 10)}
 
-    results = {"command": "python " + " ".join(sys.argv), "human_windows": len(units), "robot_windows": len(robot_cls),
-               "top": args.top, "rows": []}  # fmt: skip
+    results = {"human_windows": len(units), "robot_windows": len(robot_cls), "top": args.top, "history_length": t,
+               "tasks": sorted(set(robot_task)), "rows": []}  # fmt: skip
     chance = float(np.mean([np.mean(unit_task == task) for task in robot_task]))
-    results["chance"] = chance
+    action_chance = float(np.mean([np.mean(unit_action == task) for task in robot_task]))
+    results.update(chance=chance, action_chance=action_chance,
+                   windows_showing=({task: int((unit_action == task).sum()) for task in sorted(set(robot_task))}))  # fmt: skip
     for stride in [int(s) for s in args.strides.split(",")]:
         r_steps, r_valid = window_steps(robot_episode, np.arange(len(robot_cls)), t, stride)
         language = robot_lang @ h_lang.T  # (R, U)
@@ -162,9 +190,14 @@ def main() -> None:
                     continue  # a language shortlist is not vision alone
                 top = score.masked_fill(~allowed, -torch.inf).topk(args.top, dim=1).indices.numpy()
                 hit = unit_task[top] == robot_task[:, None]
+                same_action = unit_action[top] == robot_task[:, None]
+                undoing = np.array([[a in scene_actions.get(task, ()) for a in row] for task, row in zip(robot_task, unit_action[top])])
                 per_task = {task: float(hit[robot_task == task].mean()) for task in sorted(set(robot_task))}
+                per_task_action = {task: float(same_action[robot_task == task].mean()) for task in sorted(set(robot_task))}
                 row = {"stride": stride, "score": name, "shortlist": f"{shortlist_name} ({shortlist})",
-                       "precision": float(hit.mean()), "any": float(hit.any(1).mean()), "per_task": per_task}  # fmt: skip
+                       "precision": float(hit.mean()), "any": float(hit.any(1).mean()),
+                       "action_precision": float(same_action.mean()), "other_action": float(undoing.mean()),
+                       "per_task": per_task, "per_task_action": per_task_action}  # fmt: skip
                 results["rows"].append(row)
                 print(row, flush=True)
 
@@ -176,29 +209,42 @@ def main() -> None:
         **{f"robot actions, stride {s}": within_window_share(actions, robot_episode, t, int(s)) for s in args.strides.split(",")},
         "human keypoints (3 fps)": within_window_share(keypoints, human_episode, t, 1),
     }
+    return results
+
+
+def write_report(results: dict, name: str) -> None:
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "retrieval_precision.json").write_text(json.dumps(results, indent=2))
-    tasks = sorted(set(robot_task))
+    (RESULTS / f"{name}.json").write_text(json.dumps(results, indent=2))
+    tasks, top, t = results["tasks"], results["top"], results["history_length"]
+    chance, action_chance = results["chance"], results["action_chance"]
     lines = [
         "# Retrieval precision on the demo data",
         "",
         f"Command: `{results['command']}`",
         "",
-        f"{len(robot_cls)} robot windows (every frame of the robot dataset), {len(units)} retrievable human windows; "
-        f"precision = share of the top-{args.top} windows from a video of the robot sample's task (chance {chance:.3f}); "
-        "any = share of robot windows with at least one.",
+        f"{results['robot_windows']} robot windows (every frame of the robot dataset), {results['human_windows']} "
+        f"retrievable human windows. Scene precision = share of the top-{top} windows from a video of the robot sample's task (chance "
+        f"{chance:.3f}); any = share of robot windows with at least one; action precision = share of the top-{top} "
+        f"windows that end on the robot task's own action, from the corpus's ground truth (chance {action_chance:.3f}); "
+        "other action = share that end on another action of the task's scene (closing for door-open). Per task: action "
+        "precision.",
         "",
-        "| robot stride | score | shortlist | precision | any | " + " | ".join(tasks) + " |",
-        "|---:|---|---|---:|---:|" + "---:|" * len(tasks),
+        "Retrievable windows that end on each robot task's own action: "
+        + ", ".join(f"{task} {n}" for task, n in results["windows_showing"].items()) + ".",
+        "",
+        "| robot stride | score | shortlist | scene precision | any | action precision | other action | "
+        + " | ".join(tasks) + " |",
+        "|---:|---|---|---:|---:|---:|---:|" + "---:|" * len(tasks),
     ]
     for r in results["rows"]:
         lines.append(
             f"| {r['stride']} | {r['score']} | {r['shortlist']} | {r['precision']:.3f} | {r['any']:.3f} | "
-            + " | ".join(f"{r['per_task'][k]:.3f}" for k in tasks) + " |"
+            f"{r['action_precision']:.3f} | {r['other_action']:.3f} | "
+            + " | ".join(f"{r['per_task_action'][k]:.3f}" for k in tasks) + " |"
         )
     lines += ["", f"Share of the variance within windows of T = {t} steps:", "", "| series | within-window share |", "|---|---:|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in results["within_window_variance"].items()]
-    (RESULTS / "retrieval_precision.md").write_text("\n".join(lines) + "\n")
+    (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
