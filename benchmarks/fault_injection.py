@@ -3,9 +3,9 @@
 For each job (``arvrm-collect-metaworld``, ``arvrm-convert-human`` with ``--workers 2``,
 ``arvrm-make-human-corpus`` with ``--workers 2``, ``arvrm-experiment``) on a small input:
 
-1. an uninterrupted run of the console script warms what it fills once per machine, and a
-   second gives the reference output and the duration W of its work (from the moment its work
-   directory, or the runner's lock, appears: before that it only imports);
+1. two uninterrupted runs of the console script: the second gives the reference output and the
+   duration W of its work (from the moment its work directory, or the runner's lock, appears:
+   before that it only imports), the first how much that duration varies;
 2. each of ``--trials`` trials starts the script on a fresh output, sends its main process a
    signal (SIGKILL or SIGTERM, alternately: the OOM killer's and Slurm's) at a uniform random
    moment in [0, 1.1 W] after its work directory appears (for the experiment, [0, 1.1 W x the
@@ -311,10 +311,10 @@ def _self_kill_at_cell_write(command: list[str], job: dict, out: Path, log: Path
 
 def run_job(name: str, trials: int, kills: int, rng: random.Random, base: Path) -> dict:
     job = JOBS[name](base)
-    # Two uninterrupted runs: the first fills what a job fills once per machine (caches of the
-    # encoders, the simulator, Python's bytecode), so that the second's duration is a trial's.
-    # Measured on a single run, W was 131 s and 4 of 8 first kills, drawn within [0, 1.1 W], came
-    # after the trial's job had finished (the experiment, 2026-12-20).
+    # Two uninterrupted runs, the second the reference (and W), the first to see how much a run's
+    # work varies: the experiment's took 109.5 and 117.1 s on 2026-12-21. Measured on one run, W
+    # was once 131 s and 4 of 8 first kills, drawn within [0, 1.1 W], came after the trial's job
+    # had finished; a missed kill now records the work it ran.
     durations = []
     for run_name in ("warm-up", "reference"):
         reference = base / f"{name}_{run_name}"
