@@ -17,16 +17,20 @@ from lerobot_arvrm import ARVRMPolicy
 from lerobot_arvrm.human.keypoints import keypoints_from_feature
 
 
-@pytest.fixture
-def stage1_dir(tiny_vit_dir, tmp_path):
+def make_stage1(tiny_vit_dir, path, **overrides):
+    """A stage-1 checkpoint of ``small_human_config`` (with ``overrides``) at ``path``."""
     torch.manual_seed(0)
-    policy = ARVRMPolicy(small_human_config(tiny_vit_dir))
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir, **overrides))
     # One training step so that HandFormer's BatchNorm statistics differ from their init.
     policy.train()
     policy.forward(random_human_batch(policy.config, 4))
-    path = tmp_path / "stage1"
     policy.save_pretrained(path)
     return path
+
+
+@pytest.fixture
+def stage1_dir(tiny_vit_dir, tmp_path):
+    return make_stage1(tiny_vit_dir, tmp_path / "stage1")
 
 
 def stage2_policy(tiny_vit_dir, stage1_dir, human_root, **overrides) -> ARVRMPolicy:
@@ -310,14 +314,16 @@ def test_rows_of_one_seed_start_stage_two_from_the_same_weights(tiny_vit_dir, st
 
 
 def train_steps(policy: ARVRMPolicy, steps: int = 3) -> dict[str, torch.Tensor]:
-    """``steps`` AdamW steps on fixed batches (their human windows attached), with dropout and
-    random shifts on; the robot weights after them."""
+    """``steps`` steps of lerobot-train's update (AdamW over the policy's groups, gradients clipped
+    over ``policy.parameters()`` to the config's norm) on fixed batches, their human windows
+    attached, with dropout and random shifts on; the robot weights after them."""
     policy.train()
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     for step in range(steps):
         loss, _ = policy.forward(with_human_windows(policy, batch_size=2, seed=step))
         optimizer.zero_grad()
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), policy.config.optimizer_grad_clip_norm)
         optimizer.step()
     return robot_weights(policy)
 
@@ -327,18 +333,22 @@ def test_a_row_trained_twice_at_one_seed_gives_the_same_weights(tiny_vit_dir, st
     assert_same_weights(train_steps(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar")), first)
 
 
-def test_ar_at_beta_zero_trains_exactly_what_pretraining_only_trains(tiny_vit_dir, stage1_dir, tiny_human_root):
+@pytest.mark.parametrize("n_layers", [1, 2, 3])
+def test_ar_at_beta_zero_trains_exactly_what_pretraining_only_trains(tiny_vit_dir, tmp_path, tiny_human_root, n_layers):
     """The null control: L_AR weighted 0 keeps the analogical branch's modules, retrieval and human
     windows (their dropout included) and changes nothing else, so its robot weights, and the global
-    random stream its later steps draw from, are those of pretraining only."""
-    pretrained_only = row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "none")
+    random stream its later steps draw from, are those of pretraining only. (With zero gradients on
+    the map rather than none, the clipped norm's sum ran in another order and 1 and 3 layers
+    drifted by 1e-5.)"""
+    stage1_dir = make_stage1(tiny_vit_dir, tmp_path / "stage1", n_layers=n_layers)
+    pretrained_only = row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "none", n_layers=n_layers)
     expected = train_steps(pretrained_only)
     expected_stream = torch.get_rng_state()
-    null = row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar", ar_loss_weight=0.0)
+    null = row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar", ar_loss_weight=0.0, n_layers=n_layers)
     assert_same_weights(train_steps(null), expected)
     assert torch.equal(torch.get_rng_state(), expected_stream)
     # ... while beta = 1 trains other weights from the same start.
-    full = train_steps(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar"))
+    full = train_steps(row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar", n_layers=n_layers))
     assert not torch.equal(full["transformer.blocks.0.attn.qkv.weight"], expected["transformer.blocks.0.attn.qkv.weight"])
 
 
@@ -369,12 +379,15 @@ ROBOT_PATH = ("heads.state.", "embed_arm_state.", "embed_gripper_state.", "embed
 SHARED = ("transformer.", "embed_img.0.", "embed_patch.0.", "resampler.", "embed_lang.")
 
 
-def test_l_ar_stopped_at_both_ends_trains_the_map_alone(tiny_vit_dir, stage1_dir, tiny_human_root):
-    null = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_loss_weight=0.0)
-    full = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root)
-    both = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_stop_gradient="both")
+@pytest.mark.parametrize("freeze_keypoint_modules", [True, False])
+def test_l_ar_stopped_at_both_ends_trains_the_map_alone(tiny_vit_dir, stage1_dir, tiny_human_root, freeze_keypoint_modules):
+    fields = dict(freeze_keypoint_modules=freeze_keypoint_modules)
+    null = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_loss_weight=0.0, **fields)
+    full = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, **fields)
+    both = ar_gradients(tiny_vit_dir, stage1_dir, tiny_human_root, ar_stop_gradient="both", **fields)
     assert differing(full, null, ROBOT_PATH + SHARED)  # without a stop, L_AR reaches them
-    assert not differing(both, null, tuple(n for n in both if not n.startswith("analogy.")))
+    others = tuple(n for n in both if not n.startswith("analogy."))
+    assert not differing(both, null, others)  # the keypoint head too, when it trains
     assert all(both[n].abs().sum() > 0 for n in ("analogy.m", "analogy.alpha", "analogy.readout.weight"))
 
 
@@ -410,5 +423,12 @@ def test_the_analogy_learning_rate_applies_to_the_map_alone(tiny_vit_dir, stage1
 
 @pytest.mark.parametrize("field", [dict(ar_stop_gradient="both"), dict(analogy_lr_multiplier=3.0)])
 def test_analogy_controls_without_the_analogical_branch_are_refused(tiny_vit_dir, stage1_dir, tiny_human_root, field):
-    with pytest.raises(ValueError, match="only act on the analogical branch"):
+    with pytest.raises(ValueError, match="only act on stage 2's analogical branch"):
         row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "replay", **field)
+    with pytest.raises(ValueError, match="only act on stage 2's analogical branch"):
+        small_human_config(tiny_vit_dir, human_branch="ar", **field)  # stage 1 has no analogical map
+
+
+def test_a_negative_loss_weight_is_refused(tiny_vit_dir):
+    with pytest.raises(ValueError, match="must be >= 0"):
+        small_config(tiny_vit_dir, ar_loss_weight=-1.0)

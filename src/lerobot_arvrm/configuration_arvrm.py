@@ -208,8 +208,9 @@ class ARVRMConfig(PreTrainedConfig):
     # alpha and the AR readout, and through the state head's node features f_s the state head
     # and the whole robot path, and through the human windows the shared transformer and
     # camera-0 projections. "state_nodes": f_s detached in L_AR; "human_windows": the human
-    # windows' transformer outputs detached (their pass then runs without a graph); "both": L_AR
-    # trains m, alpha and the AR readout alone. L_state is untouched by all of them.
+    # windows' transformer outputs detached (their pass then runs without a graph; a trainable
+    # keypoint head still learns from L_AR); "both": L_AR trains m, alpha and the AR readout
+    # alone. L_state is untouched by all of them.
     ar_stop_gradient: str = "none"
     # Which human windows stage 2 gets: "similarity" (the paper's retrieval: language shortlist,
     # then language + visual score), "random" (a control: J windows drawn uniformly from the
@@ -311,10 +312,13 @@ class ARVRMConfig(PreTrainedConfig):
             "ar_stop_gradient": self.ar_stop_gradient != "none",
             "analogy_lr_multiplier": self.analogy_lr_multiplier is not None,
         }
-        if self.human_branch != "ar" and (set_here := [name for name, is_set in analogy_only.items() if is_set]):
+        if not (self.human_branch == "ar" and self.uses_human_clips) and (
+            set_here := [name for name, is_set in analogy_only.items() if is_set]
+        ):
             raise ValueError(
-                f"{', '.join(f'`{n}`' for n in set_here)} only act on the analogical branch, which "
-                f"human_branch={self.human_branch!r} does not have: use --policy.human_branch=ar or leave them unset."
+                f"{', '.join(f'`{n}`' for n in set_here)} only act on stage 2's analogical branch, which "
+                f"stage={self.stage!r}, human_branch={self.human_branch!r} does not have: use --policy.stage=finetune "
+                "--policy.human_branch=ar or leave them unset."
             )
         if self.retrieval_mode != "similarity" and not self.uses_human_clips:
             raise ValueError(
@@ -331,6 +335,10 @@ class ARVRMConfig(PreTrainedConfig):
             raise ValueError(
                 f"inference_head={self.inference_head!r} retrieves at every control step, where oracle retrieval has "
                 "no episode progress to go by: oracle retrieval is a training control; act with inference_head=state."
+            )
+        if self.ar_loss_weight < 0 or self.replay_loss_weight < 0:
+            raise ValueError(
+                f"`ar_loss_weight` and `replay_loss_weight` must be >= 0, got {self.ar_loss_weight} and {self.replay_loss_weight}."
             )
         if self.analogy_lr_multiplier is not None and self.analogy_lr_multiplier <= 0:
             raise ValueError(f"`analogy_lr_multiplier` must be > 0, got {self.analogy_lr_multiplier}.")

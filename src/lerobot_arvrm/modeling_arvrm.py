@@ -180,7 +180,9 @@ class ARVRMPolicy(PreTrainedPolicy):
         if pred.ar_actions is not None:
             ar_weight = weight & last_step if self.config.ar_loss_steps == "last" else weight
             aux = losses.analogical_loss(pred.ar_actions, target, ar_weight, human.step_valid, reduction)
-            total = l_state + self.config.ar_loss_weight * aux
+            # At beta = 0, L_AR stays out of the graph: the analogical map then has no gradient at
+            # all (None, not zeros), so gradient clipping sees exactly the tensors pretraining only has.
+            total = l_state + self.config.ar_loss_weight * aux if self.config.ar_loss_weight else l_state
             metrics.update(l_ar=aux.mean().item(), alpha=self.model.analogy.alpha.item())
         else:
             aux = losses.replay_loss(pred.human_keypoints, human.next_keypoints, human.next_present, human.step_valid, reduction)

@@ -201,6 +201,8 @@ class ARVRM(nn.Module):
             kpt_out = self.human_window(human)
         human_keypoints, keypoint_nodes = self.predict_keypoints(kpt_out)  # (B, J, T, ...)
         if ar:
+            if stop == "both":  # nor the keypoint head, when it trains (freeze_keypoint_modules=false)
+                keypoint_nodes = keypoint_nodes.detach()
             f_s = state_nodes.detach() if stop in ("state_nodes", "both") else state_nodes
             return RobotPrediction(actions, state_nodes, ar_actions=self.analogy(keypoint_nodes, f_s[:, None]))
         return RobotPrediction(actions, state_nodes, human_keypoints=human_keypoints)
