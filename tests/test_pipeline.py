@@ -272,7 +272,7 @@ def test_an_interrupted_training_resumes_or_restarts_as_asked(tmp_path, lerobot_
     assert "--resume=true" not in lerobot_train_commands[-1] and f"--output_dir={tmp_path / 'b'}" in lerobot_train_commands[-1]
 
 
-@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM])
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
 @pytest.mark.parametrize("logged", [True, False])
 def test_a_command_and_what_it_started_die_with_the_job_that_runs_it(tmp_path, logged, signum):
     """A killed runner must not leave its lerobot-train writing on into a directory the rerun trains

@@ -15,6 +15,7 @@ directory when it starts; anything else is refused with the fields that differ, 
 from __future__ import annotations
 
 import ast
+import contextlib
 import functools
 import hashlib
 import json
@@ -52,21 +53,26 @@ def run(cmd: list[str], log: Path | None = None) -> None:
     from .job import in_own_process_group
 
     print("\n$ " + shlex.join(cmd), flush=True)
-    if log is None:
-        if rc := subprocess.run(in_own_process_group(cmd)).returncode:
-            raise subprocess.CalledProcessError(rc, cmd)
-        return
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "a") as sink:
-        sink.write("$ " + shlex.join(cmd) + "\n")
-        proc = subprocess.Popen(
-            in_own_process_group(cmd), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
-        )
-        for line in proc.stdout:
-            sys.stdout.write(line)
-            sink.write(line)
-        if proc.wait() != 0:
-            raise subprocess.CalledProcessError(proc.returncode, cmd)
+    if log is not None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") if log is not None else contextlib.nullcontext() as sink:
+        if sink is not None:
+            sink.write("$ " + shlex.join(cmd) + "\n")
+        piped = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1) if sink is not None else {}
+        proc = subprocess.Popen(in_own_process_group(cmd), **piped)
+        try:
+            for line in proc.stdout if sink is not None else ():
+                sys.stdout.write(line)
+                sink.write(line)
+            rc = proc.wait()
+        except BaseException:
+            # KeyboardInterrupt or SIGTERM's SystemExit here: SIGTERM makes the group's keeper end
+            # the command's whole group (a SIGKILL of the keeper would leave the group running).
+            proc.terminate()
+            proc.wait()
+            raise
+    if rc != 0:
+        raise subprocess.CalledProcessError(rc, cmd)
 
 
 def trained_steps(train_dir: Path) -> int:
