@@ -11,8 +11,8 @@ trainings):
    quarter of robot progress the share of windows on the task's own action and their mean progress.
 2. **Gradients.** On 20 training batches, each row's L_state and L_AR gradients at its final
    weights: their norms per module group (shared, state head and robot encoders, analogical map)
-   and their cosine on the shared modules. L_AR's gradient is the difference of the full loss's
-   and L_state's, computed with the same dropout masks (seeds that pair, docs/design.md).
+   and their cosine on the shared modules. L_AR's gradient is the full loss's at beta = 1 minus
+   L_state's, with the same robot dropout masks (the human windows' masks do not enter L_state).
 3. **Drift.** How far each row's shared modules moved from the stage-1 checkpoint
    (||w - w_stage1|| / ||w_stage1|| per module).
 4. **Inference heads** (``--eval-episodes`` > 0): the AR checkpoints evaluated with
@@ -39,7 +39,6 @@ import torch  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 NAME = "human_branch_diagnostics"
-SHARED_MODULES = ("transformer.", "resampler.", "embed_lang.", "embed_img.0.", "embed_patch.0.", "embed_timestep.", "project_patches.")
 
 
 def checkpoints(cfg, rows: list[str]) -> dict[tuple[str, int], Path]:
@@ -59,12 +58,15 @@ def checkpoints(cfg, rows: list[str]) -> dict[tuple[str, int], Path]:
     return found
 
 
-def load_policy(checkpoint: Path):
+def load_policy(checkpoint: Path, robot_root: Path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_arvrm import ARVRMPolicy
+    from lerobot_arvrm.demo import ROBOT_REPO_ID
 
-    policy = ARVRMPolicy.from_pretrained(checkpoint)
+    # the robot data's metadata: an oracle-retrieval row places its samples with it
+    policy = ARVRMPolicy.from_pretrained(checkpoint, dataset_meta=LeRobotDatasetMetadata(ROBOT_REPO_ID, root=robot_root))
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     return policy, pre
 
@@ -107,21 +109,23 @@ def retrieval_against_progress(policy, pre, robot_root: Path, episodes: list[int
             for frame in windows.frame_index[b].tolist():
                 performs = truth.performs[frame]
                 points.append((task, robot_progress, float(truth.progress[frame]), performs == task, performs))
-    return {"points": points}
+    return {"points": points}  # (robot task, robot progress, window's progress, on the task's action, its action)
 
 
 def summarize_retrieval(points: list) -> list[dict]:
+    """Per (row, robot task, quarter of robot progress), over the row's seeds: ``points`` are
+    (row, robot task, robot progress, window's progress, on the task's action, its action)."""
     rows = []
-    for task in sorted({p[0] for p in points}):
-        mine = [p for p in points if p[0] == task]
+    for row, task in sorted({p[:2] for p in points}):
+        mine = [p[2:] for p in points if p[:2] == (row, task)]
         for low in (0.0, 0.25, 0.5, 0.75):
-            quarter = [p for p in mine if low <= p[1] < low + 0.25 or (low == 0.75 and p[1] == 1.0)]
-            same = [p for p in quarter if p[3]]
+            quarter = [p for p in mine if low <= p[0] < low + 0.25 or (low == 0.75 and p[0] == 1.0)]
+            same = [p for p in quarter if p[2]]
             rows.append({
-                "task": task, "robot_progress": f"{low:.2f}-{low + 0.25:.2f}", "windows": len(quarter),
+                "row": row, "task": task, "robot_progress": f"{low:.2f}-{low + 0.25:.2f}", "windows": len(quarter),
                 "own_action": len(same) / max(len(quarter), 1),
-                "no_action": sum(p[4] == "" for p in quarter) / max(len(quarter), 1),
-                "mean_human_progress_own_action": float(np.mean([p[2] for p in same])) if same else None,
+                "no_action": sum(p[3] == "" for p in quarter) / max(len(quarter), 1),
+                "mean_human_progress_own_action": float(np.mean([p[1] for p in same])) if same else None,
             })  # fmt: skip
     return rows
 
@@ -132,31 +136,34 @@ def plot_retrieval(points: list, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = sorted({p[0] for p in points})
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.6), squeeze=False)
-    for ax, task in zip(axes[0], tasks, strict=True):
-        mine = [p for p in points if p[0] == task]
+    panels = sorted({p[:2] for p in points})  # (row, robot task)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6), squeeze=False)
+    for ax, (row, task) in zip(axes[0], panels, strict=True):
+        mine = [p[2:] for p in points if p[:2] == (row, task)]
         for same, colour, label in ((True, "tab:green", "its own action"), (False, "tab:red", "another action")):
-            xs = [p[1] for p in mine if p[3] == same and not np.isnan(p[2])]
-            ys = [p[2] for p in mine if p[3] == same and not np.isnan(p[2])]
+            xs = [p[0] for p in mine if p[2] == same and not np.isnan(p[1])]
+            ys = [p[1] for p in mine if p[2] == same and not np.isnan(p[1])]
             ax.scatter(xs, ys, s=4, alpha=0.3, c=colour, label=label)
         ax.plot([0, 1], [0, 1], "k--", lw=0.8)
-        ax.set(title=task, xlabel="robot progress through its episode", ylabel="retrieved window: progress through its action")
+        ax.set(title=f"{row}: {task}", xlabel="robot progress through its episode",
+               ylabel="retrieved window: progress through its action")  # fmt: skip
     axes[0][0].legend(loc="upper left", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
 
 def gradients(policy, pre, robot_root: Path, episodes: list[int], batches: int) -> dict:
-    """Norms of L_state's and L_AR's gradients per group, and their cosine on the shared modules."""
+    """Norms of L_state's and L_AR's gradients per group, and their cosine on the shared modules.
+
+    L_AR's gradient is the full loss's at beta = 1 minus L_state's (beta = 0), with the same robot
+    dropout masks; the rows' own beta does not enter (a beta-0 row has an L_AR all the same)."""
     beta = policy.config.ar_loss_weight
     policy.train()
     named = [(n, p) for n, p in policy.model.named_parameters() if p.requires_grad]
+    labels = {"shared": "shared", "keypoint": "keypoint modules", "robot": "state head and robot encoders"}
 
     def group(name: str) -> str:
-        if name.startswith("analogy."):
-            return "analogical map"
-        return "shared" if name.startswith(SHARED_MODULES) else "state head and robot encoders"
+        return "analogical map" if name.startswith("analogy.") else labels[policy.model.parameter_group(name)]
 
     def grads_of(batch, weight: float, seed: int) -> torch.Tensor:
         policy.config.ar_loss_weight = weight
@@ -172,7 +179,7 @@ def gradients(policy, pre, robot_root: Path, episodes: list[int], batches: int) 
     for i, (raw, _) in enumerate(robot_batches(policy, robot_root, episodes, 8, batches)):
         batch = pre(raw)
         g_state = grads_of(batch, 0.0, i)
-        g_ar = (grads_of(batch, beta, i) - g_state) / beta
+        g_ar = grads_of(batch, 1.0, i) - g_state
         for g in out:
             mask = torch.from_numpy(groups == g)
             out[g]["l_state"].append(g_state[mask].norm().item())
@@ -186,11 +193,12 @@ def gradients(policy, pre, robot_root: Path, episodes: list[int], batches: int) 
 
 def drift(checkpoint: Path, stage1: Path) -> dict:
     from lerobot_arvrm.checkpoint import load_safetensors
+    from lerobot_arvrm.model.arvrm import SHARED_PREFIXES
 
     now = {k.removeprefix("model."): v for k, v in load_safetensors(checkpoint / "model.safetensors").items()}
     start = {k.removeprefix("model."): v for k, v in load_safetensors(stage1 / "model.safetensors").items()}
     result = {}
-    for prefix in SHARED_MODULES:
+    for prefix in SHARED_PREFIXES:
         keys = [k for k in now if k.startswith(prefix) and k in start and now[k].is_floating_point()]
         if keys:
             diff = torch.sqrt(sum(((now[k] - start[k]).float() ** 2).sum() for k in keys))
@@ -223,20 +231,20 @@ def main() -> None:
                "retrieval": None, "gradients": {}, "drift": {}, "inference_heads": {}}  # fmt: skip
     points = []
     for (row, seed), checkpoint in found.items():
-        policy, pre = load_policy(checkpoint)
+        policy, pre = load_policy(checkpoint, robot)
         key = f"{row}/seed{seed}"
         if policy.config.stage1_checkpoint:
             results["drift"][key] = drift(checkpoint, Path(policy.config.stage1_checkpoint))
         if policy.config.human_branch != "ar":
             continue
-        points += retrieval_against_progress(policy, pre, robot, train_eps, corpus)["points"]
+        points += [(row, *p) for p in retrieval_against_progress(policy, pre, robot, train_eps, corpus)["points"]]
         results["gradients"][key] = gradients(policy, pre, robot, train_eps, args.batches)
         print(key, results["gradients"][key], flush=True)
         for head in ("state", "ar", "mean") if args.eval_episodes else ():
             info = evaluate(checkpoint, cfg.out.resolve() / "eval_heads" / f"{key.replace('/', '_')}_{head}", ",".join(cfg.eval_task_list()),
                             args.eval_episodes, seed=cfg.eval_seed, policy_flags=(f"--policy.inference_head={head}",))  # fmt: skip
             results["inference_heads"].setdefault(key, {})[head] = {
-                e["task"]: float(np.mean(e["metrics"]["successes"])) for e in info["per_task"]
+                e["task_group"]: float(np.mean(e["metrics"]["successes"])) for e in info["per_task"]
             }
     results["retrieval"] = summarize_retrieval(points)
     RESULTS.mkdir(exist_ok=True)
@@ -249,11 +257,11 @@ def main() -> None:
 def markdown(results: dict) -> str:
     lines = ["# Diagnostics of the human branch", "", f"Command: `{results['command']}`", "",
              "## Retrieval against the robot's progress", "",
-             "| task | robot progress | windows | on the task's own action | between actions | their mean progress |",
-             "|---|---|---:|---:|---:|---:|"]  # fmt: skip
+             "| row | task | robot progress | windows | on the task's own action | between actions | their mean progress |",
+             "|---|---|---|---:|---:|---:|---:|"]  # fmt: skip
     for r in results["retrieval"] or []:
         mean = r["mean_human_progress_own_action"]
-        lines.append(f"| {r['task']} | {r['robot_progress']} | {r['windows']} | {r['own_action']:.2f} | {r['no_action']:.2f} | "
+        lines.append(f"| {r['row']} | {r['task']} | {r['robot_progress']} | {r['windows']} | {r['own_action']:.2f} | {r['no_action']:.2f} | "
                      f"{'-' if mean is None else f'{mean:.2f}'} |")  # fmt: skip
     lines += ["", f"![retrieval]({NAME}_retrieval.png)", "", "## Gradients at the final weights (mean norm over the batches)", "",
               "| row-seed | group | L_state | L_AR |", "|---|---|---:|---:|"]  # fmt: skip
