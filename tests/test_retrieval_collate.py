@@ -1,5 +1,7 @@
 """Retrieval of human windows for robot samples: the collate, and the same inside policy.forward."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -244,6 +246,17 @@ def test_oracle_retrieval_returns_the_task_s_action_at_the_robot_s_progress(tiny
     assert sorted(windows("drawer-open-v3", 7, 4).tolist()) == [2, 14]
     # the closing clips (episodes 1 and 3) at progress 4/5 = 0.8: their frame 4 (t = 3.33 s, 0.89) is the nearest
     assert sorted(windows("drawer-close-v3", 8, 4).tolist()) == [6 + 4, 18 + 4]
+    # A collected dataset's task ends at its first success, not its last frame: episode 8 succeeded at
+    # step 2, so its frame 2 is progress 1 (the release; frame 4 of the clips, 0.89, is the nearest).
+    robot_root = tmp_path / "robot"
+    (robot_root / "meta").mkdir(parents=True)
+    (robot_root / "meta" / "arvrm_collect.json").write_text(
+        json.dumps({"episodes": [{"episode_index": 8, "first_success_step": 2, "length": 6}]})
+    )
+    robot_meta.root = robot_root
+    policy = ARVRMPolicy(config, dataset_meta=robot_meta).eval()
+    assert sorted(windows("drawer-close-v3", 8, 2).tolist()) == [6 + 4, 18 + 4]
+    assert sorted(windows("drawer-close-v3", 8, 1).tolist()) == [6 + 2, 18 + 2]  # 0.5: frame 2 (0.44)
     with pytest.raises(OracleError, match="no human clip of the corpus shows 'button-press-topdown-v3'"):
         windows("button-press-topdown-v3", 7, 0)
     batch = random_batch(policy.config, batch_size=1)

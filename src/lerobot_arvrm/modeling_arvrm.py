@@ -24,6 +24,7 @@ t predicts the keypoints of step t+1.
 """
 
 import contextvars
+import json
 from collections import deque
 from pathlib import Path
 
@@ -328,8 +329,9 @@ class ARVRMPolicy(PreTrainedPolicy):
 
     def _oracle_windows(self, batch: dict, device: torch.device) -> HumanWindows:
         """retrieval_mode "oracle": the windows of the robot samples' Meta-World tasks (from their
-        instructions) at their progress through their episodes (frame / last frame; the frame from
-        the sample's dataset ``index``, which LeRobot's processors keep)."""
+        instructions) at their progress through their episodes (frame / the step that ends the
+        task, ``_episode_spans``; the frame from the sample's dataset ``index``, which LeRobot's
+        processors keep)."""
         from .envs.paraphrases import task_of_instruction
         from .retrieval.oracle import OracleError
 
@@ -344,7 +346,7 @@ class ARVRMPolicy(PreTrainedPolicy):
         except KeyError as err:
             raise OracleError(f"retrieval_mode='oracle' cannot place a robot sample: {err.args[0]}") from None
         frame = batch["index"].reshape(-1).cpu().numpy() - spans[:, 0]
-        progress = frame / np.maximum(spans[:, 1] - 1, 1)
+        progress = frame / np.maximum(spans[:, 1], 1)
         return self.human_source().retrieve_oracle(tasks, progress, device)
 
     @torch.no_grad()
@@ -517,12 +519,25 @@ class ARVRMPolicy(PreTrainedPolicy):
 
 
 def _episode_spans(dataset_meta) -> dict[int, tuple[int, int]] | None:
-    """{episode index: (first dataset index, frames)} of a LeRobotDatasetMetadata, or None."""
+    """{episode index: (first dataset index, the step that ends its task)} of a
+    LeRobotDatasetMetadata, or None without one.
+
+    The task ends at the first success that ``arvrm-collect-metaworld`` records in its sidecar
+    (``meta/arvrm_collect.json``: its episodes run on a few steps past it), else at the last
+    frame: progress 1 is then where the human hand lets go (``human.corpus.action_at``).
+    """
     if dataset_meta is None:
         return None
     episodes = dataset_meta.episodes
     columns = (episodes["episode_index"], episodes["dataset_from_index"], episodes["length"])
-    return {int(e): (int(first), int(n)) for e, first, n in zip(*columns, strict=True)}
+    spans = {int(e): (int(first), int(n) - 1) for e, first, n in zip(*columns, strict=True)}
+    sidecar = Path(getattr(dataset_meta, "root", "") or "") / "meta" / "arvrm_collect.json"
+    if sidecar.is_file():
+        for entry in json.loads(sidecar.read_text()).get("episodes", []):
+            if entry.get("first_success_step") and int(entry["episode_index"]) in spans:
+                first, _ = spans[int(entry["episode_index"])]
+                spans[int(entry["episode_index"])] = (first, int(entry["first_success_step"]))
+    return spans
 
 
 def _check_fresh_run(config: ARVRMConfig) -> None:

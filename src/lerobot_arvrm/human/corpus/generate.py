@@ -324,8 +324,9 @@ def action_at(actions: list[dict], t: float) -> tuple[dict, float] | None:
     ``actions``, and how far the hand is through it: 0 when it sets off toward the part, 1 when it
     lets go (release), above 1 while it retreats. None between actions.
 
-    The scale matches a Meta-World expert episode's normalised progress (frame / last frame): the
-    robot too sets off at 0 and reaches the task's success near 1.
+    The scale matches a Meta-World expert episode's progress to its first success (frame / the
+    first success's step, as oracle retrieval measures it): the robot too sets off at 0 and has
+    done the task at 1.
     """
     for action in actions:
         if action["start_sec"] <= t <= action["end_sec"]:

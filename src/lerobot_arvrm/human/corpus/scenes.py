@@ -218,8 +218,9 @@ class Action:
     Attributes:
         name: what happens ("open", "place", ...), for logs and tests.
         performs: the Meta-World task (MT50 name, no ``-v3``) whose motion this is: a drawer video's
-            "close" performs ``drawer-close`` whichever task the video is of. The corpus records it
-            per action, so retrieval can be scored at the level of the action, not only the scene.
+            "close" performs ``drawer-close`` whichever task the video is of; a motion no task
+            performs has a name of its own (``dial-turn-back``). The corpus records it per action,
+            so retrieval can be scored at the level of the action, not only the scene.
         part: the body the hand holds; its frame carries the hand while the joint moves.
         joint: the joint the action moves, or None (the hand only touches the part).
         path: keyframes ``((s, value), ...)`` of the joint over the manipulation, ``s`` from 0
@@ -738,7 +739,7 @@ def _build_dial(rng, s, n, start_open):
     )
     back = Action(
         name="turn_back",
-        performs="dial-turn",
+        performs="dial-turn-back",
         path=((0.0, angle), (1.0, 0.0)),
         texts=(f"turns the {noun} back", f"rotates the {colour} {noun} back"),
         **common,
@@ -904,7 +905,7 @@ def _build_plate_slide(rng, s, n, start_open):
     w, d, h = 0.20, 0.14, 0.10
     base = np.array([s * 0.04 + _jitter(rng, 0.03), 0.21 + _jitter(rng, 0.02), 0.0])
     plate = np.array([base[0] + _jitter(rng, 0.02), -0.02 + _jitter(rng, 0.02), 0.006])
-    inside = np.array([base[0], base[1] - 0.01, 0.006 + 0.006])  # on the cabinet's bottom slab
+    inside = np.array([base[0], base[1] - 0.01, 0.012 + 0.006])  # on the cabinet's bottom slab (top at 2 x 6 mm)
     assets = [
         _material("cabinet", _pick(rng, FURNITURE_COLOURS), specular=0.15),
         _material("plate", NAMED_COLOURS[colour], specular=0.4),
