@@ -404,7 +404,7 @@ def test_a_runner_started_while_another_trains_is_refused_and_a_killed_runners_l
 
 def test_row_flags_that_override_the_runners_and_nameless_rows_are_refused(tmp_path):
     for flags in (["--steps=10"], ["--dataset.episodes=[0,1]"], ["--seed=3"], ["--policy.human_root=/elsewhere"],
-                  ["--policy.stage=pretrain"]):  # fmt: skip
+                  ["--policy.stage=pretrain"], ["--policy.type=act"], ["--policy.path=/a/checkpoint"]):  # fmt: skip
         cfg = ExperimentConfig(rows=[Row("no pretraining", flags)], results=tmp_path / "res")
         with pytest.raises(ExperimentError, match=r"would override what the runner sets for every row"):
             cfg.validate()
@@ -513,6 +513,8 @@ def test_eval_tasks_evaluate_some_of_the_training_tasks(tmp_path):
     assert evaluated == ["t2-v3", "t3-v3"]
     with pytest.raises(ExperimentError, match=r"eval_tasks \['t9-v3'\] are not among tasks"):
         dataclasses.replace(cfg, eval_tasks="t9-v3").validate()
+    with pytest.raises(ExperimentError, match=r"names a task twice"):
+        dataclasses.replace(cfg, eval_tasks="t2-v3,t2-v3").validate()
 
 
 def test_the_human_branch_screen_config_parses_and_its_rows_are_valid_policy_flags(tmp_path):

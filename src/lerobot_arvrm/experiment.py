@@ -164,6 +164,8 @@ class ExperimentConfig:
             raise ExperimentError(f"rows {names}: the baseline={self.baseline!r} is not one of them (--baseline)")
         if not self.task_list():
             raise ExperimentError("tasks is empty (--tasks=a-v3,b-v3)")
+        if len(set(self.eval_task_list())) != len(self.eval_task_list()):
+            raise ExperimentError(f"eval_tasks {self.eval_task_list()} names a task twice")
         if extra := [t for t in self.eval_task_list() if t not in self.task_list()]:
             raise ExperimentError(f"eval_tasks {extra} are not among tasks {self.task_list()}: a row is evaluated on tasks it was trained on")
 
@@ -181,7 +183,8 @@ def cell_path(results: Path, row: str, seed: int, task: str) -> Path:
 # one of these in a row would silently give that row other data, budget or seed than its cells say.
 # A name ending in "." stands for every flag under it (--dataset.root, --dataset.episodes, ...).
 RUNNER_FLAGS = ("--steps", "--seed", "--batch_size", "--save_freq", "--output_dir", "--resume", "--config_path",
-                "--dataset.", "--policy.stage", "--policy.human_root", "--policy.human_repo_id")  # fmt: skip
+                "--dataset.", "--policy.type", "--policy.path", "--policy.stage", "--policy.human_root",
+                "--policy.human_repo_id")  # fmt: skip
 
 
 def _sets_runner_flag(flag: str) -> bool:
