@@ -59,27 +59,21 @@ def encoders():
 
 def human_side(human_root: Path, corpus: Path, repo_id: str, cfg, text_encoder, image_encoder):
     """The feature store and, per stored human frame, the task of its video, the action on screen
-    (``performs``, "" between actions) and how far through that action the hand is."""
-    from lerobot_arvrm.human.corpus import action_at, corpus_actions
+    (``performs``, "" between actions) and how far through that action the hand is: oracle
+    retrieval's labels (``retrieval.oracle.OracleRetrieval``)."""
+    from lerobot_arvrm.retrieval.oracle import HUMAN_SIDECAR, OracleRetrieval
     from lerobot_arvrm.retrieval.store import HumanFeatureStore
 
     store = HumanFeatureStore.build_or_load(
         repo_id, human_root, text_encoder, image_encoder, image_encoder_spec=cfg.image_encoder,
         text_encoder_spec=cfg.text_encoder,
     )  # fmt: skip
-    sidecar = json.loads((human_root / "meta" / "arvrm_human.json").read_text())
+    truth = OracleRetrieval(store, human_root, corpus, np.ones(len(store.episode), dtype=bool))
+    sidecar = json.loads((human_root / HUMAN_SIDECAR).read_text())
     video_task = {v["video_uid"]: v["arvrm_corpus"]["task"] for v in json.loads((corpus / "ego4d.json").read_text())["videos"]}
-    actions = corpus_actions(corpus)
-    episodes = {e["episode_index"]: e for e in sidecar["episodes"]}
-    task, performs, phase = [], [], []
-    for row, (episode, first, _) in enumerate(np.asarray(store.episode)):
-        clip = episodes[int(episode)]
-        video = Path(clip["video"]).stem
-        truth = action_at(actions[video], clip["start_sec"] + (row - first) / sidecar["fps"])
-        task.append(video_task[video])
-        performs.append(truth[0]["performs"] if truth else "")
-        phase.append(truth[1] if truth else np.nan)
-    return store, np.array(task), np.array(performs), np.array(phase)
+    episode_task = {e["episode_index"]: video_task[Path(e["video"]).stem] for e in sidecar["episodes"]}
+    task = np.array([episode_task[int(e)] for e in store.episode[:, 0]])
+    return store, task, truth.performs.astype(str), truth.progress
 
 
 def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
