@@ -91,7 +91,9 @@ def write(results: dict) -> None:
         f"Command: `{results['command']}` on {results['machine']} ({results['date']}); robot data "
         f"({results['robot_minutes']:.1f} min to collect): {', '.join(tasks)}, every frame a query. Top-2 windows per "
         "query; scene precision: from a video of the robot task; action precision: ending on the robot task's own action "
-        "(the corpus's ground truth); other action: ending on another action of that scene (closing for door-open).",
+        "(the corpus's ground truth); other action: ending on another action of that scene (closing for door-open). "
+        "With language alone every window of a text ties, so which of them the top-2 holds is the order of the tie (a "
+        "window before the hand sets off counts as no action): its action precision is not retrieval's.",
         "",
         "| videos per task | human windows | windows on each task's action | generate, min | convert, min | score | "
         "shortlist | scene precision | action precision (chance) | other action | "
