@@ -1,7 +1,7 @@
 """Oracle retrieval (a control): the human windows a perfect retrieval would return.
 
-For a robot sample of Meta-World task X at normalised progress p through its episode (frame /
-last frame), the oracle returns J human windows that
+For a robot sample of Meta-World task X at progress p through its episode (frame / the step of its
+first success, ``ARVRMPolicy``'s ``_episode_spans``), the oracle returns J human windows that
 
 * show X's own action: a clip of the generated corpus whose ground truth says the hand performs
   X at that moment (``human.corpus.corpus_actions``: a drawer video's closing performs
@@ -69,7 +69,11 @@ class OracleRetrieval:
             truth = action_at(actions[video], clip["start_sec"] + (row - first[row]) / sidecar["fps"])
             if truth is not None:
                 self.performs[row], self.progress[row] = truth[0]["performs"], truth[1]
-        self.episode = episode
+        # {action: {clip (human episode): its frames showing that action}}, for ``frames``
+        self._clips_showing: dict[str, dict[int, np.ndarray]] = {}
+        for action in set(self.performs) - {""}:
+            rows = np.flatnonzero(self.performs == action)
+            self._clips_showing[action] = {int(c): rows[episode[rows] == c] for c in np.unique(episode[rows])}
         self._generator = torch.Generator().manual_seed(stream_seed("oracle retrieval"))
 
     def frames(self, tasks: list[str], progress: np.ndarray, k: int) -> np.ndarray:
@@ -78,17 +82,17 @@ class OracleRetrieval:
         replacement when fewer exist), each at its frame nearest that progress."""
         out = np.empty((len(tasks), k), dtype=np.int64)
         for i, (task, p) in enumerate(zip(tasks, progress, strict=True)):
-            rows = np.flatnonzero(self.performs == task.removesuffix("-v3"))
-            if len(rows) == 0:
+            showing = self._clips_showing.get(task.removesuffix("-v3"))
+            if not showing:
                 raise OracleError(
                     f"no human clip of the corpus shows {task!r}'s action: oracle retrieval needs the corpus to cover "
                     "every robot task (arvrm-make-human-corpus --tasks)."
                 )
-            clips = np.unique(self.episode[rows])
+            clips = np.array(sorted(showing))
             drawn = clips[torch.randperm(len(clips), generator=self._generator)[: min(k, len(clips))].numpy()]
             if len(drawn) < k:
                 drawn = np.resize(drawn, k)
             for j, clip in enumerate(drawn):
-                candidates = rows[self.episode[rows] == clip]
+                candidates = showing[int(clip)]
                 out[i, j] = candidates[np.argmin(np.abs(self.progress[candidates] - p))]
         return out
