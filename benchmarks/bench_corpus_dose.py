@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_retrieval_precision import RESULTS, measure  # noqa: E402
 
 LADDER_TASKS = "button-press-topdown-v3,door-open-v3,plate-slide-v3,drawer-close-v3"
-SCORES = ("language + visual mean", "language only")  # the config's default score, and language alone
+# The config's default score, language alone, and the policy's own retrieval (with and without its language margin).
+SCORES = ("language + visual mean", "language only", "policy's retrieval")
 
 
 def main() -> None:
@@ -67,7 +68,7 @@ def main() -> None:
             "videos_per_task": size, "videos": info["videos"], "human_windows": scored["human_windows"],
             "windows_showing": scored["windows_showing"], "generate_minutes": (t1 - t0) / 60, "convert_minutes": (t2 - t1) / 60,
             "measure_minutes": (time.perf_counter() - t2) / 60, "chance": scored["chance"], "action_chance": scored["action_chance"],
-            "rows": [r for r in scored["rows"] if r["score"] in SCORES],
+            "rows": [r for r in scored["rows"] if r["score"].startswith(SCORES)],
         }  # fmt: skip
         results["sizes"].append(entry)
         print(json.dumps({k: v for k, v in entry.items() if k != "rows"}), flush=True)
@@ -93,12 +94,15 @@ def write(results: dict) -> None:
         "query; scene precision: from a video of the robot task; action precision: ending on the robot task's own action "
         "(the corpus's ground truth); other action: ending on another action of that scene (closing for door-open). "
         "With language alone every window of a text ties, so which of them the top-2 holds is the order of the tie (a "
-        "window before the hand sets off counts as no action): its action precision is not retrieval's.",
+        "window before the hand sets off counts as no action): its action precision is not retrieval's. The policy's "
+        "retrieval is what stage 2 runs (HumanWindowIndex: whole texts until a tenth of the windows, language + visual "
+        "mean), with the policy's default language margin and without one. Other action per task: in the order of the "
+        "action precision columns.",
         "",
         "| videos per task | human windows | windows on each task's action | generate, min | convert, min | score | "
         "shortlist | scene precision | action precision (chance) | other action | "
-        + " | ".join(f"action precision, {t}" for t in tasks) + " |",
-        "|---:|---:|---|---:|---:|---|---|---:|---:|---:|" + "---:|" * len(tasks),
+        + " | ".join(f"action precision, {t}" for t in tasks) + " | other action per task |",
+        "|---:|---:|---|---:|---:|---|---|---:|---:|---:|" + "---:|" * len(tasks) + "---|",
     ]
     for entry in results["sizes"]:
         showing = ", ".join(str(entry["windows_showing"][t]) for t in tasks)
@@ -107,7 +111,8 @@ def write(results: dict) -> None:
                 f"| {entry['videos_per_task']} | {entry['human_windows']} | {showing} | {entry['generate_minutes']:.1f} | "
                 f"{entry['convert_minutes']:.1f} | {row['score']} | {row['shortlist']} | {row['precision']:.3f} | "
                 f"{row['action_precision']:.3f} ({entry['action_chance']:.3f}) | {row['other_action']:.3f} | "
-                + " | ".join(f"{row['per_task_action'][t]:.3f}" for t in tasks) + " |"
+                + " | ".join(f"{row['per_task_action'][t]:.3f}" for t in tasks) + " | "
+                + ", ".join(f"{row['per_task_other_action'][t]:.3f}" for t in tasks) + " |"
             )
     (RESULTS / "corpus_dose.md").write_text("\n".join(lines) + "\n")
 

@@ -18,7 +18,10 @@ embeddings; c_t = per-step visual cosine over the n paired steps):
 * ``paper``: language + sum_t c_t (the paper's formula), over the language shortlist of S windows;
 * ``mean``: language + mean_t c_t;
 * ``language``: language alone; ``visual sum`` / ``visual mean``: vision alone;
-* each with the shortlist of the whole corpus and of a tenth of it (what the demo passes).
+* each with the shortlist of the whole corpus and of a tenth of it (what the demo passes);
+* ``policy's retrieval``: what stage 2 runs, ``HumanWindowIndex`` with the policy's settings
+  (the mean, whole texts until a tenth of the corpus) with its default ``language_margin`` and
+  without one.
 
 A second table measures how much a window's steps differ in time, robot against human: the share
 of the variance of the robot actions (and of the human keypoints) that lies *within* windows
@@ -103,6 +106,18 @@ def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
     )
 
 
+def precision_of(top: np.ndarray, robot_task, human_task, human_action, scene_actions: dict) -> dict:
+    """Scene and action precision of the retrieved human frames ``top`` (R, J) (each window's last frame)."""
+    hit = human_task[top] == robot_task[:, None]
+    same_action = human_action[top] == robot_task[:, None]
+    undoing = np.array([[a in scene_actions.get(task, ()) for a in row] for task, row in zip(robot_task, human_action[top])])
+    tasks = sorted(set(robot_task))
+    return {"precision": float(hit.mean()), "any": float(hit.any(1).mean()), "action_precision": float(same_action.mean()),
+            "other_action": float(undoing.mean()), "per_task": {task: float(hit[robot_task == task].mean()) for task in tasks},
+            "per_task_action": {task: float(same_action[robot_task == task].mean()) for task in tasks},
+            "per_task_other_action": {task: float(undoing[robot_task == task].mean()) for task in tasks}}  # fmt: skip
+
+
 def within_window_share(values: np.ndarray, episode: np.ndarray, t: int, stride: int) -> float:
     """Share of the variance of per-frame ``values`` (N, F) that lies within the windows."""
     steps, valid = window_steps(episode, np.arange(len(values)), t, stride)
@@ -139,6 +154,8 @@ def main() -> None:
 
 def measure(args: argparse.Namespace) -> dict:
     """The precision rows (and the within-window variance) for ``main``'s arguments."""
+    from lerobot_arvrm.retrieval.search import HumanWindowIndex
+
     torch.set_grad_enabled(False)
     cfg, text_encoder, image_encoder = encoders()
     t = cfg.history_length
@@ -182,18 +199,24 @@ def measure(args: argparse.Namespace) -> dict:
             for name, score in scores.items():
                 if name.startswith("visual") and shortlist_name != "whole corpus":
                     continue  # a language shortlist is not vision alone
-                top = score.masked_fill(~allowed, -torch.inf).topk(args.top, dim=1).indices.numpy()
-                hit = unit_task[top] == robot_task[:, None]
-                same_action = unit_action[top] == robot_task[:, None]
-                undoing = np.array([[a in scene_actions.get(task, ()) for a in row] for task, row in zip(robot_task, unit_action[top])])
-                per_task = {task: float(hit[robot_task == task].mean()) for task in sorted(set(robot_task))}
-                per_task_action = {task: float(same_action[robot_task == task].mean()) for task in sorted(set(robot_task))}
+                top = units[score.masked_fill(~allowed, -torch.inf).topk(args.top, dim=1).indices.numpy()]
                 row = {"stride": stride, "score": name, "shortlist": f"{shortlist_name} ({shortlist})",
-                       "precision": float(hit.mean()), "any": float(hit.any(1).mean()),
-                       "action_precision": float(same_action.mean()), "other_action": float(undoing.mean()),
-                       "per_task": per_task, "per_task_action": per_task_action}  # fmt: skip
+                       **precision_of(top, robot_task, human_task, human_action, scene_actions)}  # fmt: skip
                 results["rows"].append(row)
                 print(row, flush=True)
+        # The policy's own retrieval: HumanWindowIndex with ARVRMConfig's settings and the demo's shortlist.
+        for margin in dict.fromkeys((cfg.retrieval_language_margin, None)):
+            index = HumanWindowIndex(
+                store.text_embeddings, store.text_id, store.cls, human_episode, window=t, shortlist=shortlists["a tenth"],
+                vis_sum_normalize=cfg.retrieval_vis_sum_normalize, language_margin=margin, progress=False,
+                valid_units=torch.from_numpy(np.asarray(store.present).any(-1).copy()),
+            )  # fmt: skip
+            found = index.search(robot_lang, robot_cls[torch.from_numpy(r_steps)], torch.from_numpy(r_valid), k=args.top)
+            row = {"stride": stride, "score": f"policy's retrieval, language margin {margin}",
+                   "shortlist": f"whole texts, a tenth ({shortlists['a tenth']})",
+                   **precision_of(found.frame_indices.numpy(), robot_task, human_task, human_action, scene_actions)}  # fmt: skip
+            results["rows"].append(row)
+            print(row, flush=True)
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

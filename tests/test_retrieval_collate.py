@@ -56,16 +56,19 @@ def test_retrieval_returns_the_clip_with_the_same_task_and_frames(policy):
 
 
 def test_a_shortlist_holding_the_whole_corpus_is_flagged(policy, caplog):
-    # 18 human windows against the default shortlist of 1000: language would hardly count.
+    # 18 human windows against the default shortlist of 1000, without a language margin:
+    # language would hardly count.
+    policy.config.retrieval_language_margin = None
     with caplog.at_level("WARNING", logger="lerobot_arvrm.retrieval.source"):
         policy.human_source()
     assert "covers all" in caplog.text and "--policy.retrieval_shortlist" in caplog.text
-    caplog.clear()
-    policy.config.retrieval_shortlist = 4
-    policy._human_source = None
-    with caplog.at_level("WARNING", logger="lerobot_arvrm.retrieval.source"):
-        policy.human_source()
-    assert "covers all" not in caplog.text
+    for shortlist, margin in ((4, None), (1000, 0.02)):  # a smaller shortlist, or a margin, lets language count
+        caplog.clear()
+        policy.config.retrieval_shortlist, policy.config.retrieval_language_margin = shortlist, margin
+        policy._human_source = None
+        with caplog.at_level("WARNING", logger="lerobot_arvrm.retrieval.source"):
+            policy.human_source()
+        assert "covers all" not in caplog.text, (shortlist, margin)
 
 
 def test_padded_robot_steps_do_not_count(policy):

@@ -5,6 +5,7 @@ Constructed corpora use orthonormal basis vectors, so every cosine in a test is 
 every other ``e(t)``, t != j.
 """
 
+import json
 import logging
 import math
 import sys
@@ -159,6 +160,128 @@ def test_equal_texts_break_ties_by_text_id(backend):
     index = HumanWindowIndex(**inputs, window=2, shortlist=2, backend=backend)
     result = index.search(*query(QUERY_STEPS[2:]), k=1)
     assert result.frame_indices.tolist() == [[14]]  # text 0 alone fills the shortlist; frame 14 < 15
+
+
+def opposite_action_corpus() -> dict:
+    """Text 0 is the instruction's own action, text 1 the opposite one (cosine 0.98 to the
+    instruction): its windows match the robot's frames, text 0's match nothing."""
+    return corpus(
+        texts=[e(0, D_TEXT), mix(0.98, 0, 1, D_TEXT), e(2, D_TEXT)],
+        episodes=[(0, [e(9)] * 3), (1, list(QUERY_STEPS)), (2, list(QUERY_STEPS))],  # frames 0-2, 3-6, 7-10
+    )
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_language_margin_keeps_the_opposite_actions_windows_out(backend):
+    inputs = opposite_action_corpus()
+    without = HumanWindowIndex(**inputs, window=4, backend=backend).search(*query(QUERY_STEPS), k=2)
+    assert without.frame_indices.tolist() == [[6, 10]]  # the visual term picks the opposite action
+    within = HumanWindowIndex(**inputs, window=4, backend=backend, language_margin=0.01).search(*query(QUERY_STEPS), k=2)
+    assert within.frame_indices.tolist() == [[0, 1]]  # text 0's windows alone, though they match nothing
+    wider = HumanWindowIndex(**inputs, window=4, backend=backend, language_margin=0.05).search(*query(QUERY_STEPS), k=2)
+    assert wider.frame_indices[0, 0] == 6  # text 1 is within 0.05: its matching window wins again
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_language_margin_takes_the_next_texts_when_its_texts_hold_fewer_than_k_windows(backend):
+    inputs = opposite_action_corpus()
+    result = HumanWindowIndex(**inputs, window=4, backend=backend, language_margin=0.0).search(*query(QUERY_STEPS), k=5)
+    # Text 0's 3 windows, then 2 of text 1 (the next text): its match (6) and the first of its
+    # windows that tie at 0.98 (3); never text 2's, whose windows match as well as 6.
+    assert sorted(result.frame_indices[0].tolist()) == [0, 1, 2, 3, 6]
+
+
+def margin_reference(inputs: dict, text, visual, valid, k: int, margin: float, shortlist: int) -> torch.Tensor:
+    """(B, k) top windows by the rule written out: texts by language (ties by id), those within
+    ``margin`` of the best until ``shortlist`` windows, and after them the next ones until k."""
+    units_of = torch.bincount(inputs["frame_text"], minlength=len(inputs["text_embeddings"]))
+    scores = reference_scores(inputs, torch.ones(len(inputs["frame_text"]), dtype=torch.bool), text, visual, valid, True)
+    top = []
+    for b in range(len(text)):
+        language = inputs["text_embeddings"] @ text[b]
+        order = sorted((i for i in range(len(language)) if units_of[i] > 0), key=lambda i: (-float(language[i]), i))
+        taken, held = [], 0
+        for i in order:
+            if held >= k and (held >= shortlist or language[i] < language[order[0]] - margin):
+                break
+            taken.append(i)
+            held += int(units_of[i])
+        allowed = torch.isin(inputs["frame_text"], torch.tensor(taken))
+        top.append(scores[b].masked_fill(~allowed, -math.inf).topk(k).indices)
+    return torch.stack(top)
+
+
+@pytest.mark.parametrize("backend", ["exact", "bf16", "faiss"])
+@pytest.mark.parametrize("margin", [0.0, 0.05, 0.3])
+def test_language_margin_search_equals_the_rule_written_out(backend, margin):
+    inputs = random_corpus(seed=11, texts=60, episodes=120, clusters=3)
+    queries = random_queries(seed=12, batch=10, window=3, text_embeddings=inputs["text_embeddings"])
+    # Every search asks for a few texts first and must widen until the margin is closed; faiss
+    # probes all its lists (with fewer it is approximate, and recall is measure_recall's).
+    index = HumanWindowIndex(**inputs, window=3, shortlist=40, backend="faiss" if backend == "faiss" else "exact",
+                             vis_sum_normalize=True, language_margin=margin, nlist=4, nprobe=4)  # fmt: skip
+    if backend == "bf16":
+        index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, bf16=True)
+    found = index.search(*queries, k=4).frame_indices
+    assert found.tolist() == margin_reference(inputs, *queries, k=4, margin=margin, shortlist=40).tolist()
+
+
+def test_language_margin_is_closed_only_past_a_bf16_scans_ceiling(monkeypatch):
+    """A bf16 scan may rank a text just inside the margin below one just outside it; its ceiling
+    bounds the texts it left out. Until that bound is past the margin the search must widen."""
+    texts = [e(0, D_TEXT), mix(0.95, 0, 1, D_TEXT), mix(0.93, 0, 2, D_TEXT), mix(0.5, 0, 3, D_TEXT)]
+    texts += [mix(0.3, 0, 4, D_TEXT)] * 4  # so that the first scan asks for fewer than all texts
+    episodes = [(0, [e(9)]), (1, [e(9)]), (2, [QUERY_STEPS[3]]), (3, [e(9)] * 30), *[(t, [e(9)]) for t in range(4, 8)]]
+    # The shortlist's 4 windows are reached at text 3, outside the margin: it must not end the search.
+    index = HumanWindowIndex(**corpus(texts, episodes), window=4, shortlist=4, backend="exact", language_margin=0.08)
+    scan = index._texts.candidates
+    calls = []
+
+    def bf16_like(queries, k, nprobe):  # first: texts 0, 1, 3 (text 2, 0.93, left out under a ceiling of 0.94)
+        calls.append(k)
+        return (torch.tensor([[0, 1, 3]]), torch.tensor([0.94])) if len(calls) == 1 else scan(queries, k, nprobe)
+
+    monkeypatch.setattr(index._texts, "candidates", bf16_like)
+    result = index.search(*query(QUERY_STEPS), k=1)
+    assert len(calls) == 2  # 0.94 is not below the cutoff 1 - 0.08: a text left out may lie within it
+    assert result.frame_indices.tolist() == [[2]]  # text 2's window, the visual match
+
+
+@pytest.mark.parametrize("videos_per_task", [3, 10, 30])
+def test_the_default_margin_keeps_each_ladder_instruction_to_its_own_actions_narrations(videos_per_task):
+    """The narrations of a generated corpus (arvrm-make-human-corpus's default seed), cleaned as
+    arvrm-convert-human cleans them, embedded by the text encoder the demo trains with: within
+    the policy's default margin of the best of them, each ladder task's training instruction finds
+    narrations of its own action only, not the opposite one's ("take the plate out" for "slide
+    the plate in"). Here the smallest gap is 0.077 (drawer-open); a converted corpus keeps only
+    the clips whose hands MediaPipe finds, and at 10 videos per task it lost plate-slide's best
+    narration, leaving a gap of 0.032 (benchmarks/results/corpus_dose.md measures them)."""
+    from lerobot_arvrm.configuration_arvrm import ARVRMConfig
+    from lerobot_arvrm.envs.paraphrases import training_instruction
+    from lerobot_arvrm.human.corpus.scenes import TASKS, draw_video_spec
+    from lerobot_arvrm.human.narration import clean_narration
+    from lerobot_arvrm.model.encoders import FrozenTextEncoder
+    from lerobot_arvrm.pipeline import SMALL_CPU_CONFIG
+
+    performs = {}
+    for task in TASKS:
+        for variant in range(videos_per_task):
+            spec = draw_video_spec(task, variant, seed=0)
+            for entries in spec.narrations.values():
+                for action, (_, raw) in zip(spec.actions, entries, strict=True):
+                    if (text := clean_narration(raw).text) is not None:
+                        performs.setdefault(text, set()).add(action.performs)
+    texts = sorted(performs)
+    # ARVRMConfig's default text encoder is a hub model; the demo's is in a wheel.
+    encoder = FrozenTextEncoder(json.loads(SMALL_CPU_CONFIG.read_text())["policy"]["text_encoder"])
+    margin = ARVRMConfig().retrieval_language_margin
+    with torch.no_grad():
+        embeddings = F.normalize(encoder(texts).float(), dim=-1)
+        for task in ("button-press-topdown", "door-open", "plate-slide", "drawer-close", "drawer-open"):
+            query = F.normalize(encoder([training_instruction(f"{task}-v3")]).float(), dim=-1)[0]
+            language = embeddings @ query
+            within = [texts[i] for i in (language >= language.max() - margin).nonzero().squeeze(1).tolist()]
+            assert within and all(performs[t] == {task} for t in within), (task, [(t, performs[t]) for t in within])
 
 
 # ---------------------------------------------------------------------- random corpora

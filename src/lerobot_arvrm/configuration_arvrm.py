@@ -186,6 +186,18 @@ class ARVRMConfig(PreTrainedConfig):
     # top-2 precision 0.76 against the sum's 0.40 over the whole corpus
     # (benchmarks/results/retrieval_precision.md).
     retrieval_vis_sum_normalize: bool = True
+    # Retrieval's first stage keeps only the texts whose cosine to the instruction is within this
+    # of the best text's (null: every text in language order until retrieval_shortlist), and past
+    # it only as many as num_retrieved windows need. A narration of the opposite action scores
+    # close to the right one ("Slide a plate into a cabinet": 0.870 for "push the plate into the
+    # cabinet", 0.838 for "take the plate out of the cabinet", with the demo's text encoder), and
+    # where both are shortlisted the visual term chooses between their windows: at 10 videos per
+    # task it took 8.8% of plate-slide's windows from taking-out clips. 0.02 is below the
+    # smallest such gap of the ladder tasks' training instructions on the generated corpora
+    # (0.032; benchmarks/results/corpus_dose.md). No margin mends a text encoder that ranks the
+    # opposite narration first (door-close's "Close a door with a revolving joint" is nearer
+    # "swing the door open").
+    retrieval_language_margin: float | None = 0.02
     # Initial value of the learnable mixing weight alpha in f* = (1 - alpha) m f_k + alpha f_s
     # (unconstrained, as the paper's alpha in R).
     alpha_init: float = 0.5
@@ -346,6 +358,10 @@ class ARVRMConfig(PreTrainedConfig):
             raise ValueError("`stage1_checkpoint` initialises stage 2 (finetune); stage 'pretrain' starts fresh.")
         if self.keypoint_window < 1:
             raise ValueError(f"`keypoint_window` must be >= 1, got {self.keypoint_window}.")
+        if self.retrieval_language_margin is not None and not 0 <= self.retrieval_language_margin <= 2:
+            raise ValueError(
+                f"`retrieval_language_margin` is a cosine difference in [0, 2] (or null for none), got {self.retrieval_language_margin}."
+            )
         if self.num_retrieved < 1:
             raise ValueError(f"`num_retrieved` must be >= 1, got {self.num_retrieved}.")
         if self.history_length < 1:

@@ -17,7 +17,11 @@ Ego4D's scale (8M frames):
    whole texts, in that order, until their units add up to at least ``shortlist``. Many frames
    share one text, so a text is taken with all of its units or not at all; the shortlist can
    therefore exceed ``shortlist`` by up to the units of its last text. The search over texts is an
-   exact matmul or a faiss IVF index (``backend``; :mod:`.text_index`).
+   exact matmul or a faiss IVF index (``backend``; :mod:`.text_index`). With a
+   ``language_margin`` m, only texts within m of the query's best text are taken (fewer than
+   ``shortlist`` units, then), and texts past it only as far as k windows need: the narration
+   of the opposite action ("close the drawer" for "open a drawer") scores close to the right
+   one, and without the margin the visual term alone decides between their windows.
 2. Re-rank the shortlisted units by the full score, vectorised per query: the distinct frames of
    all its candidate windows are gathered once and scored against the T query steps with one
    matmul, then each window sums its valid pairs.
@@ -66,7 +70,7 @@ FAISS_MIN_TEXTS = 1_000_000
 FORMAT_VERSION = 1
 META_FILE = "index.json"
 DERIVED_ARRAYS = ("units_by_text", "text_unit_offsets", "step_in_episode")
-QUERY_SETTINGS = ("window", "shortlist", "vis_sum_normalize", "nprobe")
+QUERY_SETTINGS = ("window", "shortlist", "vis_sum_normalize", "nprobe", "language_margin")
 # Rows of frame_visual hashed into the fingerprint: hashing all of an Ego4D-sized store (tens of
 # GB, memory-mapped) at every load would cost minutes, and nothing saved depends on its values.
 VISUAL_SAMPLE_ROWS = 1024
@@ -111,6 +115,9 @@ class HumanWindowIndex:
             time order (as in a LeRobotDataset).
         window: T, the number of steps of a window.
         shortlist: units to re-rank per query (stage 1 takes whole texts until it has that many).
+        language_margin: stage 1 takes only texts whose language cosine is within this of the
+            query's best text (and, if they hold fewer than k units, the next texts until k);
+            None: texts in language order until ``shortlist``, whatever their score.
         backend: ``"exact"``, ``"faiss"`` or ``"auto"`` (faiss from ``FAISS_MIN_TEXTS`` texts on,
             when faiss is installed; a logged warning when it is needed but missing).
         vis_sum_normalize: divide the visual sum by the number of paired steps.
@@ -138,10 +145,12 @@ class HumanWindowIndex:
         valid_units=None,
         nlist: int | None = None,
         nprobe: int = 64,
+        language_margin: float | None = None,
         progress: bool = True,
     ):
         self._set_inputs(text_embeddings, frame_text, frame_visual, frame_episode, valid_units)
-        self._set_query_settings(window=window, shortlist=shortlist, vis_sum_normalize=vis_sum_normalize, nprobe=nprobe)
+        self._set_query_settings(window=window, shortlist=shortlist, vis_sum_normalize=vis_sum_normalize, nprobe=nprobe,
+                                 language_margin=language_margin)  # fmt: skip
         self._derive_units()
         self.backend = resolve_backend(backend, self.num_texts)
         searchable = self.text_unit_offsets.diff() > 0
@@ -190,11 +199,17 @@ class HumanWindowIndex:
             )
         self.text_embeddings = _unit_rows(texts.float())
 
-    def _set_query_settings(self, *, window: int, shortlist: int, vis_sum_normalize: bool, nprobe: int) -> None:
+    def _set_query_settings(
+        self, *, window: int, shortlist: int, vis_sum_normalize: bool, nprobe: int, language_margin: float | None = None
+    ) -> None:
+        # (language_margin defaults to None for indexes saved before it existed.)
         for name, value in (("window", window), ("shortlist", shortlist), ("nprobe", nprobe)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if language_margin is not None and not (isinstance(language_margin, int | float) and 0 <= language_margin <= 2):
+            raise ValueError(f"language_margin must be None or a cosine difference in [0, 2], got {language_margin!r}")
         self.window, self.shortlist, self.nprobe = window, shortlist, nprobe
+        self.language_margin = None if language_margin is None else float(language_margin)
         self.vis_sum_normalize = bool(vis_sum_normalize)
 
     def _derive_units(self) -> None:
@@ -262,7 +277,7 @@ class HumanWindowIndex:
         if b == 0:
             empty = torch.empty(0, k)
             return SearchResult(empty.long(), empty, empty, empty, empty.long())
-        chosen = self._shortlist(text, max(self.shortlist, k))
+        chosen = self._shortlist(text, max(self.shortlist, k), k)
         parts = [
             self._rerank(chosen[start : start + RERANK_QUERIES], visual[start : start + RERANK_QUERIES],
                          valid[start : start + RERANK_QUERIES], k)
@@ -270,34 +285,51 @@ class HumanWindowIndex:
         ]  # fmt: skip
         return SearchResult(*(torch.cat(column) for column in zip(*parts, strict=True)))
 
-    def _shortlist(self, text: Tensor, need: int) -> list[tuple[Tensor, Tensor]]:
+    def _shortlist(self, text: Tensor, need: int, k: int) -> list[tuple[Tensor, Tensor]]:
         """Stage 1: per query, the texts (m,) in rank order whose units first add up to ``need``,
-        with their language scores (m,).
+        with their language scores (m,); with ``language_margin``, only those within the margin
+        of the best text, and the next ones if these hold fewer than ``k`` units.
 
         The number of texts that holds ``need`` units varies per query, so the search asks for an
-        estimate and doubles it (and faiss's probes) for the queries still short of units; at
-        every text and every faiss list it is exhaustive.
+        estimate and doubles it (and faiss's probes) for the queries still short of units, or
+        whose candidates all lie within the margin; at every text and every faiss list it is
+        exhaustive.
         """
         units_per_text = self.text_unit_offsets.diff()
         searchable = int((units_per_text > 0).sum())
-        k = min(searchable, 2 * math.ceil(need * searchable / self.num_units))
+        k_texts = min(searchable, 2 * math.ceil(need * searchable / self.num_units))
         nprobe = self.nprobe
         chosen: list[tuple[Tensor, Tensor] | None] = [None] * len(text)
         pending = torch.arange(len(text))
         while len(pending):
-            ids, ceiling = self._texts.candidates(text[pending], k, nprobe)
+            ids, ceiling = self._texts.candidates(text[pending], k_texts, nprobe)
             ids, language = self._rank_texts(text[pending], ids)
             units = torch.where(ids >= 0, units_per_text[ids.clamp(min=0)], 0).cumsum(1)
-            taken = torch.minimum((ids >= 0).sum(1), torch.searchsorted(units, torch.full_like(units[:, :1], need)).squeeze(1) + 1)
-            exhaustive = k == searchable and self._texts.is_exhaustive(nprobe)
-            done = (units[:, -1] >= need) | exhaustive
+            proposed = (ids >= 0).sum(1)
+            taken = torch.minimum(proposed, _texts_holding(units, need))
+            done = units[:, -1] >= need
+            if self.language_margin is not None:
+                # language is sorted, so the texts within the margin are a prefix of the candidates.
+                cutoff = language[:, :1] - self.language_margin
+                within = (language >= cutoff).sum(1)
+                # The shortlist's cap ends the search only where it is reached inside the margin.
+                done &= _texts_holding(units, need) <= within
+                taken = torch.minimum(proposed, torch.maximum(torch.minimum(taken, within), _texts_holding(units, k)))
+                # Otherwise a candidate past the margin must prove that no text left out is within
+                # it (exact: the candidates are the top ones; bf16: only if its ceiling is past it).
+                closed = within < proposed
+                if ceiling is not None:
+                    closed &= ceiling < cutoff.squeeze(1)
+                done |= closed & (units[:, -1] >= k)
+            exhaustive = k_texts == searchable and self._texts.is_exhaustive(nprobe)
+            done |= exhaustive
             if ceiling is not None and not exhaustive:
                 # Certified: no text left out can score as high as the last one taken.
                 done &= language.gather(1, (taken - 1).clamp(min=0)[:, None]).squeeze(1) > ceiling
             for row in done.nonzero().squeeze(1).tolist():
                 chosen[int(pending[row])] = (ids[row, : taken[row]], language[row, : taken[row]])
             pending = pending[~done]
-            k, nprobe = min(searchable, 2 * k), 2 * nprobe
+            k_texts, nprobe = min(searchable, 2 * k_texts), 2 * nprobe
         return chosen
 
     def _rank_texts(self, text: Tensor, ids: Tensor) -> tuple[Tensor, Tensor]:
@@ -561,6 +593,11 @@ def _unit_rows(x: Tensor) -> Tensor:
     if bool(((x.norm(dim=1) - 1).abs() < 1e-4).all()):
         return x
     return F.normalize(x, dim=1)
+
+
+def _texts_holding(units: Tensor, n: int) -> Tensor:
+    """(B,) how many of each row's first texts hold ``n`` units, from their cumulative counts (B, m)."""
+    return torch.searchsorted(units, torch.full_like(units[:, :1], n)).squeeze(1) + 1
 
 
 def _ragged_arange(starts: Tensor, counts: Tensor) -> Tensor:

@@ -72,10 +72,11 @@ class HumanClipSource:
             shortlist=config.retrieval_shortlist,
             backend=config.retrieval_backend,
             vis_sum_normalize=config.retrieval_vis_sum_normalize,
+            language_margin=config.retrieval_language_margin,
             # A window is retrieved for the hand motion it ends with: its last frame needs a hand.
             valid_units=torch.from_numpy(store.present.any(-1).copy()),
         )
-        if index.shortlist >= index.num_units and not config.retrieval_vis_sum_normalize:
+        if index.shortlist >= index.num_units and not config.retrieval_vis_sum_normalize and index.language_margin is None:
             # The paper's ~1k shortlist is ~0.1% of Ego4D; one that holds every window leaves the
             # choice to the visual sum (up to T times the language cosine), whatever the instruction.
             logger.warning(
