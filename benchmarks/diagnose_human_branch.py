@@ -19,7 +19,10 @@ trainings):
    ``inference_head`` state, ar and mean on the config's evaluated tasks.
 
     python benchmarks/diagnose_human_branch.py --config_path=configs/experiment/screen_human_branch.json \\
-        [--rows "full AR-VRM,pretraining only"] [--eval-episodes 25]
+        [--rows "full AR-VRM,pretraining only"] [--eval-episodes 25] [--out=... --results=... --seeds=[...]]
+
+Run it with the code that trained the checkpoints (a checkpoint's config.json holds the fields of
+its time; a field added since would take its new default here).
 
 Writes ``benchmarks/results/human_branch_diagnostics.{md,json}`` and ``..._retrieval.png``.
 """
@@ -219,8 +222,9 @@ def main() -> None:
     parser.add_argument("--rows", default="full AR-VRM,pretraining only", help="rows to diagnose (comma list)")
     parser.add_argument("--batches", type=int, default=20, help="training batches for the gradients")
     parser.add_argument("--eval-episodes", type=int, default=0, help="episodes per task for the inference heads (0: skip)")
-    args = parser.parse_args()
-    cfg = draccus.parse(ExperimentConfig, args=[f"--config_path={args.config_path}"])
+    args, overrides = parser.parse_known_args()
+    # Other arguments are the experiment's own fields, as arvrm-experiment took them (--out, --results, --seeds).
+    cfg = draccus.parse(ExperimentConfig, args=[f"--config_path={args.config_path}", *overrides])
     found = checkpoints(cfg, [r.strip() for r in args.rows.split(",")])
     if not found:
         raise SystemExit(f"no checkpoint of the rows {args.rows!r} under {cfg.out / 'train'} matches the cells under {cfg.results}")
