@@ -22,6 +22,7 @@ from lerobot_arvrm.experiment import (
     Row,
     Trained,
     cell_path,
+    read_cell,
     run_cells,
     split_episodes,
     summarize,
@@ -90,6 +91,27 @@ def test_summary_matches_hand_values(tmp_path):
     assert base["heldout_mse"][0] == pytest.approx(np.mean([0.1, 0.2, 0.1, 0.2, 0.2, 0.2, 0.2, 0.2]))
     assert result["detectable_difference"] == pytest.approx(stats.detectable_difference(3 / 8, 16))
     assert (cfg.results / "success.png").stat().st_size > 0 and "full AR-VRM" in (cfg.results / "table.md").read_text()
+
+
+def test_cells_and_the_table_carry_the_minutes_of_training_and_evaluation(tmp_path, monkeypatch):
+    from lerobot_arvrm import experiment
+
+    cfg = _cfg(tmp_path)
+    ticks = iter(range(0, 10**6, 90))  # every evaluation takes 90 s of the runner's clock
+    monkeypatch.setattr(experiment.time, "monotonic", lambda: float(next(ticks)))
+    trained_for = {"no pretraining": 12.0, "full AR-VRM": None}  # None: the training recorded no time
+
+    def train(cfg, row, seed):
+        return dataclasses.replace(fake_train(cfg, row, seed), training_minutes=trained_for[row.name])
+
+    run_cells(cfg, train, fake_eval)
+    cell = read_cell(cell_path(cfg.results, "no pretraining", 0, "a-v3"))
+    assert cell["minutes"] == {"training": 12.0, "evaluation": pytest.approx(1.5)}
+    rows = summarize(cfg)["rows"]
+    assert rows["no pretraining"]["minutes_per_row_seed"] == {"training": 12.0, "evaluation": pytest.approx(3.0)}
+    assert rows["full AR-VRM"]["minutes_per_row_seed"] == {"training": None, "evaluation": pytest.approx(3.0)}
+    table = (cfg.results / "table.md").read_text()
+    assert "| 12.0 | 3.0 |" in table and "| - | 3.0 |" in table
 
 
 def test_resumes_after_kill_without_running_a_finished_cell_again(tmp_path):

@@ -212,6 +212,19 @@ def test_a_training_of_other_settings_is_never_reused(tmp_path, lerobot_train_co
     assert len(lerobot_train_commands) == 1
 
 
+def test_a_training_records_its_minutes_and_a_reused_one_keeps_them(tmp_path, lerobot_train_commands, monkeypatch):
+    from lerobot_arvrm import pipeline
+
+    clock = iter([100.0, 100.0 + 7.5 * 60])  # lerobot-train ran 7.5 minutes
+    monkeypatch.setattr(pipeline.time, "monotonic", lambda: next(clock))
+    args = [f"--dataset.root={_robot_dataset(tmp_path / 'robot')}", "--seed=0"]
+    checkpoint = pipeline.train(tmp_path / "run", 20, args, config=None)
+    assert pipeline.training_minutes(checkpoint) == pytest.approx(7.5)
+    assert pipeline.train(tmp_path / "run", 20, args, config=None) == checkpoint and len(lerobot_train_commands) == 1
+    assert pipeline.training_minutes(checkpoint) == pytest.approx(7.5)  # reused: the time of its training
+    assert pipeline.training_minutes(tmp_path / "elsewhere" / "checkpoints" / "last" / "pretrained_model") is None
+
+
 def test_a_dataset_sidecar_edit_keeps_the_training_and_a_new_stage_one_checkpoint_does_not(tmp_path, lerobot_train_commands):
     from lerobot_arvrm.pipeline import TrainingMismatchError, train
 

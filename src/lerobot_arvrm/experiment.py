@@ -47,6 +47,7 @@ import hashlib
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import time
@@ -229,15 +230,20 @@ def made_on() -> dict:
 @dataclass(frozen=True)
 class Trained:
     """A row-seed's checkpoint and its identity (which training a cell comes from): a hash of its
-    weights and normaliser statistics (``*.safetensors``; config.json names paths under ``--out``)."""
+    weights and normaliser statistics (``*.safetensors``; config.json names paths under ``--out``),
+    and the minutes its training took (``pipeline.training_minutes``; None if not recorded)."""
 
     path: Path
     digest: str
+    training_minutes: float | None = None
 
     @classmethod
     def of(cls, checkpoint: Path) -> Trained:
+        from .pipeline import training_minutes
+
         files = sorted(Path(checkpoint).glob("*.safetensors"))
-        return cls(Path(checkpoint), hashlib.sha1("".join(f"{p.name}:{file_digest(p)};" for p in files).encode()).hexdigest())
+        digest = hashlib.sha1("".join(f"{p.name}:{file_digest(p)};" for p in files).encode()).hexdigest()
+        return cls(Path(checkpoint), digest, training_minutes(checkpoint))
 
 
 TrainFn = Callable[[ExperimentConfig, Row, int], Trained]
@@ -357,8 +363,9 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
     all exist and come from one checkpoint is skipped without training; otherwise
     ``train_fn`` gives its checkpoint, and every cell that is missing or was evaluated from other
     weights is evaluated by ``eval_fn``, which returns ``{"successes": [bool, ...],
-    "heldout_episodes": [...], "heldout_mse": [float, ...]}``. The file is written atomically once
-    it returns, so a cell is either complete on disk or run again.
+    "heldout_episodes": [...], "heldout_mse": [float, ...]}``; the cell adds the minutes its
+    evaluation took and those its checkpoint's training took (``Trained.training_minutes``). The
+    file is written atomically once it returns, so a cell is either complete on disk or run again.
     """
     cfg.validate()
     tasks = cfg.eval_task_list()
@@ -379,11 +386,14 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
                 if cell is not None:
                     print(f"{path}: evaluated from weights {cell['checkpoint'][:12]}, but this row-seed's checkpoint is now "
                           f"{trained.digest[:12]} (trained again since); evaluating it again", flush=True)  # fmt: skip
+                started = time.monotonic()
                 result = eval_fn(cfg, row, seed, task, trained)
                 if len(result["successes"]) != cfg.eval_episodes:
                     raise ExperimentError(f"cell {row.name}/seed{seed}/{task}: {len(result['successes'])} episodes, expected {cfg.eval_episodes}")
+                minutes = {"training": trained.training_minutes, "evaluation": (time.monotonic() - started) / 60}
                 cell = {"row": row.name, "seed": seed, "task": task, "settings": cell_settings(cfg, row), "made_by": made_by(),
-                        "made_on": made_on(), "checkpoint": trained.digest, "heldout_episodes": [], **result}  # fmt: skip
+                        "made_on": made_on(), "checkpoint": trained.digest, "heldout_episodes": [], "minutes": minutes,
+                        **result}  # fmt: skip
                 atomic_write_json(path, cell)
                 print(f"cell done: {path}", flush=True)
     return paths
@@ -592,6 +602,7 @@ def summarize(cfg: ExperimentConfig) -> dict:
                       for s, per_seed in zip(seeds, row_cells) for t, c in zip(tasks, per_seed)},  # fmt: skip
             "heldout_mse": list(stats.bootstrap_mean(mse[name])) if name in mse and all(c for s in mse[name] for c in s) else None,
             "made_on": sorted({c["made_on"]["machine"] for per_seed in cells[name] for c in per_seed}),
+            "minutes_per_row_seed": _row_seed_minutes(cells[name]),
         }
         if base is not None and name != cfg.baseline:
             entry["difference_to_baseline"] = list(stats.bootstrap_paired_difference(row_cells, base))
@@ -605,6 +616,16 @@ def summarize(cfg: ExperimentConfig) -> dict:
     if rows:
         _plot(rows, cfg.results / "success.png", f"{n_row} eval episodes per row, training seeds {seeds} of {cfg.seeds}")
     return result
+
+
+def _row_seed_minutes(per_seed: list[list[dict]]) -> dict[str, float | None]:
+    """Median over a row's seeds of its training minutes and of its evaluation minutes (summed over
+    the tasks); None where no seed recorded them (cells made before cells recorded minutes)."""
+    training = [cells[0]["minutes"]["training"] for cells in per_seed if "minutes" in cells[0]]
+    evaluation = [sum(c["minutes"]["evaluation"] for c in cells) for cells in per_seed if all("minutes" in c for c in cells)]
+    training = [m for m in training if m is not None]
+    return {"training": statistics.median(training) if training else None,
+            "evaluation": statistics.median(evaluation) if evaluation else None}  # fmt: skip
 
 
 def _pc(values) -> str:
@@ -624,21 +645,27 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
         f"episodes per task per seed (eval seeds {cfg.eval_seed}+, the same for every row): "
         f"{result['episodes_per_row']} episodes per row.",
         "",
-        "| row | success, 95% CI | difference to " + cfg.baseline + ", 95% CI | held-out action MSE, 95% CI |",
-        "|---|---:|---:|---:|",
+        "| row | success, 95% CI | difference to " + cfg.baseline + ", 95% CI | held-out action MSE, 95% CI | "
+        "training, min per row-seed | evaluation, min per row-seed |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
+    minutes = lambda value: "-" if value is None else f"{value:.1f}"  # noqa: E731
     for name, r in result["rows"].items():
         diff = r.get("difference_to_baseline")
         diff_text = (f"{100 * diff[0]:+.1f} [{100 * diff[1]:+.1f}, {100 * diff[2]:+.1f}] pts" if diff else "-")
         mse = r["heldout_mse"]
         mse_text = f"{mse[0]:.4f} [{mse[1]:.4f}, {mse[2]:.4f}]" if mse else "-"
-        lines.append(f"| {name} | {_pc(r['success'])} | {diff_text} | {mse_text} |")
+        cost = r["minutes_per_row_seed"]
+        lines.append(f"| {name} | {_pc(r['success'])} | {diff_text} | {mse_text} | {minutes(cost['training'])} | "
+                     f"{minutes(cost['evaluation'])} |")  # fmt: skip
     detectable = result["detectable_difference"]
     lines += [
         "",
         "Success CI: bootstrap over training seeds and, within each (seed, task) cell, its episodes (2000 draws); "
         "the difference resamples both rows together (paired by seed and eval seed). Held-out MSE: the same "
-        "bootstrap over seeds and held-out episodes.",
+        "bootstrap over seeds and held-out episodes. Minutes: wall clock, median over the seeds, the training of the "
+        "row's own checkpoint (not the data and stage 1 its seed shares) and the evaluation of all its tasks; '-' where "
+        "the cells did not record them.",
         (f"Smallest detectable difference: {100 * detectable:.1f} points (two-sided two-proportion z-test, alpha 0.05, "
          f"80% power, {result['episodes_per_row']} episodes per row, around the baseline's rate; it treats episodes "
          "as independent, so with seed-to-seed variation the true figure is larger)." if detectable is not None

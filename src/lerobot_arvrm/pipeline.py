@@ -24,6 +24,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from .config_files import config_path
@@ -82,6 +83,17 @@ def trained_steps(train_dir: Path) -> int:
 
 def checkpoint_of(train_dir: Path) -> Path:
     return train_dir / "checkpoints" / "last" / "pretrained_model"
+
+
+# Written by ``train`` into a training directory once lerobot-train has run it from step 0 to the end.
+TRAINING_TIME_FILE = "arvrm_training_time.json"
+
+
+def training_minutes(checkpoint: Path) -> float | None:
+    """Wall-clock minutes that the training of ``checkpoint`` (a ``checkpoint_of`` directory)
+    took from step 0, or None if ``train`` did not record it (a resumed or older training)."""
+    record = Path(checkpoint).parent.parent.parent / TRAINING_TIME_FILE
+    return json.loads(record.read_text())["minutes"] if record.is_file() else None
 
 
 class TrainingMismatchError(RuntimeError):
@@ -258,11 +270,13 @@ def train(
         log.unlink(missing_ok=True)
         atomic_write_json(recipe_path(train_dir), recipe)
         save_freq = max(1, steps // 4) if resume_interrupted else steps
+        started = time.monotonic()
         run(
             [bin_path("lerobot-train"), *([f"--config_path={config}"] if config else []), f"--output_dir={train_dir}", f"--steps={steps}",
              f"--save_freq={save_freq}", *args],
             log,
         )  # fmt: skip
+        atomic_write_json(train_dir / TRAINING_TIME_FILE, {"minutes": (time.monotonic() - started) / 60, "steps": steps})
         return checkpoint_of(train_dir)
     if done >= steps:
         print(f"\n{train_dir.name}: already trained ({done} steps, same recipe)")
