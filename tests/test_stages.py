@@ -5,6 +5,7 @@ import shutil
 import pytest
 import torch
 from conftest import (
+    HUMAN_CAMERA,
     random_batch,
     random_human_batch,
     random_human_windows,
@@ -432,3 +433,109 @@ def test_analogy_controls_without_the_analogical_branch_are_refused(tiny_vit_dir
 def test_a_negative_loss_weight_is_refused(tiny_vit_dir):
     with pytest.raises(ValueError, match="must be >= 0"):
         small_config(tiny_vit_dir, ar_loss_weight=-1.0)
+
+
+# ---------------------------------------------------------------------- GR-1-style video pretraining
+def brightening_clips(config, clips: int, seed: int) -> dict:
+    """A stage-1 batch whose frames change colour at a per-clip rate: the next frame follows from
+    the ones before it, and differs between clips (unlike a moving square, which barely moves the
+    tiny random ViT's global feature)."""
+    batch = random_human_batch(config, clips, seed)
+    g = torch.Generator().manual_seed(seed)
+    steps, size = config.history_length + 1, batch[HUMAN_CAMERA].shape[-1]
+    level = torch.rand(clips, 1, 3, 1, 1, generator=g) * 0.4 + 0.3
+    rate = (torch.rand(clips, 1, 3, 1, 1, generator=g) - 0.5) * 0.12
+    step = torch.arange(steps).view(1, steps, 1, 1, 1)
+    batch[HUMAN_CAMERA] = (level + rate * step).clamp(0, 1).expand(clips, steps, 3, size, size).contiguous()
+    return batch
+
+
+def test_frame_pretraining_targets_the_next_frames_features_from_the_frames_before(tiny_vit_dir, monkeypatch):
+    import torch.nn.functional as F
+
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir, pretrain_target="frames")).eval()
+    batch = random_human_batch(policy.config, batch_size=2)
+    t = policy.config.history_length
+    cls, _ = policy._encode_frames(batch[HUMAN_CAMERA][:, :, None])  # (B, T+1, 1, D): every frame's feature
+    seen = {}
+
+    def predicting(features):
+        def forward(lang, cls_in, patches_in, step_valid):
+            seen["cls"] = cls_in
+            return F.layer_norm(features, features.shape[-1:])
+
+        return forward
+
+    monkeypatch.setattr(policy.model, "forward_pretrain_frames", predicting(cls[:, 1:, 0]))
+    assert policy.forward(batch)[0].item() == pytest.approx(0.0, abs=1e-6)  # the next frames are the target
+    torch.testing.assert_close(seen["cls"], cls[:, :t])  # from frames 0..T-1 only
+    monkeypatch.setattr(policy.model, "forward_pretrain_frames", predicting(cls[:, :t, 0]))
+    assert policy.forward(batch)[0].item() > 0.05  # the current frames are not
+
+
+def test_frame_pretraining_has_no_keypoint_modules_and_its_query_reads_only_the_past(tiny_vit_dir):
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir, pretrain_target="frames")).eval()
+    assert not hasattr(policy.model, "keypoint_encoder") and "keypoint" not in policy.model.heads
+    batch = random_human_batch(policy.config, batch_size=2)
+    t = policy.config.history_length
+    cls, patches = policy._encode_frames(batch[HUMAN_CAMERA][:, :t, None])
+    valid = torch.ones(2, t, dtype=torch.bool)
+    before = policy.model.forward_pretrain_frames(policy._language(batch), cls, patches, valid)
+    changed = cls.clone()
+    changed[:, 2] += 1.0
+    after = policy.model.forward_pretrain_frames(policy._language(batch), changed, patches, valid)
+    torch.testing.assert_close(before[:, :2], after[:, :2])
+    assert not torch.allclose(before[:, 2:], after[:, 2:])
+
+
+def test_frame_pretraining_loss_falls_on_held_out_clips(tiny_vit_dir):
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    policy = ARVRMPolicy(small_human_config(tiny_vit_dir, pretrain_target="frames", pretrain_optimizer_lr=3e-3))
+    train, held_out = brightening_clips(policy.config, 32, seed=0), brightening_clips(policy.config, 8, seed=1)
+
+    def held_out_loss() -> float:
+        policy.eval()
+        with torch.no_grad():
+            return policy.forward(held_out)[0].item()
+
+    # What predicting the training clips' mean next-frame feature, whatever the frames, would score.
+    targets = lambda b: F.layer_norm(c := policy._encode_frames(b[HUMAN_CAMERA][:, 1:, None])[0][:, :, 0], c.shape[-1:])  # noqa: E731
+    mean_only = F.mse_loss(targets(train).mean((0, 1)).expand_as(targets(held_out)), targets(held_out)).item()
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    before = held_out_loss()
+    for _ in range(80):
+        policy.train()
+        loss, metrics = policy.forward(train)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert "l_frame" in metrics
+    after = held_out_loss()
+    assert after < 0.5 * before and after < 0.25 * mean_only, (before, after, mean_only)
+
+
+def test_stage_two_starts_from_a_frame_pretrained_checkpoint(tiny_vit_dir, tmp_path, tiny_human_root):
+    import safetensors.torch
+
+    stage1_dir = make_stage1(tiny_vit_dir, tmp_path / "frames", pretrain_target="frames")
+    stage1 = {k.removeprefix("model."): v for k, v in safetensors.torch.load_file(stage1_dir / "model.safetensors").items()}
+    assert "frame_query" in stage1 and not any(k.startswith("keypoint") for k in stage1)
+    policy = ARVRMPolicy(small_config(tiny_vit_dir, stage1_checkpoint=str(stage1_dir), human_branch="none"))
+    state = policy.model.state_dict()
+    shared = [k for k in state if k.startswith(("transformer.", "resampler.", "embed_lang.", "embed_img.0.", "embed_timestep."))]
+    assert shared
+    for key in shared:
+        torch.testing.assert_close(state[key], stage1[key], msg=key)
+    torch.testing.assert_close(state["action_query"], stage1["frame_query"])
+    assert not any(k.startswith(("heads.frame.", "frame_query")) for k in state)  # the frame head stays behind
+    with pytest.raises(ValueError, match="pretrained on frames.*human_branch=none"):
+        stage2_policy(tiny_vit_dir, stage1_dir, tiny_human_root, human_branch="ar")
+
+
+def test_pretrain_target_is_a_stage_one_setting(tiny_vit_dir):
+    with pytest.raises(ValueError, match="pretrain_target"):
+        small_config(tiny_vit_dir, pretrain_target="frames")
+    with pytest.raises(ValueError, match="pretrain_target"):
+        small_human_config(tiny_vit_dir, pretrain_target="pixels")

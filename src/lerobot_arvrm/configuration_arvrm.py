@@ -19,6 +19,9 @@ from .retrieval.text_index import BACKENDS as RETRIEVAL_BACKENDS
 from .precision import PRECISIONS
 
 STAGES = ("pretrain", "finetune")
+# What stage 1 predicts on the human clips: the next hand keypoints (AR-VRM), or the next
+# frame's frozen image features (GR-1's video pretraining, implicit: no keypoints in or out).
+PRETRAIN_TARGETS = ("keypoints", "frames")
 # What stage 2 does with human clips: nothing (GR-1-style robot training), replay
 # them through the keypoint head (the paper's "+ retrieval" ablation row), or the full method.
 HUMAN_BRANCHES = ("auto", "none", "replay", "ar")
@@ -135,6 +138,13 @@ class ARVRMConfig(PreTrainedConfig):
     # "pretrain" (stage 1): next hand-keypoint prediction on human clips;
     # "finetune" (stage 2): robot training.
     stage: str = "finetune"
+    # Stage 1's target (stage "pretrain" only): "keypoints", AR-VRM's next hand keypoints through
+    # the HandFormer encoder and the keypoint head; "frames", GR-1-style video pretraining on the
+    # same clips: the query of step t predicts the frozen image encoder's global feature of frame
+    # t+1 (GR-1 predicts its pixels through an MAE decoder; docs/design.md, "Video pretraining"),
+    # with no keypoint token in the input. A "frames" checkpoint initialises stage 2 with
+    # human_branch "none" (it has no keypoint modules for the human windows).
+    pretrain_target: str = "keypoints"
     # HandFormer micro-action window: the keypoint token of step t reads the w steps
     # ending at t (w = 1 is the paper's literal per-frame HandFormer(k_t); 3 is the option).
     keypoint_window: int = 1
@@ -297,6 +307,7 @@ class ARVRMConfig(PreTrainedConfig):
         super().__post_init__()
         for name, allowed in (
             ("stage", STAGES),
+            ("pretrain_target", PRETRAIN_TARGETS),
             ("human_branch", HUMAN_BRANCHES),
             ("inference_head", INFERENCE_HEADS),
             ("retrieval_backend", RETRIEVAL_BACKENDS),
@@ -308,6 +319,11 @@ class ARVRMConfig(PreTrainedConfig):
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"`{name}` must be one of {allowed}, got {getattr(self, name)!r}.")
+        if self.pretrain_target != "keypoints" and self.stage != "pretrain":
+            raise ValueError(
+                f"`pretrain_target` chooses what stage 1 predicts; stage={self.stage!r} trains on robot data "
+                "(a stage-1 checkpoint's own config says what it was pretrained on)."
+            )
         if self.human_branch == "auto":
             has_human_data = bool(self.human_root or self.human_repo_id)
             self.human_branch = "ar" if has_human_data and self.stage == "finetune" else "none"
@@ -424,12 +440,17 @@ class ARVRMConfig(PreTrainedConfig):
     @property
     def has_keypoint_modules(self) -> bool:
         """The model holds the keypoint encoder, keypoint query and keypoint head."""
-        return self.stage == "pretrain" or self.uses_human_clips
+        return self.stage == "pretrain" and self.pretrain_target == "keypoints" or self.uses_human_clips
+
+    @property
+    def has_frame_modules(self) -> bool:
+        """The model holds the frame query and frame head (stage 1 with ``pretrain_target`` "frames")."""
+        return self.stage == "pretrain" and self.pretrain_target == "frames"
 
     @property
     def observation_delta_indices(self) -> list[int]:
         # The window ends at the current frame: t-H+1 ... t. Stage 1 also loads t+1: the query of
-        # step t is trained to predict the keypoints of the next frame.
+        # step t is trained to predict the keypoints (or the frame features) of the next frame.
         if self.stage == "pretrain":
             return list(range(1 - self.history_length, 2))
         return self.robot_window_offsets

@@ -193,6 +193,8 @@ class ARVRMPolicy(PreTrainedPolicy):
         return total, metrics
 
     def _pretrain_loss(self, batch: dict, reduction: str) -> tuple[Tensor, dict]:
+        if self.config.pretrain_target == "frames":
+            return self._pretrain_frames_loss(batch, reduction)
         stored = self._require(batch, HAND_KEYPOINTS_KEY)
         keypoints = keypoints_from_feature(stored)
         if keypoints.ndim != 5:
@@ -213,6 +215,23 @@ class ARVRMPolicy(PreTrainedPolicy):
         target_mask = present[:, 1:] & (step_valid & ~pad[:, 1:])[..., None]
         loss = losses.keypoint_loss(pred, keypoints[:, 1:], target_mask, reduction)
         return loss, {"l_kpt": loss.mean().item(), "hands_per_step": target_mask.float().sum(-1).mean().item()}
+
+    def _pretrain_frames_loss(self, batch: dict, reduction: str) -> tuple[Tensor, dict]:
+        """Stage 1, GR-1-style: the query of step t predicts the frozen features of frame t+1."""
+        frames = self._camera_frames(batch, has_time=True)  # (B, T+1, 1, 3, H, W)
+        pad = batch.get(f"{HAND_KEYPOINTS_KEY}_is_pad")  # the clip's padding, shared by its frames
+        if pad is None:
+            pad = torch.zeros(frames.shape[:2], dtype=torch.bool, device=frames.device)
+        t = frames.shape[1] - 1  # inputs 0..T-1, targets 1..T
+        if self.training and self.config.random_shift_ratio > 0:
+            frames = random_shift(frames, self.config.random_shift_ratio)  # one offset: targets shift with inputs
+        # The T+1 frames end one past the sample's frame.
+        ids = self._window_frame_ids(batch, t + 1, stride=1)
+        cls, patches = self._encode_frames(frames, ~pad, None if ids is None else ids + 1)
+        step_valid = ~pad[:, :t]
+        pred = self.model.forward_pretrain_frames(self._language(batch), cls[:, :t], patches[:, :t], step_valid)
+        loss = losses.frame_loss(pred, cls[:, 1:, 0], step_valid & ~pad[:, 1:], reduction)
+        return loss, {"l_frame": loss.mean().item()}
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict) -> Tensor:

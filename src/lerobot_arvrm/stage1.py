@@ -3,7 +3,8 @@
 Loaded: the shared modules (language projection, patch projection and resampler, the camera-0
 projections, which the egocentric camera trained, timestep embedding, transformer) and, when
 stage 2 uses human clips, the keypoint modules (HandFormer encoder, keypoint query, keypoint
-head). The action query starts as a copy of the keypoint query. New: the state encoder, the
+head). The action query starts as a copy of the keypoint query (of the frame query, for a
+GR-1-style checkpoint pretrained on frames, whose frame head is left behind). New: the state encoder, the
 projections of further cameras, the state head and the analogical map.
 """
 
@@ -77,7 +78,7 @@ def load_stage1_weights(model: ARVRM, config: ARVRMConfig) -> dict[str, list[str
     stage1 = ARVRMConfig.from_pretrained(config_file.parent)
     if stage1.stage != "pretrain":
         raise ValueError(
-            f"{config_file}: stage={stage1.stage!r}; --policy.stage1_checkpoint needs a keypoint-pretraining "
+            f"{config_file}: stage={stage1.stage!r}; --policy.stage1_checkpoint needs a pretraining "
             "(stage 'pretrain') checkpoint. To continue a fine-tuned policy use --policy.path instead."
         )
     mismatched = [
@@ -89,6 +90,12 @@ def load_stage1_weights(model: ARVRM, config: ARVRMConfig) -> dict[str, list[str
         raise ValueError(
             f"{config_file} does not fit this policy: " + "; ".join(mismatched)
             + ". Pass the checkpoint's values (e.g. --policy.<field>=<value>) so the weights can be reused."
+        )
+    if stage1.pretrain_target == "frames" and config.has_keypoint_modules:
+        raise ValueError(
+            f"{config_file}: pretrained on frames (GR-1-style), so it has no keypoint modules for "
+            f"human_branch={config.human_branch!r} to read the human windows with: use --policy.human_branch=none "
+            "with it, or a keypoint-pretrained (pretrain_target 'keypoints') checkpoint."
         )
     # The policy saves its core under `model.`; the frozen encoders are not in the file.
     state = {k.removeprefix("model."): v for k, v in load_safetensors(weights_file).items()}
@@ -109,7 +116,8 @@ def load_stage1_weights(model: ARVRM, config: ARVRMConfig) -> dict[str, list[str
         for name, buffer in model.named_buffers():
             if model.parameter_group(name) in wanted_groups and name in state:
                 buffer.copy_(state[name])  # HandFormer's BatchNorm statistics
-        model.action_query.copy_(state["keypoint_query"])
+        # The action query starts as stage 1's query (the keypoint query, or the frame query).
+        model.action_query.copy_(state["frame_query" if stage1.pretrain_target == "frames" else "keypoint_query"])
     new = [n for n in own if n not in loaded]
     logging.info(
         "Stage-1 weights from %s: loaded %d tensors (%s); new: %s",

@@ -9,11 +9,13 @@ Per step the sequence holds (GR-1 order; one camera group per camera)::
 
     robot: [lang | STATE | cam_0 patch x M | cam_0 CLS | ... | cam_{C-1} CLS | ACT query]
     human: [lang | KPT   | cam_0 patch x M | cam_0 CLS | KPT query]
+    human, stage 1 with pretrain_target "frames": [lang | cam_0 patch x M | cam_0 CLS | FRAME query]
 
 Every token but the query gets the embedding of its step index inside the window; the language
 token is repeated at every step; no token ever attends to a query (``backbone.attention_mask``).
 The query output of step t predicts the next step: the action a_t = s_{t+1} - s_t through the
-state head (robot), or the keypoints k_{t+1} through the keypoint head (human).
+state head (robot), the keypoints k_{t+1} through the keypoint head (human), or the frozen image
+feature of frame t+1 through the frame head (GR-1-style video pretraining).
 
 Modules and who owns them (docs/design.md, "Module groups"):
 
@@ -21,6 +23,7 @@ Modules and who owns them (docs/design.md, "Module groups"):
   timestep embedding, transformer. Stage 1 trains them; stage 2 starts from them.
 * keypoint modules: HandFormer keypoint encoder, keypoint query, keypoint head (stage 1, and
   stage 2 when it uses human clips; frozen there by default).
+* frame modules: frame query and frame head (stage 1 with pretrain_target "frames" only).
 * robot-only: state encoders, projections of cameras 1.., action query, state head, analogical
   map (stage 2). Human frames stand in for camera 0 (the first of ``ARVRMConfig.camera_keys``).
 
@@ -40,7 +43,7 @@ from ..configuration_arvrm import ARVRMConfig
 from ..random_streams import drawing_from, own_random_stream, stream_seed
 from .analogy import AnalogicalMap
 from .backbone import CausalTransformer, attention_mask
-from .heads import KeypointHead, StateHead
+from .heads import FrameHead, KeypointHead, StateHead
 from ..retrieval.windows import HumanWindows
 from .keypoint_encoder import HandKeypointEncoder, KeypointTokenCache
 from .resampler import PerceiverResampler
@@ -57,7 +60,8 @@ SHARED_PREFIXES = (
     "transformer.",
 )
 KEYPOINT_PREFIXES = ("keypoint_encoder.", "keypoint_query", "heads.keypoint.")
-GROUPS = ("shared", "keypoint", "robot")
+FRAME_PREFIXES = ("frame_query", "heads.frame.")
+GROUPS = ("shared", "keypoint", "frame", "robot")
 
 
 @dataclass
@@ -143,6 +147,12 @@ class ARVRM(nn.Module):
                 self.keypoint_query = nn.Parameter(torch.randn(1, d) * 0.02)
             with own_random_stream("heads.keypoint"):
                 self.heads["keypoint"] = KeypointHead(d, config.num_keypoint_nodes, config.node_init_std)
+        # --- frame modules (stage 1, GR-1-style video pretraining)
+        if config.has_frame_modules:
+            with own_random_stream("frame_query"):
+                self.frame_query = nn.Parameter(torch.randn(1, d) * 0.02)
+            with own_random_stream("heads.frame"):
+                self.heads["frame"] = FrameHead(d, image_dim)
         # Keypoint tokens per human frame, while the keypoint encoder is frozen (see ``freeze``).
         self.keypoint_token_cache: KeypointTokenCache | None = None
         self.frozen_groups: frozenset[str] = frozenset()
@@ -225,6 +235,18 @@ class ARVRM(nn.Module):
         """
         tokens = self.embed_human_observations(self.encode_keypoints(keypoints, present), cls, patches)
         return self.predict_keypoints(self.run(lang, tokens, step_valid, self.keypoint_query))[0]
+
+    def forward_pretrain_frames(
+        self, lang: torch.Tensor, cls: torch.Tensor, patches: torch.Tensor, step_valid: torch.Tensor
+    ) -> torch.Tensor:
+        """Stage 1, GR-1-style (``pretrain_target`` "frames"), on a human window: the next frame's
+        global image feature (B, T, D_img), from language and the frames alone (no keypoints).
+
+        Args:
+            cls: (B, T, 1, D_img), patches: (B, T, 1, P, D_img): the egocentric camera, steps 0..T-1.
+            lang, step_valid: as ``forward``.
+        """
+        return self.heads["frame"](self.run(lang, self.embed_cameras(cls, patches), step_valid, self.frame_query))
 
     def human_window(self, human: HumanWindows) -> torch.Tensor:
         """KPT query outputs (B, J, T, d) of retrieved human windows.
@@ -359,9 +381,11 @@ class ARVRM(nn.Module):
 
     # ------------------------------------------------------------------ module groups
     def parameter_group(self, name: str) -> str:
-        """"shared", "keypoint" or "robot" for a parameter name of this module."""
+        """"shared", "keypoint", "frame" or "robot" for a parameter name of this module."""
         if name.startswith(KEYPOINT_PREFIXES):
             return "keypoint"
+        if name.startswith(FRAME_PREFIXES):
+            return "frame"
         if name.startswith(SHARED_PREFIXES):
             return "shared"
         return "robot"

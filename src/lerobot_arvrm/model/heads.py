@@ -62,3 +62,18 @@ class KeypointHead(NodeHead):
         out, nodes = self(z)
         per_hand = out.unflatten(-1, (2, 3)).transpose(-3, -2)  # (.., K, 2, 3) -> (.., 2, K, 3)
         return per_hand, nodes
+
+
+class FrameHead(nn.Module):
+    """Stage 1's "frames" target: z (.., d) -> the next frame's frozen global image feature (.., D_img).
+
+    GR-1-style video pretraining with a feature in place of pixels: a 2-layer MLP like the node
+    heads' phi, with no nodes (a frame feature has no joints for a map to mix).
+    """
+
+    def __init__(self, dim: int, image_dim: int):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, image_dim))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.mlp(z)

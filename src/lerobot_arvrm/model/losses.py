@@ -34,6 +34,24 @@ def keypoint_loss(pred: Tensor, target: Tensor, hand_mask: Tensor, reduction: st
     return masked_mean(per_hand, hand_mask, reduction)
 
 
+def frame_loss(pred: Tensor, next_features: Tensor, step_weight: Tensor, reduction: str = "mean") -> Tensor:
+    """L_video of GR-1's pretraining, on features: MSE(FrameHead(z_t), LN(o_{t+1})), over the
+    steps whose next frame is real.
+
+    GR-1 regresses the next frame's pixels, normalised per patch (MAE's target); here the target is
+    the frozen image encoder's global feature of frame t+1, normalised per vector the same way
+    (zero mean, unit variance over its D values), so that its scale is the encoder's choice in
+    neither direction.
+
+    Args:
+        pred: (B, T, D) predicted features; next_features: (B, T, D) the frozen features of the
+            frames one step later.
+        step_weight: (B, T) bool: the step and its next frame are not padding.
+    """
+    target = F.layer_norm(next_features, next_features.shape[-1:])
+    return masked_mean(F.mse_loss(pred, target, reduction="none").mean(-1), step_weight, reduction)
+
+
 def state_loss(actions: Tensor, target: Tensor, step_weight: Tensor, reduction: str = "mean") -> Tensor:
     """L_state = MSE(StateHead(z_s_t), s_t) (paper eq. 14), over the valid steps of the window.
 
