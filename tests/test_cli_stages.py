@@ -60,3 +60,21 @@ def test_pretrain_finetune_with_retrieval_load_act_and_eval(tmp_path, tiny_vit_d
         "--policy.device=cpu", f"--output_dir={out}",
     )
     assert (out / "eval_info.json").is_file()
+
+
+def test_video_pretraining_then_fine_tuning_through_lerobot_train(tmp_path, tiny_vit_dir):
+    """GR-1-style stage 1 (``pretrain_target=frames``) on a human dataset, then stage 2 from it."""
+    human, robot = tmp_path / "human", tmp_path / "robot"
+    make_human_dataset(human, episodes=3, frames=8)
+    make_robot_dataset(robot, episodes=2, frames=12)
+    log = run_cli(
+        "lerobot-train", *tiny_policy_args(tiny_vit_dir), "--policy.stage=pretrain", "--policy.pretrain_target=frames",
+        *train_args("local/human", human, tmp_path / "stage1"),
+    )
+    assert "l_frame" in log and "l_kpt" not in log
+    stage1 = tmp_path / "stage1" / "checkpoints" / "last" / "pretrained_model"
+    log = run_cli(
+        "lerobot-train", *tiny_policy_args(tiny_vit_dir, human_branch="none"), f"--policy.stage1_checkpoint={stage1}",
+        *train_args("local/synthetic", robot, tmp_path / "stage2"),
+    )
+    assert "l_state" in log and (tmp_path / "stage2" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()

@@ -487,14 +487,14 @@ def _this_machine() -> str:
 
 
 def test_a_row_s_placeholders_name_the_stage1_checkpoint_and_the_corpus(tmp_path, monkeypatch):
-    """``{stage1}`` and ``{corpus}`` in a row's flags become the run's stage-1 checkpoint and the
-    generated corpus (oracle retrieval reads its ground truth)."""
+    """``{stage1}``, ``{stage1_frames}`` and ``{corpus}`` in a row's flags become the run's stage-1
+    checkpoints (keypoints, frames) and the generated corpus (oracle retrieval reads its ground truth)."""
     from lerobot_arvrm import demo, experiment
 
     seen = {}
     monkeypatch.setattr(experiment, "_robot_data", lambda cfg: (tmp_path / "robot", {"Open a drawer": [0, 1, 2]}))
     monkeypatch.setattr(demo, "make_human_dataset", lambda out, variants, workers: out / "human")
-    monkeypatch.setattr(demo, "pretrain", lambda out, *args, **kwargs: out / "stage1")
+    monkeypatch.setattr(demo, "pretrain", lambda out, human, steps, batch, config, target, **kwargs: out / f"stage1 {target}")
 
     def finetune(root, name, robot, human, steps, batch_size, config, flags, **kwargs):
         seen["flags"] = flags
@@ -507,9 +507,12 @@ def test_a_row_s_placeholders_name_the_stage1_checkpoint_and_the_corpus(tmp_path
     experiment.train_row(cfg, row, 0)
     out = (tmp_path / "out").resolve()
     assert seen["flags"][:3] == [
-        f"--policy.stage1_checkpoint={out / 'stage1'}", f"--policy.oracle_corpus_root={demo.human_corpus_root(out)}",
+        f"--policy.stage1_checkpoint={out / 'stage1 keypoints'}", f"--policy.oracle_corpus_root={demo.human_corpus_root(out)}",
         "--policy.human_branch=ar",
     ]  # fmt: skip
+    video = Row("video pretraining (GR-1-style)", ["--policy.stage1_checkpoint={stage1_frames}", "--policy.human_branch=none"])
+    experiment.train_row(dataclasses.replace(cfg, rows=[video], baseline=video.name), video, 0)
+    assert seen["flags"][:2] == [f"--policy.stage1_checkpoint={out / 'stage1 frames'}", "--policy.human_branch=none"]
 
 
 def test_eval_tasks_evaluate_some_of_the_training_tasks(tmp_path):

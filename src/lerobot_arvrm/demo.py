@@ -55,12 +55,15 @@ def collect_robot_dataset(out: Path, tasks: str, episodes: int, resolution: int)
     return robot
 
 
-def pretrain(out: Path, human: Path, steps: int, batch_size: int, config: Path, **options) -> Path:
-    """Step 4; returns the stage-1 checkpoint. ``options``: ``pipeline.train``'s keyword options."""
+def pretrain(
+    out: Path, human: Path, steps: int, batch_size: int, config: Path, target: str = "keypoints", **options
+) -> Path:
+    """Step 4; returns the stage-1 checkpoint (``target``: ARVRMConfig.pretrain_target, "frames"
+    for GR-1-style video pretraining, in ``stage1_frames``). ``options``: ``pipeline.train``'s."""
     return train(
-        out / "stage1", steps,
-        ["--policy.stage=pretrain", f"--dataset.repo_id={HUMAN_REPO_ID}", f"--dataset.root={human}",
-         f"--batch_size={batch_size}"],
+        out / ("stage1" if target == "keypoints" else f"stage1_{target}"), steps,
+        ["--policy.stage=pretrain", *([f"--policy.pretrain_target={target}"] if target != "keypoints" else []),
+         f"--dataset.repo_id={HUMAN_REPO_ID}", f"--dataset.root={human}", f"--batch_size={batch_size}"],
         config, **options,
     )  # fmt: skip
 

@@ -76,8 +76,10 @@ class Row:
     name: str
     """Row label (also its directory name, ``row_dir``)."""
     flags: list[str] = field(default_factory=list)
-    """Stage-2 flags for lerobot-train; ``{stage1}`` is replaced by the stage-1 checkpoint, ``{corpus}``
-    by the generated human corpus (``--policy.oracle_corpus_root={corpus}``: oracle retrieval)."""
+    """Stage-2 flags for lerobot-train; ``{stage1}`` is replaced by the stage-1 checkpoint,
+    ``{stage1_frames}`` by a GR-1-style one pretrained on the same clips' frames
+    (``pretrain_target=frames``), ``{corpus}`` by the generated human corpus
+    (``--policy.oracle_corpus_root={corpus}``: oracle retrieval)."""
     policy: str = "arvrm"
     """``arvrm`` (the small CPU config) or a LeRobot policy type trained with its defaults (``act``)."""
 
@@ -453,7 +455,7 @@ _ROBOT: dict[Path, tuple[Path, dict[str, list[int]]]] = {}
 
 def _needs_human_data(row: Row) -> bool:
     return any(
-        "{stage1}" in f or "{corpus}" in f or f.startswith("--policy.human_branch=") and not f.endswith("=none")
+        "{stage1" in f or "{corpus}" in f or f.startswith("--policy.human_branch=") and not f.endswith("=none")
         for f in row.flags
     )
 
@@ -483,8 +485,16 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
         checkpoint = train(train_dir, cfg.steps, ["--policy.stage=finetune", *data, *common, *row.flags], **exact)
     else:
         human = make_human_dataset(out, cfg.human_variants, workers=2)
-        stage1 = pretrain(out, human, cfg.pretrain_steps, cfg.batch_size, SMALL_CPU_CONFIG, **exact)
-        flags = [f.replace("{stage1}", str(stage1)).replace("{corpus}", str(human_corpus_root(out))) for f in row.flags]
+        # Each stage-1 checkpoint a row names is trained once per seed's --out (and reused by its rows).
+        placeholders = {"{corpus}": human_corpus_root(out)}
+        for target, name in (("keypoints", "{stage1}"), ("frames", "{stage1_frames}")):
+            if any(name in f for f in row.flags):
+                placeholders[name] = pretrain(out, human, cfg.pretrain_steps, cfg.batch_size, SMALL_CPU_CONFIG, target, **exact)
+        flags = []
+        for f in row.flags:
+            for name, value in placeholders.items():
+                f = f.replace(name, str(value))
+            flags.append(f)
         checkpoint = finetune(out / "train", train_dir.name, robot, human, cfg.steps, cfg.batch_size, SMALL_CPU_CONFIG,
                               [*flags, *common], **exact)  # fmt: skip
     return Trained.of(checkpoint)
