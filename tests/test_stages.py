@@ -411,6 +411,23 @@ def test_l_ar_stopped_at_the_human_windows_leaves_what_only_they_reach(tiny_vit_
     assert differing(stopped, full, ("transformer.",))
 
 
+def test_the_ar_warm_up_trains_the_map_alone_for_its_steps_then_the_configured_paths(tiny_vit_dir, stage1_dir, tiny_human_root, tmp_path):
+    # Three calls each (the human windows' dropout stream moves on at every call).
+    both, full, policy = (row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "ar", **fields)
+                          for fields in (dict(ar_stop_gradient="both"), {}, dict(ar_warmup_steps=2)))  # fmt: skip
+    both, full, steps = ([gradients(p) for _ in range(3)] for p in (both, full, policy))
+    for i in (0, 1):  # the warm-up's two steps: L_AR stops as "both" stops it
+        assert not differing(steps[i], both[i], tuple(steps[i]))
+    assert differing(full[2], both[2], ("transformer.",))
+    assert not differing(steps[2], full[2], tuple(full[2]))  # then ar_stop_gradient ("none") applies
+    # The count is saved with the weights: a policy loaded from step 3 does not warm up again.
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = ARVRMPolicy.from_pretrained(tmp_path / "ckpt")
+    assert int(loaded.model.ar_steps_trained) == 3 and loaded.model.ar_stop_gradient_now() == "none"
+    policy.eval()
+    assert policy.model.ar_stop_gradient_now() == "none" and int(policy.model.ar_steps_trained) == 3  # eval counts nothing
+
+
 def test_the_analogy_learning_rate_applies_to_the_map_alone(tiny_vit_dir, stage1_dir, tiny_human_root):
     policy = row_policy(
         tiny_vit_dir, stage1_dir, tiny_human_root, "ar", new_module_lr_multiplier=1.0, analogy_lr_multiplier=10.0
@@ -422,7 +439,7 @@ def test_the_analogy_learning_rate_applies_to_the_map_alone(tiny_vit_dir, stage1
             assert lr_of[id(param)] == pytest.approx(base * (10.0 if name.startswith("analogy.") else 1.0)), name
 
 
-@pytest.mark.parametrize("field", [dict(ar_stop_gradient="both"), dict(analogy_lr_multiplier=3.0)])
+@pytest.mark.parametrize("field", [dict(ar_stop_gradient="both"), dict(analogy_lr_multiplier=3.0), dict(ar_warmup_steps=10)])
 def test_analogy_controls_without_the_analogical_branch_are_refused(tiny_vit_dir, stage1_dir, tiny_human_root, field):
     with pytest.raises(ValueError, match="only act on stage 2's analogical branch"):
         row_policy(tiny_vit_dir, stage1_dir, tiny_human_root, "replay", **field)

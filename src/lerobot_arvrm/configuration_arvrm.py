@@ -234,6 +234,12 @@ class ARVRMConfig(PreTrainedConfig):
     # keypoint head still learns from L_AR); "both": L_AR trains m, alpha and the AR readout
     # alone. L_state is untouched by all of them.
     ar_stop_gradient: str = "none"
+    # A warm-up of the analogical branch (a choice the paper leaves open): for the first this many
+    # training steps of stage 2, L_AR trains m, alpha and the AR readout alone (as ar_stop_gradient
+    # "both"), then ar_stop_gradient applies. L_state trains as usual throughout. The map and the
+    # readout start untrained, and without it their first errors reach the backbone. The steps are
+    # counted in the checkpoint (a resumed run continues the count).
+    ar_warmup_steps: int = 0
     # Which human windows stage 2 gets: "similarity" (the paper's retrieval: language shortlist,
     # then language + visual score), "random" (a control: J windows drawn uniformly from the
     # retrievable ones, from a random stream of their own, whatever the instruction and frames) or
@@ -339,6 +345,7 @@ class ARVRMConfig(PreTrainedConfig):
         analogy_only = {
             "ar_stop_gradient": self.ar_stop_gradient != "none",
             "analogy_lr_multiplier": self.analogy_lr_multiplier is not None,
+            "ar_warmup_steps": self.ar_warmup_steps != 0,
         }
         if not (self.human_branch == "ar" and self.uses_human_clips) and (
             set_here := [name for name, is_set in analogy_only.items() if is_set]
@@ -368,6 +375,8 @@ class ARVRMConfig(PreTrainedConfig):
             raise ValueError(
                 f"`ar_loss_weight` and `replay_loss_weight` must be >= 0, got {self.ar_loss_weight} and {self.replay_loss_weight}."
             )
+        if self.ar_warmup_steps < 0:
+            raise ValueError(f"`ar_warmup_steps` must be >= 0, got {self.ar_warmup_steps}.")
         if self.analogy_lr_multiplier is not None and self.analogy_lr_multiplier <= 0:
             raise ValueError(f"`analogy_lr_multiplier` must be > 0, got {self.analogy_lr_multiplier}.")
         if self.stage == "pretrain" and self.stage1_checkpoint:

@@ -180,6 +180,9 @@ class ARVRM(nn.Module):
                         d, config.num_robot_nodes, config.num_keypoint_nodes, action_dim, config.alpha_init,
                         config.analogy_init_noise,
                     )  # fmt: skip
+                if config.ar_warmup_steps:
+                    # Training steps seen by the analogical branch (``ar_stop_gradient_now``); saved with the weights.
+                    self.register_buffer("ar_steps_trained", torch.zeros((), dtype=torch.long))
 
     # ------------------------------------------------------------------ the two stages
     def forward(
@@ -205,7 +208,7 @@ class ARVRM(nn.Module):
         if human is None:
             return RobotPrediction(actions, state_nodes)
         ar = self.config.human_branch == "ar"
-        stop = self.config.ar_stop_gradient if ar else "none"
+        stop = self.ar_stop_gradient_now() if ar else "none"
         # Detached human windows need no graph (their dropout masks are drawn all the same).
         with torch.no_grad() if stop in ("human_windows", "both") else nullcontext():
             kpt_out = self.human_window(human)
@@ -216,6 +219,15 @@ class ARVRM(nn.Module):
             f_s = state_nodes.detach() if stop in ("state_nodes", "both") else state_nodes
             return RobotPrediction(actions, state_nodes, ar_actions=self.analogy(keypoint_nodes, f_s[:, None]))
         return RobotPrediction(actions, state_nodes, human_keypoints=human_keypoints)
+
+    def ar_stop_gradient_now(self) -> str:
+        """Where L_AR's gradient stops at this step: "both" during ``ar_warmup_steps`` (counting
+        this training step), ``ar_stop_gradient`` after them and outside training."""
+        if not (self.training and self.config.ar_warmup_steps):
+            return self.config.ar_stop_gradient
+        warming_up = int(self.ar_steps_trained) < self.config.ar_warmup_steps
+        self.ar_steps_trained += 1
+        return "both" if warming_up else self.config.ar_stop_gradient
 
     def forward_pretrain(
         self,
