@@ -24,7 +24,8 @@ trainings):
 Run it with the code that trained the checkpoints (a checkpoint's config.json holds the fields of
 its time; a field added since would take its new default here).
 
-Writes ``benchmarks/results/human_branch_diagnostics.{md,json}`` and ``..._retrieval.png``.
+Writes ``benchmarks/results/<--name>.{md,json}`` and ``<--name>_retrieval.png`` (default name
+``human_branch_diagnostics``).
 """
 
 import argparse
@@ -41,7 +42,6 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
-NAME = "human_branch_diagnostics"
 
 
 def checkpoints(cfg, rows: list[str]) -> dict[tuple[str, int], Path]:
@@ -222,6 +222,7 @@ def main() -> None:
     parser.add_argument("--rows", default="full AR-VRM,pretraining only", help="rows to diagnose (comma list)")
     parser.add_argument("--batches", type=int, default=20, help="training batches for the gradients")
     parser.add_argument("--eval-episodes", type=int, default=0, help="episodes per task for the inference heads (0: skip)")
+    parser.add_argument("--name", default="human_branch_diagnostics", help="the report's file names under benchmarks/results/")
     args, overrides = parser.parse_known_args()
     # Other arguments are the experiment's own fields, as arvrm-experiment took them (--out, --results, --seeds).
     cfg = draccus.parse(ExperimentConfig, args=[f"--config_path={args.config_path}", *overrides])
@@ -253,12 +254,12 @@ def main() -> None:
     results["retrieval"] = summarize_retrieval(points)
     RESULTS.mkdir(exist_ok=True)
     if points:
-        plot_retrieval(points, RESULTS / f"{NAME}_retrieval.png")
-    (RESULTS / f"{NAME}.json").write_text(json.dumps(results, indent=1))
-    (RESULTS / f"{NAME}.md").write_text(markdown(results))
+        plot_retrieval(points, RESULTS / f"{args.name}_retrieval.png")
+    (RESULTS / f"{args.name}.json").write_text(json.dumps(results, indent=1))
+    (RESULTS / f"{args.name}.md").write_text(markdown(results, args.name))
 
 
-def markdown(results: dict) -> str:
+def markdown(results: dict, name: str) -> str:
     lines = ["# Diagnostics of the human branch", "", f"Command: `{results['command']}`", "",
              "## Retrieval against the robot's progress", "",
              "| row | task | robot progress | windows | on the task's own action | between actions | their mean progress |",
@@ -267,7 +268,7 @@ def markdown(results: dict) -> str:
         mean = r["mean_human_progress_own_action"]
         lines.append(f"| {r['row']} | {r['task']} | {r['robot_progress']} | {r['windows']} | {r['own_action']:.2f} | {r['no_action']:.2f} | "
                      f"{'-' if mean is None else f'{mean:.2f}'} |")  # fmt: skip
-    lines += ["", f"![retrieval]({NAME}_retrieval.png)", "", "## Gradients at the final weights (mean norm over the batches)", "",
+    lines += ["", f"![retrieval]({name}_retrieval.png)", "", "## Gradients at the final weights (mean norm over the batches)", "",
               "| row-seed | group | L_state | L_AR |", "|---|---|---:|---:|"]  # fmt: skip
     for key, g in results["gradients"].items():
         for group, norms in g["norms"].items():
