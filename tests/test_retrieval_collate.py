@@ -268,6 +268,36 @@ def test_oracle_retrieval_returns_the_task_s_action_at_the_robot_s_progress(tiny
         policy.retrieve_human_windows(batch)
 
 
+def test_phase_weighted_retrieval_places_each_sample_in_its_episode(tiny_vit_dir, tmp_path):
+    from types import SimpleNamespace
+
+    human_root = tmp_path / "human"
+    make_human_dataset(human_root, episodes=4, frames=HUMAN_FRAMES)
+    # No language margin: every clip is shortlisted (18 windows), so the nearest phase is any clip's.
+    fields = dict(cameras=("observation.image",), human_branch="ar", human_root=str(human_root), human_repo_id="local/human",
+                  allow_untrained_keypoint_modules=True, retrieval_language_margin=None)  # fmt: skip
+    robot_meta = SimpleNamespace(episodes={"episode_index": [7, 8], "dataset_from_index": [0, 10], "length": [10, 6]})
+    # A weight far above language and vision (each at most 1): the phase alone decides.
+    policy = ARVRMPolicy(small_config(tiny_vit_dir, retrieval_phase_weight=100.0, **fields), dataset_meta=robot_meta).eval()
+    index = policy.human_source().index
+    retrievable = index.units_by_text
+
+    def best_window_progress(episode: int, frame: int) -> float:
+        batch = random_batch(policy.config, batch_size=1)
+        first = robot_meta.episodes["dataset_from_index"][episode - 7]
+        batch.update(episode_index=torch.tensor([episode]), index=torch.tensor([first + frame]))
+        return index.frame_progress[policy.retrieve_human_windows(batch).frame_index[0, 0]].item()
+
+    for episode, frame, progress in ((7, 0, 0.0), (7, 6, 6 / 9), (8, 5, 1.0)):  # frame / its episode's last frame
+        nearest = (index.frame_progress[retrievable] - progress).abs().min().item()
+        assert abs(best_window_progress(episode, frame) - progress) == pytest.approx(nearest, abs=1e-6), (episode, frame)
+    with pytest.raises(ValueError, match="needs the robot dataset's episodes"):
+        ARVRMPolicy(small_config(tiny_vit_dir, retrieval_phase_weight=1.0, **fields)).eval().retrieve_human_windows(
+            {**random_batch(policy.config, batch_size=1), "episode_index": torch.tensor([7]), "index": torch.tensor([0])})
+    with pytest.raises(ValueError, match="inference_head='state'"):
+        small_config(tiny_vit_dir, retrieval_phase_weight=1.0, inference_head="ar", **fields)
+
+
 def test_oracle_retrieval_needs_its_corpus_and_acts_with_the_state_head(tiny_vit_dir, human_root, tmp_path):
     fields = dict(human_branch="ar", human_root=str(human_root), allow_untrained_keypoint_modules=True)
     with pytest.raises(ValueError, match="pass --policy.oracle_corpus_root"):

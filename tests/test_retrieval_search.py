@@ -284,6 +284,42 @@ def test_the_default_margin_keeps_each_ladder_instruction_to_its_own_actions_nar
             assert within and all(performs[t] == {task} for t in within), (task, [(t, performs[t]) for t in within])
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_phase_weight_prefers_the_window_at_the_robot_samples_progress(backend):
+    # One clip of 5 frames that all look alike: language and vision tie every window.
+    inputs = corpus(texts=[e(0, D_TEXT)], episodes=[(0, [e(9)] * 5)])
+    steps = [e(9)] * 2
+    tied = HumanWindowIndex(**inputs, window=2, backend=backend, vis_sum_normalize=True)
+    assert tied.search(*query(steps), k=1).frame_indices.tolist() == [[0]]  # the tie's order
+    index = HumanWindowIndex(**inputs, window=2, backend=backend, vis_sum_normalize=True, phase_weight=0.5)
+    for progress, frame in ((0.0, 0), (0.3, 1), (0.75, 3), (1.0, 4)):
+        result = index.search(*query(steps), k=1, query_progress=torch.tensor([progress]))
+        assert result.frame_indices.tolist() == [[frame]], progress
+        torch.testing.assert_close(result.phase, torch.tensor([[0.5 * (1 - abs(progress - frame / 4))]]))
+        torch.testing.assert_close(result.scores, result.language + result.visual + result.phase)
+    with pytest.raises(ValueError, match="pass query_progress"):
+        index.search(*query(steps), k=1)
+    with pytest.raises(ValueError, match=r"query_progress must be \(B,\)"):
+        index.search(*query(steps), k=1, query_progress=torch.tensor([1.5]))
+
+
+def test_a_phase_weighted_search_over_all_units_equals_the_reference_score():
+    inputs = random_corpus(seed=13)
+    queries = random_queries(seed=14, batch=5, window=3)
+    progress = torch.rand(5, generator=torch.Generator().manual_seed(15))
+    index = HumanWindowIndex(**inputs, window=3, shortlist=10**6, backend="exact", vis_sum_normalize=True, phase_weight=0.7)
+    result = index.search(*queries, k=4, query_progress=progress)
+    episode = inputs["frame_episode"]
+    lengths = torch.bincount(episode)
+    step = torch.tensor([int((episode[: i + 1] == episode[i]).sum()) - 1 for i in range(len(episode))])
+    clip_progress = step / (lengths[episode] - 1).clamp(min=1)
+    everything = torch.ones(len(episode), dtype=torch.bool)
+    expected = reference_scores(inputs, everything, *queries, True) + 0.7 * (1 - (progress[:, None] - clip_progress[None]).abs())
+    top = expected.topk(4, dim=1)
+    assert result.frame_indices.tolist() == top.indices.tolist()
+    torch.testing.assert_close(result.scores, top.values)
+
+
 # ---------------------------------------------------------------------- random corpora
 def random_corpus(seed: int, texts: int = 40, episodes: int = 80, clusters: int = 0) -> dict:
     """Episodes of 1-11 frames; with ``clusters``, texts lie around that many centres."""

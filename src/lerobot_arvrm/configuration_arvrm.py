@@ -208,6 +208,14 @@ class ARVRMConfig(PreTrainedConfig):
     # opposite narration first (door-close's "Close a door with a revolving joint" is nearer
     # "swing the door open").
     retrieval_language_margin: float | None = 0.02
+    # Phase-aware retrieval (an extension, not the paper's; 0 turns it off): the score gains
+    # w * (1 - |p_R - p_H|), p_R the robot sample's progress through its episode (frame / the step
+    # that ends its task: the first success arvrm-collect-metaworld records, else the last frame),
+    # p_H the window's through its human clip. Language and the frozen frames pick the motion
+    # but not the moment in it: on the screen's seed 100 the retrieved windows' phase did not
+    # follow the robot's (benchmarks/results/human_branch_diagnostics_seed100.md). Training only:
+    # a rollout does not know how long its episode will be, so inference_head "ar"/"mean" refuse it.
+    retrieval_phase_weight: float = 0.0
     # Initial value of the learnable mixing weight alpha in f* = (1 - alpha) m f_k + alpha f_s
     # (unconstrained, as the paper's alpha in R).
     alpha_init: float = 0.5
@@ -383,6 +391,14 @@ class ARVRMConfig(PreTrainedConfig):
             raise ValueError("`stage1_checkpoint` initialises stage 2 (finetune); stage 'pretrain' starts fresh.")
         if self.keypoint_window < 1:
             raise ValueError(f"`keypoint_window` must be >= 1, got {self.keypoint_window}.")
+        if self.retrieval_phase_weight < 0:
+            raise ValueError(f"`retrieval_phase_weight` must be >= 0, got {self.retrieval_phase_weight}.")
+        if self.retrieval_phase_weight and (self.inference_head != "state" or self.retrieval_mode != "similarity"):
+            raise ValueError(
+                f"retrieval_phase_weight={self.retrieval_phase_weight} scores windows against the robot sample's progress "
+                "through its training episode: it needs retrieval_mode='similarity' and inference_head='state' (a rollout "
+                f"has no episode length), got retrieval_mode={self.retrieval_mode!r}, inference_head={self.inference_head!r}."
+            )
         if self.retrieval_language_margin is not None and not 0 <= self.retrieval_language_margin <= 2:
             raise ValueError(
                 f"`retrieval_language_margin` is a cosine difference in [0, 2] (or null for none), got {self.retrieval_language_margin}."

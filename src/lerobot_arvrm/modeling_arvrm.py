@@ -82,10 +82,12 @@ class ARVRMPolicy(PreTrainedPolicy):
             action_dim=config.action_feature.shape[0] if robot else None,
         )
         self._feature_cache = FrameFeatureCache(config.feature_cache_mb * 2**20) if config.feature_cache_mb else None
-        # Oracle retrieval: each robot episode's first dataset index and length, for its samples'
-        # progress (LeRobot's make_policy passes the training dataset's metadata).
-        oracle = config.retrieval_mode == "oracle"
-        self._episode_spans = _episode_spans(kwargs.get("dataset_meta")) if oracle else None
+        # Oracle and phase-weighted retrieval: each robot episode's first dataset index and the step
+        # that ends its task, for its samples' progress (LeRobot's make_policy passes the training
+        # dataset's metadata).
+        self._episode_spans = None
+        if config.retrieval_mode == "oracle" or config.retrieval_phase_weight:
+            self.set_robot_episodes(kwargs.get("dataset_meta"))
         if not _LOADING_CHECKPOINT.get():
             # A fresh training run (a checkpoint brings its own weights and may be evaluated
             # where neither the stage-1 checkpoint nor the human data exist).
@@ -344,7 +346,7 @@ class ARVRMPolicy(PreTrainedPolicy):
             return human
         if self.config.retrieval_mode == "oracle":
             return self._oracle_windows(batch, lang.device)
-        return self.human_source().retrieve(lang, primary_cls, step_valid)
+        return self.human_source().retrieve(lang, primary_cls, step_valid, self.phase_progress(batch))
 
     def _oracle_windows(self, batch: dict, device: torch.device) -> HumanWindows:
         """retrieval_mode "oracle": the windows of the robot samples' Meta-World tasks (from their
@@ -354,19 +356,43 @@ class ARVRMPolicy(PreTrainedPolicy):
         from .envs.paraphrases import task_of_instruction
         from .retrieval.oracle import OracleError
 
-        if self._episode_spans is None:
-            raise OracleError(
-                "retrieval_mode='oracle' needs the robot dataset's episodes: build the policy with "
-                "dataset_meta=<LeRobotDataset>.meta (lerobot-train's make_policy does)."
-            )
         try:
             tasks = [task_of_instruction(text) for text in batch["task"]]
-            spans = np.array([self._episode_spans[int(e)] for e in batch["episode_index"].reshape(-1)]).reshape(-1, 2)
         except KeyError as err:
             raise OracleError(f"retrieval_mode='oracle' cannot place a robot sample: {err.args[0]}") from None
-        frame = batch["index"].reshape(-1).cpu().numpy() - spans[:, 0]
-        progress = frame / np.maximum(spans[:, 1], 1)
+        progress = self._robot_progress(batch, "retrieval_mode='oracle'", OracleError)
         return self.human_source().retrieve_oracle(tasks, progress, device)
+
+    def set_robot_episodes(self, dataset_meta) -> None:
+        """The robot dataset (its ``LeRobotDatasetMetadata``) whose samples oracle and
+        phase-weighted retrieval place in their episodes; lerobot-train passes it to the
+        constructor, a policy loaded to look at its retrieval is given it here."""
+        self._episode_spans = _episode_spans(dataset_meta)
+
+    def phase_progress(self, batch: dict) -> np.ndarray | None:
+        """(B,) the robot samples' progress for ``retrieval_phase_weight`` (None without one)."""
+        if not self.config.retrieval_phase_weight:
+            return None
+        # Frames past the task's end (a collected episode runs on a few steps after its success) are at its end.
+        return np.minimum(self._robot_progress(batch, f"retrieval_phase_weight={self.config.retrieval_phase_weight}", ValueError), 1.0)
+
+    def _robot_progress(self, batch: dict, why: str, error: type[Exception]) -> np.ndarray:
+        """(B,) each robot sample's progress through its episode: frame / the step that ends its
+        task (``_episode_spans``: above 1 after it); the frame from the sample's dataset ``index``,
+        which LeRobot's processors keep."""
+        if self._episode_spans is None:
+            raise error(
+                f"{why} needs the robot dataset's episodes: build the policy with dataset_meta=<LeRobotDataset>.meta "
+                "(lerobot-train's make_policy does), or call set_robot_episodes(<LeRobotDataset>.meta)."
+            )
+        if "index" not in batch or "episode_index" not in batch:
+            raise error(f"{why} places each robot sample by its `index` and `episode_index`, which this batch lacks.")
+        try:
+            spans = np.array([self._episode_spans[int(e)] for e in batch["episode_index"].reshape(-1)]).reshape(-1, 2)
+        except KeyError as err:
+            raise error(f"{why} cannot place a robot sample: episode {err.args[0]} is not in the robot dataset") from None
+        frame = batch["index"].reshape(-1).cpu().numpy() - spans[:, 0]
+        return frame / np.maximum(spans[:, 1], 1)
 
     @torch.no_grad()
     def retrieval_query(self, batch: dict) -> tuple[Tensor, Tensor, Tensor]:
@@ -384,7 +410,7 @@ class ARVRMPolicy(PreTrainedPolicy):
         ``retrieval_mode``'s control)."""
         if self.config.retrieval_mode == "oracle":
             return self._oracle_windows(batch, batch[OBS_STATE].device)
-        return self.human_source().retrieve(*self.retrieval_query(batch))
+        return self.human_source().retrieve(*self.retrieval_query(batch), self.phase_progress(batch))
 
     def human_source(self):
         """The retrieval over ``config.human_root`` (built or loaded on first use)."""

@@ -91,7 +91,10 @@ def draw_retrieval(policy, robot_dataset, sample: int, human_dataset, path: Path
     lang, cls, step_valid = policy.retrieval_query(batch)
     frames = policy._camera_frames(batch, has_time=True)[:, :, :1]
     source = policy.human_source()
-    found = source.index.search(lang.float(), cls.float(), step_valid, k=source.num_retrieved)
+    if policy.config.retrieval_phase_weight:
+        policy.set_robot_episodes(robot_dataset.meta)
+    found = source.index.search(lang.float(), cls.float(), step_valid, k=source.num_retrieved,
+                                query_progress=policy.phase_progress(batch))  # fmt: skip
     window = policy.config.history_length
     shown = _steps_shown(window)
     rows = 1 + source.num_retrieved

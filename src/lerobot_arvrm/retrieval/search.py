@@ -35,6 +35,11 @@ of its k is faiss's choice; equal embeddings share an IVF list, which keeps the 
 
 ``vis_sum_normalize`` divides the visual sum by the number of paired steps (the policy's default): without
 it the visual part spans [-T, T] against [-1, 1] for language, which is the paper's formula.
+
+``phase_weight`` w > 0 adds a term that is not the paper's: w * (1 - |p_R - p_H|), with p_R the
+robot sample's progress through its episode (``query_progress``, 0 at its first frame, 1 at the
+end of its task) and p_H the window's through its clip (its last frame's step / the clip's last
+step). Language and vision say which motion a window shows; they say little of where in it.
 """
 
 from __future__ import annotations
@@ -70,7 +75,7 @@ FAISS_MIN_TEXTS = 1_000_000
 FORMAT_VERSION = 1
 META_FILE = "index.json"
 DERIVED_ARRAYS = ("units_by_text", "text_unit_offsets", "step_in_episode")
-QUERY_SETTINGS = ("window", "shortlist", "vis_sum_normalize", "nprobe", "language_margin")
+QUERY_SETTINGS = ("window", "shortlist", "vis_sum_normalize", "nprobe", "language_margin", "phase_weight")
 # Rows of frame_visual hashed into the fingerprint: hashing all of an Ego4D-sized store (tens of
 # GB, memory-mapped) at every load would cost minutes, and nothing saved depends on its values.
 VISUAL_SAMPLE_ROWS = 1024
@@ -90,6 +95,7 @@ class SearchResult(NamedTuple):
         language: (B, k) float32 cosine of the query text and the window's text.
         visual: (B, k) float32 sum (or mean, with ``vis_sum_normalize``) of the per-step cosines.
         paired_steps: (B, k) int64 number of steps valid in both windows.
+        phase: (B, k) float32 ``phase_weight`` * (1 - |p_R - p_H|), part of ``scores`` (0 without a phase weight).
     """
 
     frame_indices: Tensor
@@ -97,6 +103,7 @@ class SearchResult(NamedTuple):
     language: Tensor
     visual: Tensor
     paired_steps: Tensor
+    phase: Tensor
 
 
 class IndexMismatchError(ValueError):
@@ -115,6 +122,7 @@ class HumanWindowIndex:
             time order (as in a LeRobotDataset).
         window: T, the number of steps of a window.
         shortlist: units to re-rank per query (stage 1 takes whole texts until it has that many).
+        phase_weight: weight of the phase term (module docstring); 0 (the paper's score) or more.
         language_margin: stage 1 takes only texts whose language cosine is within this of the
             query's best text (and, if they hold fewer than k units, the next texts until k);
             None: texts in language order until ``shortlist``, whatever their score.
@@ -146,11 +154,12 @@ class HumanWindowIndex:
         nlist: int | None = None,
         nprobe: int = 64,
         language_margin: float | None = None,
+        phase_weight: float = 0.0,
         progress: bool = True,
     ):
         self._set_inputs(text_embeddings, frame_text, frame_visual, frame_episode, valid_units)
         self._set_query_settings(window=window, shortlist=shortlist, vis_sum_normalize=vis_sum_normalize, nprobe=nprobe,
-                                 language_margin=language_margin)  # fmt: skip
+                                 language_margin=language_margin, phase_weight=phase_weight)  # fmt: skip
         self._derive_units()
         self.backend = resolve_backend(backend, self.num_texts)
         searchable = self.text_unit_offsets.diff() > 0
@@ -200,9 +209,10 @@ class HumanWindowIndex:
         self.text_embeddings = _unit_rows(texts.float())
 
     def _set_query_settings(
-        self, *, window: int, shortlist: int, vis_sum_normalize: bool, nprobe: int, language_margin: float | None = None
+        self, *, window: int, shortlist: int, vis_sum_normalize: bool, nprobe: int, language_margin: float | None = None,
+        phase_weight: float = 0.0,
     ) -> None:
-        # (language_margin defaults to None for indexes saved before it existed.)
+        # (language_margin and phase_weight default to the paper's for indexes saved before they existed.)
         for name, value in (("window", window), ("shortlist", shortlist), ("nprobe", nprobe)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
@@ -210,6 +220,9 @@ class HumanWindowIndex:
             raise ValueError(f"language_margin must be None or a cosine difference in [0, 2], got {language_margin!r}")
         self.window, self.shortlist, self.nprobe = window, shortlist, nprobe
         self.language_margin = None if language_margin is None else float(language_margin)
+        if not (isinstance(phase_weight, int | float) and phase_weight >= 0):
+            raise ValueError(f"phase_weight must be a number >= 0, got {phase_weight!r}")
+        self.phase_weight = float(phase_weight)
         self.vis_sum_normalize = bool(vis_sum_normalize)
 
     def _derive_units(self) -> None:
@@ -236,6 +249,13 @@ class HumanWindowIndex:
         counts = torch.bincount(self.frame_text[valid_frames], minlength=self.num_texts)
         self.text_unit_offsets = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
 
+    @cached_property
+    def frame_progress(self) -> Tensor:
+        """(N,) float32 each frame's progress through its clip: its step / the clip's last step (0 for a one-frame clip)."""
+        _, lengths = torch.unique_consecutive(self.frame_episode, return_counts=True)
+        last_step = (lengths.repeat_interleave(lengths) - 1).clamp(min=1)
+        return self.step_in_episode.float() / last_step
+
     @property
     def num_texts(self) -> int:
         return len(self.text_embeddings)
@@ -246,7 +266,7 @@ class HumanWindowIndex:
 
     # ------------------------------------------------------------------ search
     @torch.no_grad()
-    def search(self, query_text, query_visual, query_valid, k: int) -> SearchResult:
+    def search(self, query_text, query_visual, query_valid, k: int, query_progress=None) -> SearchResult:
         """Top-k human windows of each robot sample.
 
         Args:
@@ -254,6 +274,8 @@ class HumanWindowIndex:
             query_visual: (B, T, D_v) the robot window's per-step visual embeddings.
             query_valid: (B, T) bool, False at padded steps.
             k: windows per query, at most ``num_units``.
+            query_progress: (B,) each robot sample's progress through its episode in [0, 1];
+                needed with a ``phase_weight``, ignored without one.
 
         Returns:
             A :class:`SearchResult` of CPU tensors, whatever device the queries are on.
@@ -274,13 +296,24 @@ class HumanWindowIndex:
             raise ValueError(f"query_valid must be bool (False at padded steps), got {valid.dtype}")
         if not 1 <= k <= self.num_units:
             raise ValueError(f"k must be in [1, {self.num_units}] (the number of retrievable units), got {k}")
+        if self.phase_weight:
+            if query_progress is None:
+                raise ValueError(
+                    f"phase_weight={self.phase_weight} scores each window against the robot sample's progress: pass "
+                    "query_progress (B,), the samples' progress through their episodes in [0, 1]"
+                )
+            progress = _tensor(query_progress, "query_progress").cpu().float()
+            if progress.shape != (b,) or not bool(((progress >= 0) & (progress <= 1)).all()):
+                raise ValueError(f"query_progress must be (B,) = ({b},) values in [0, 1], got {_describe(progress)}")
+        else:
+            progress = torch.zeros(b)
         if b == 0:
             empty = torch.empty(0, k)
-            return SearchResult(empty.long(), empty, empty, empty, empty.long())
+            return SearchResult(empty.long(), empty, empty, empty, empty.long(), empty)
         chosen = self._shortlist(text, max(self.shortlist, k), k)
         parts = [
             self._rerank(chosen[start : start + RERANK_QUERIES], visual[start : start + RERANK_QUERIES],
-                         valid[start : start + RERANK_QUERIES], k)
+                         valid[start : start + RERANK_QUERIES], progress[start : start + RERANK_QUERIES], k)
             for start in range(0, b, RERANK_QUERIES)
         ]  # fmt: skip
         return SearchResult(*(torch.cat(column) for column in zip(*parts, strict=True)))
@@ -354,7 +387,9 @@ class HumanWindowIndex:
         position = torch.empty_like(frames).scatter_(0, frames, torch.arange(len(frames)))
         return frames, offsets, position
 
-    def _rerank(self, chosen: list[tuple[Tensor, Tensor]], visual: Tensor, valid: Tensor, k: int) -> tuple[Tensor, ...]:
+    def _rerank(
+        self, chosen: list[tuple[Tensor, Tensor]], visual: Tensor, valid: Tensor, progress: Tensor, k: int
+    ) -> tuple[Tensor, ...]:
         """Stage 2 for a group of Q queries at once: the full score of every unit of each query's
         shortlisted texts, top k per query.
 
@@ -366,8 +401,9 @@ class HumanWindowIndex:
         Args:
             chosen: per query, its shortlisted texts (m,) and their language scores (m,).
             visual: (Q, T, D_v) unit-norm query steps; valid: (Q, T) their mask.
+            progress: (Q,) the queries' progress (used with a ``phase_weight``).
         Returns:
-            (Q, k) frame indices, scores, language, visual and paired steps.
+            (Q, k) frame indices, scores, language, visual, paired steps and phase terms.
         """
         q = len(chosen)
         texts = torch.cat([texts for texts, _ in chosen])
@@ -397,7 +433,11 @@ class HumanWindowIndex:
         paired_steps = paired.sum(1)
         if self.vis_sum_normalize:
             unit_visual = unit_visual / paired_steps.clamp(min=1)
-        scores = unit_language + unit_visual
+        if self.phase_weight:
+            unit_phase = self.phase_weight * (1 - (progress[unit_query] - self.frame_progress[units]).abs())
+        else:
+            unit_phase = torch.zeros_like(unit_visual)
+        scores = unit_language + unit_visual + unit_phase
         # Order by query, then score (descending), then frame: three stable sorts, last key first.
         order = units.sort(stable=True).indices
         order = order[scores[order].sort(descending=True, stable=True).indices]
@@ -405,7 +445,7 @@ class HumanWindowIndex:
         # Every query has at least k units (the shortlist holds max(shortlist, k), or all units).
         first = torch.cat([torch.zeros(1, dtype=torch.long), torch.bincount(unit_query, minlength=q).cumsum(0)[:-1]])
         pick = order[first[:, None] + torch.arange(k)]  # (Q, k)
-        return units[pick], scores[pick], unit_language[pick], unit_visual[pick], paired_steps[pick]
+        return units[pick], scores[pick], unit_language[pick], unit_visual[pick], paired_steps[pick], unit_phase[pick]
 
     # ------------------------------------------------------------------ save / load
     @cached_property

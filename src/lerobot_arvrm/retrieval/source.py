@@ -73,6 +73,7 @@ class HumanClipSource:
             backend=config.retrieval_backend,
             vis_sum_normalize=config.retrieval_vis_sum_normalize,
             language_margin=config.retrieval_language_margin,
+            phase_weight=config.retrieval_phase_weight,
             # A window is retrieved for the hand motion it ends with: its last frame needs a hand.
             valid_units=torch.from_numpy(store.present.any(-1).copy()),
         )
@@ -94,13 +95,15 @@ class HumanClipSource:
         return cls(store, index, config.num_retrieved, config.history_length, config.retrieval_mode, oracle)
 
     @torch.no_grad()
-    def retrieve(self, lang: Tensor, robot_cls: Tensor, step_valid: Tensor) -> HumanWindows:
+    def retrieve(self, lang: Tensor, robot_cls: Tensor, step_valid: Tensor, progress=None) -> HumanWindows:
         """Top-J windows for each robot window.
 
         Args:
             lang: (B, D_text) the robot instructions' frozen embedding.
             robot_cls: (B, T, D_img) camera 0's frozen global feature per step.
             step_valid: (B, T) bool, False at padded steps.
+            progress: (B,) the robot samples' progress through their episodes, for the index's
+                phase weight (``HumanWindowIndex``), or None.
         Returns:
             :class:`HumanWindows` with J = ``num_retrieved``, on the device of ``lang``. In mode
             "random" they are drawn uniformly (with replacement) from the retrievable windows, and
@@ -111,7 +114,8 @@ class HumanClipSource:
             drawn = torch.randint(len(units), (len(lang), self.num_retrieved), generator=self._random_generator)
             frames, scores = units[drawn].numpy(), np.zeros(drawn.shape, dtype=np.float32)
         else:
-            found = self.index.search(lang.float().cpu(), robot_cls.float().cpu(), step_valid.cpu(), k=self.num_retrieved)
+            found = self.index.search(lang.float().cpu(), robot_cls.float().cpu(), step_valid.cpu(), k=self.num_retrieved,
+                                      query_progress=progress)  # fmt: skip
             frames, scores = found.frame_indices.numpy(), found.scores.numpy()
         return self.store.windows(frames, self.window, scores).to(lang.device)
 
