@@ -61,7 +61,7 @@ def main() -> None:
         t2 = time.perf_counter()
         scored = measure(argparse.Namespace(
             human_root=human, corpus=corpus, human_repo_id=HUMAN_REPO_ID, robot_root=robot, robot_repo_id=ROBOT_REPO_ID,
-            strides="1", top=2,
+            strides="1", top=2, phase_weight=1.0,
         ))  # fmt: skip
         info = json.loads((corpus / ".arvrm-corpus" / "info.json").read_text())
         entry = {

@@ -80,7 +80,9 @@ def human_side(human_root: Path, corpus: Path, repo_id: str, cfg, text_encoder, 
 
 
 def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
-    """Per robot frame: camera-0 CLS (N, D), episode index, task name, instruction embedding."""
+    """Per robot frame: camera-0 CLS (N, D), episode index, task name, instruction embedding, and its
+    progress through its episode (frame / the first success the sidecar records, at most 1: what
+    the policy's phase-weighted and oracle retrieval use)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -95,6 +97,11 @@ def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
     # arvrm-collect-metaworld names each episode's Meta-World task in its sidecar.
     sidecar = json.loads((robot_root / "meta" / "arvrm_collect.json").read_text())
     env_task = {int(e["episode_index"]): e["task"].removesuffix("-v3") for e in sidecar["episodes"]}
+    episodes = np.array(episode)
+    first = {int(e): int(np.flatnonzero(episodes == e)[0]) for e in np.unique(episodes)}
+    end = {int(e["episode_index"]): e.get("first_success_step") or int((episodes == int(e["episode_index"])).sum()) - 1
+           for e in sidecar["episodes"]}  # fmt: skip
+    progress = np.array([min(1.0, (i - first[e]) / max(end[e], 1)) for i, e in enumerate(episode)])
     texts = sorted(set(task_text))
     lang = F.normalize(text_encoder(texts).float(), dim=-1)
     lang_of = {t: lang[i] for i, t in enumerate(texts)}
@@ -103,16 +110,22 @@ def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
         np.array(episode),
         np.array([env_task[e] for e in episode]),
         torch.stack([lang_of[t] for t in task_text]),
+        progress,
     )
 
 
-def precision_of(top: np.ndarray, robot_task, human_task, human_action, scene_actions: dict) -> dict:
-    """Scene and action precision of the retrieved human frames ``top`` (R, J) (each window's last frame)."""
+def precision_of(top: np.ndarray, robot_task, human_task, human_action, scene_actions: dict, phase) -> dict:
+    """Scene and action precision of the retrieved human frames ``top`` (R, J) (each window's last
+    frame), and the phase error: over the windows that end on the robot task's own action, the
+    mean |robot progress - the window's progress through that action| (``phase`` = the robot
+    frames' progress, the human frames' progress through their action)."""
     hit = human_task[top] == robot_task[:, None]
     same_action = human_action[top] == robot_task[:, None]
     undoing = np.array([[a in scene_actions.get(task, ()) for a in row] for task, row in zip(robot_task, human_action[top])])
     tasks = sorted(set(robot_task))
-    return {"precision": float(hit.mean()), "any": float(hit.any(1).mean()), "action_precision": float(same_action.mean()),
+    robot_progress, human_progress = phase
+    error = np.abs(robot_progress[:, None] - np.minimum(human_progress[top], 1.0))[same_action]
+    return {"phase_error": float(error.mean()) if error.size else None, "precision": float(hit.mean()), "any": float(hit.any(1).mean()), "action_precision": float(same_action.mean()),
             "other_action": float(undoing.mean()), "per_task": {task: float(hit[robot_task == task].mean()) for task in tasks},
             "per_task_action": {task: float(same_action[robot_task == task].mean()) for task in tasks},
             "per_task_other_action": {task: float(undoing[robot_task == task].mean()) for task in tasks}}  # fmt: skip
@@ -145,6 +158,7 @@ def main() -> None:
     parser.add_argument("--robot-repo-id", default="local/arvrm_demo")
     parser.add_argument("--strides", default="1,4,8", help="robot history strides to compare")
     parser.add_argument("--top", type=int, default=2, help="J")
+    parser.add_argument("--phase-weight", type=float, default=1.0, help="retrieval_phase_weight of the phase-aware row")
     parser.add_argument("--name", default="retrieval_precision", help="the report's file names (<name>.json, <name>.md)")
     args = parser.parse_args()
     results = measure(args)
@@ -159,8 +173,9 @@ def measure(args: argparse.Namespace) -> dict:
     torch.set_grad_enabled(False)
     cfg, text_encoder, image_encoder = encoders()
     t = cfg.history_length
-    store, human_task, human_action, _ = human_side(args.human_root, args.corpus, args.human_repo_id, cfg, text_encoder, image_encoder)
-    robot_cls, robot_episode, robot_task, robot_lang = robot_side(args.robot_root, args.robot_repo_id, text_encoder, image_encoder)
+    store, human_task, human_action, human_progress = human_side(args.human_root, args.corpus, args.human_repo_id, cfg, text_encoder, image_encoder)
+    robot_cls, robot_episode, robot_task, robot_lang, robot_progress = robot_side(args.robot_root, args.robot_repo_id, text_encoder, image_encoder)
+    phase = (robot_progress, human_progress)
 
     human_cls = F.normalize(torch.from_numpy(np.asarray(store.cls, dtype=np.float32)), dim=-1)
     human_episode = np.asarray(store.episode[:, 0])
@@ -201,20 +216,24 @@ def measure(args: argparse.Namespace) -> dict:
                     continue  # a language shortlist is not vision alone
                 top = units[score.masked_fill(~allowed, -torch.inf).topk(args.top, dim=1).indices.numpy()]
                 row = {"stride": stride, "score": name, "shortlist": f"{shortlist_name} ({shortlist})",
-                       **precision_of(top, robot_task, human_task, human_action, scene_actions)}  # fmt: skip
+                       **precision_of(top, robot_task, human_task, human_action, scene_actions, phase)}  # fmt: skip
                 results["rows"].append(row)
                 print(row, flush=True)
-        # The policy's own retrieval: HumanWindowIndex with ARVRMConfig's settings and the demo's shortlist.
-        for margin in dict.fromkeys((cfg.retrieval_language_margin, None)):
+        # The policy's own retrieval: HumanWindowIndex with ARVRMConfig's settings and the demo's
+        # shortlist, with its default language margin and without one, and with a phase weight.
+        settings = dict.fromkeys([(cfg.retrieval_language_margin, cfg.retrieval_phase_weight), (None, cfg.retrieval_phase_weight),
+                                  (cfg.retrieval_language_margin, args.phase_weight)])  # fmt: skip
+        for margin, phase_weight in settings:
             index = HumanWindowIndex(
                 store.text_embeddings, store.text_id, store.cls, human_episode, window=t, shortlist=shortlists["a tenth"],
-                vis_sum_normalize=cfg.retrieval_vis_sum_normalize, language_margin=margin, progress=False,
-                valid_units=torch.from_numpy(np.asarray(store.present).any(-1).copy()),
+                vis_sum_normalize=cfg.retrieval_vis_sum_normalize, language_margin=margin, phase_weight=phase_weight,
+                valid_units=torch.from_numpy(np.asarray(store.present).any(-1).copy()), progress=False,
             )  # fmt: skip
-            found = index.search(robot_lang, robot_cls[torch.from_numpy(r_steps)], torch.from_numpy(r_valid), k=args.top)
-            row = {"stride": stride, "score": f"policy's retrieval, language margin {margin}",
+            found = index.search(robot_lang, robot_cls[torch.from_numpy(r_steps)], torch.from_numpy(r_valid), k=args.top,
+                                 query_progress=torch.from_numpy(robot_progress))  # fmt: skip
+            row = {"stride": stride, "score": f"policy's retrieval, language margin {margin}, phase weight {phase_weight}",
                    "shortlist": f"whole texts, a tenth ({shortlists['a tenth']})",
-                   **precision_of(found.frame_indices.numpy(), robot_task, human_task, human_action, scene_actions)}  # fmt: skip
+                   **precision_of(found.frame_indices.numpy(), robot_task, human_task, human_action, scene_actions, phase)}  # fmt: skip
             results["rows"].append(row)
             print(row, flush=True)
 
@@ -244,19 +263,22 @@ def write_report(results: dict, name: str) -> None:
         f"{chance:.3f}); any = share of robot windows with at least one; action precision = share of the top-{top} "
         f"windows that end on the robot task's own action, from the corpus's ground truth (chance {action_chance:.3f}); "
         "other action = share that end on another action of the task's scene (closing for door-open). Per task: action "
-        "precision.",
+        "precision. Phase error: over the windows ending on the task's own action, the mean |robot progress - the "
+        "window's progress through that action| (0 at the hand's setting off, 1 at its letting go; the robot's: frame / "
+        "its first success); windows picked at random from the action would score about 0.33.",
         "",
         "Retrievable windows that end on each robot task's own action: "
         + ", ".join(f"{task} {n}" for task, n in results["windows_showing"].items()) + ".",
         "",
-        "| robot stride | score | shortlist | scene precision | any | action precision | other action | "
+        "| robot stride | score | shortlist | scene precision | any | action precision | other action | phase error | "
         + " | ".join(tasks) + " |",
-        "|---:|---|---|---:|---:|---:|---:|" + "---:|" * len(tasks),
+        "|---:|---|---|---:|---:|---:|---:|---:|" + "---:|" * len(tasks),
     ]
     for r in results["rows"]:
         lines.append(
             f"| {r['stride']} | {r['score']} | {r['shortlist']} | {r['precision']:.3f} | {r['any']:.3f} | "
             f"{r['action_precision']:.3f} | {r['other_action']:.3f} | "
+            + ("-" if r.get("phase_error") is None else f"{r['phase_error']:.3f}") + " | "
             + " | ".join(f"{r['per_task_action'][k]:.3f}" for k in tasks) + " |"
         )
     lines += ["", f"Share of the variance within windows of T = {t} steps:", "", "| series | within-window share |", "|---|---:|"]
