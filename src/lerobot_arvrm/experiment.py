@@ -645,7 +645,7 @@ def _pc(values) -> str:
 
 def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
     lines = [
-        "# Ablation ladder, few-shot Meta-World",
+        f"# {cfg.results.name}: few-shot Meta-World",
         "",
         (f"Tasks {', '.join(tasks)}" if tasks == cfg.task_list() else
          f"Trained on {', '.join(cfg.task_list())}, evaluated on {', '.join(tasks)}")
