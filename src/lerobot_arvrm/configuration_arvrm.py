@@ -202,7 +202,7 @@ class ARVRMConfig(PreTrainedConfig):
     # close to the right one ("Slide a plate into a cabinet": 0.870 for "push the plate into the
     # cabinet", 0.838 for "take the plate out of the cabinet", with the demo's text encoder), and
     # where both are shortlisted the visual term chooses between their windows: at 10 videos per
-    # task it took 8.8% of plate-slide's windows from taking-out clips. 0.02 is below the
+    # task it took 46% of plate-slide's top-2 windows from taking-out clips. 0.02 is below the
     # smallest such gap of the ladder tasks' training instructions on the generated corpora
     # (0.032; benchmarks/results/corpus_dose.md). No margin mends a text encoder that ranks the
     # opposite narration first (door-close's "Close a door with a revolving joint" is nearer
