@@ -86,22 +86,22 @@ def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
+    from lerobot_arvrm.modeling_arvrm import _episode_spans
+
     dataset = LeRobotDataset(repo_id, root=robot_root)
     camera = dataset.meta.camera_keys[0]
-    cls, episode, task_text = [], [], []
+    cls, episode, index, task_text = [], [], [], []
     for lo in tqdm(range(0, len(dataset), 64), desc="robot frames"):
         items = [dataset[i] for i in range(lo, min(len(dataset), lo + 64))]
         cls.append(image_encoder(torch.stack([it[camera] for it in items]).float())[0])
         episode += [int(it["episode_index"]) for it in items]
+        index += [int(it["index"]) for it in items]
         task_text += [it["task"] for it in items]
     # arvrm-collect-metaworld names each episode's Meta-World task in its sidecar.
     sidecar = json.loads((robot_root / "meta" / "arvrm_collect.json").read_text())
     env_task = {int(e["episode_index"]): e["task"].removesuffix("-v3") for e in sidecar["episodes"]}
-    episodes = np.array(episode)
-    first = {int(e): int(np.flatnonzero(episodes == e)[0]) for e in np.unique(episodes)}
-    end = {int(e["episode_index"]): e.get("first_success_step") or int((episodes == int(e["episode_index"])).sum()) - 1
-           for e in sidecar["episodes"]}  # fmt: skip
-    progress = np.array([min(1.0, (i - first[e]) / max(end[e], 1)) for i, e in enumerate(episode)])
+    spans = _episode_spans(dataset.meta)  # what the policy places its samples by
+    progress = np.array([min(1.0, (i - spans[e][0]) / max(spans[e][1], 1)) for i, e in zip(index, episode, strict=True)])
     texts = sorted(set(task_text))
     lang = F.normalize(text_encoder(texts).float(), dim=-1)
     lang_of = {t: lang[i] for i, t in enumerate(texts)}

@@ -453,9 +453,14 @@ def _robot_data(cfg: ExperimentConfig) -> tuple[Path, dict[str, list[int]]]:
 _ROBOT: dict[Path, tuple[Path, dict[str, list[int]]]] = {}
 
 
+# A row's placeholders for a stage-1 checkpoint (``Row.flags``), by what it was pretrained on.
+STAGE1_PLACEHOLDERS = {"{stage1}": "keypoints", "{stage1_frames}": "frames"}
+
+
 def _needs_human_data(row: Row) -> bool:
     return any(
-        "{stage1" in f or "{corpus}" in f or f.startswith("--policy.human_branch=") and not f.endswith("=none")
+        any(name in f for name in (*STAGE1_PLACEHOLDERS, "{corpus}"))
+        or f.startswith("--policy.human_branch=") and not f.endswith("=none")
         for f in row.flags
     )
 
@@ -487,7 +492,7 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
         human = make_human_dataset(out, cfg.human_variants, workers=2)
         # Each stage-1 checkpoint a row names is trained once per seed's --out (and reused by its rows).
         placeholders = {"{corpus}": human_corpus_root(out)}
-        for target, name in (("keypoints", "{stage1}"), ("frames", "{stage1_frames}")):
+        for name, target in STAGE1_PLACEHOLDERS.items():
             if any(name in f for f in row.flags):
                 placeholders[name] = pretrain(out, human, cfg.pretrain_steps, cfg.batch_size, SMALL_CPU_CONFIG, target, **exact)
         flags = []

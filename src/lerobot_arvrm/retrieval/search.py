@@ -339,14 +339,15 @@ class HumanWindowIndex:
             ids, language = self._rank_texts(text[pending], ids)
             units = torch.where(ids >= 0, units_per_text[ids.clamp(min=0)], 0).cumsum(1)
             proposed = (ids >= 0).sum(1)
-            taken = torch.minimum(proposed, _texts_holding(units, need))
+            capped = _texts_holding(units, need)  # the texts that hold the shortlist's cap
+            taken = torch.minimum(proposed, capped)
             done = units[:, -1] >= need
             if self.language_margin is not None:
                 # language is sorted, so the texts within the margin are a prefix of the candidates.
                 cutoff = language[:, :1] - self.language_margin
                 within = (language >= cutoff).sum(1)
                 # The shortlist's cap ends the search only where it is reached inside the margin.
-                done &= _texts_holding(units, need) <= within
+                done &= capped <= within
                 taken = torch.minimum(proposed, torch.maximum(torch.minimum(taken, within), _texts_holding(units, k)))
                 # Otherwise a candidate past the margin must prove that no text left out is within
                 # it (exact: the candidates are the top ones; bf16: only if its ceiling is past it).
