@@ -20,6 +20,7 @@ def test_the_documented_configs_exist():
         "metaworld_reach.json",
         "metaworld_mt10.json",
         "metaworld_mt10_paraphrase.json",
+        "metaworld_mt10_unseen_scene.json",
         "metaworld_heldout.json",
     }
     readme = (ENV_CONFIGS / "README.md").read_text()
@@ -76,5 +77,7 @@ def test_tasks_and_instructions_are_the_documented_ones():
     plain, para = env("metaworld_mt10.json"), env("metaworld_mt10_paraphrase.json")
     assert para.pop("instruction_set") == "paraphrase" and plain.pop("instruction_set") == "train"
     assert plain == para
+    scene = env("metaworld_mt10_unseen_scene.json")
+    assert scene.pop("scene") == "unseen" and scene.pop("instruction_set") == "train" and plain == scene
     for name in ("metaworld_reach.json", "metaworld_mt10.json", "metaworld_heldout.json"):
         assert env(name)["instruction_set"] == "train"

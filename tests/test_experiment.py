@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import shutil
 import textwrap
 import time
 from pathlib import Path
@@ -16,12 +17,14 @@ import pytest
 
 from lerobot_arvrm import stats
 from lerobot_arvrm.experiment import (
+    EVAL_CONDITIONS,
     NOT_CELL_SETTINGS,
     ExperimentConfig,
     ExperimentError,
     Row,
     Trained,
     cell_path,
+    evaluate_cell,
     read_cell,
     run_cells,
     split_episodes,
@@ -71,7 +74,7 @@ def fake_train(cfg, row, seed):
     return Trained(Path(f"/nowhere/{row.name}/{seed}"), f"weights of {row.name}, seed {seed}")
 
 
-def fake_eval(cfg, row, seed, task, trained):
+def fake_eval(cfg, row, seed, task, trained, condition):
     # Deterministic: "full AR-VRM" succeeds on one more episode than the baseline in every cell.
     k = 1 + (row.name == "full AR-VRM") + (task == "b-v3")
     return {"successes": [i < k for i in range(cfg.eval_episodes)], "heldout_mse": [0.1 * (1 + seed), 0.2]}
@@ -122,7 +125,7 @@ def test_resumes_after_kill_without_running_a_finished_cell_again(tmp_path):
         from pathlib import Path
         from lerobot_arvrm.experiment import ExperimentConfig, Row, Trained, run_experiment
 
-        def cell(cfg, row, seed, task, trained):
+        def cell(cfg, row, seed, task, trained, condition):
             with open({str(log)!r}, "a") as f:
                 f.write(f"start {{row.name}}/{{seed}}/{{task}}\\n")
             time.sleep(float(sys.argv[1]))
@@ -304,7 +307,7 @@ def test_cells_run_seed_by_seed_and_a_stopped_run_is_summarised_on_its_finished_
 
     order = []
 
-    def cell(cfg, row, seed, task, trained):
+    def cell(cfg, row, seed, task, trained, condition):
         order.append((seed, row.name, task))
         if len(order) > 6:
             raise KeyboardInterrupt  # the session ends in seed 1
@@ -371,7 +374,7 @@ def train(cfg, row, seed):
         time.sleep(0.02)
     return Trained(Path("/nowhere"), f"{{row.name}}/{{seed}}")
 
-def evaluate(cfg, row, seed, task, trained):
+def evaluate(cfg, row, seed, task, trained, condition):
     with open(tmp / "evaluated.log", "a") as f:
         f.write(f"{{row.name}}/{{seed}}/{{task}}\\n")
     return {{"successes": [True, False], "heldout_mse": [0.5]}}
@@ -522,7 +525,7 @@ def test_eval_tasks_evaluate_some_of_the_training_tasks(tmp_path):
         trained_on.append(cfg.task_list())
         return Trained(tmp_path / "ckpt", "weights")
 
-    def eval_fn(cfg, row, seed, task, trained):
+    def eval_fn(cfg, row, seed, task, trained, condition):
         evaluated.append(task)
         return {"successes": [True] * cfg.eval_episodes, "heldout_episodes": [], "heldout_mse": []}
 
@@ -540,6 +543,75 @@ def test_eval_tasks_evaluate_some_of_the_training_tasks(tmp_path):
         dataclasses.replace(cfg, eval_tasks="t9-v3").validate()
     with pytest.raises(ExperimentError, match=r"names a task twice"):
         dataclasses.replace(cfg, eval_tasks="t2-v3,t2-v3").validate()
+
+
+def test_eval_conditions_are_cells_and_columns_of_their_own_and_are_added_to_a_finished_table(tmp_path):
+    """A table evaluated under train alone gains the unseen-language and unseen-scene columns later:
+    its train cells are kept, the new cells are evaluated from the same checkpoints, each column's
+    difference is paired within its condition, and the train-only table has no trace of them."""
+    evaluated = []
+
+    def eval_fn(cfg, row, seed, task, trained, condition):
+        evaluated.append((row.name, seed, task, condition))
+        # full AR-VRM: one more success than the baseline under train, one fewer in the unseen scene
+        k = 2 + {"train": 1, "unseen_language": 0, "unseen_scene": -1}[condition] * (row.name == "full AR-VRM")
+        return {"successes": [i < k for i in range(cfg.eval_episodes)], "heldout_mse": [0.1] if condition == "train" else []}
+
+    cfg = _cfg(tmp_path)
+    run_cells(cfg, fake_train, eval_fn)
+    summarize(cfg)
+    train_only = (cfg.results / "table.md").read_text()
+    assert "unseen" not in train_only and len(evaluated) == 8
+    wider = dataclasses.replace(cfg, eval_conditions=["train", "unseen_language", "unseen_scene"])
+    run_cells(wider, fake_train, eval_fn)
+    assert len(evaluated) == 24 and {e[3] for e in evaluated[8:]} == {"unseen_language", "unseen_scene"}
+    path = cell_path(cfg.results, "full AR-VRM", 1, "b-v3", "unseen_scene")
+    assert path == cfg.results / "cells" / "full_AR-VRM" / "seed1" / "unseen_scene" / "b-v3.json"
+    assert read_cell(path)["condition"] == "unseen_scene"
+    table = summarize(wider)
+    full = table["rows"]["full AR-VRM"]
+    assert full["difference_to_baseline"][0] == pytest.approx(0.25)
+    assert full["conditions"]["unseen_language"]["difference_to_baseline"][0] == pytest.approx(0)
+    assert full["conditions"]["unseen_scene"]["difference_to_baseline"][0] == pytest.approx(-0.25)
+    assert full["conditions"]["unseen_scene"]["success"][0] == pytest.approx(1 / 4)
+    assert full["cells"]["seed0/a-v3/unseen_scene"][:2] == [1, 4] and full["cells"]["seed0/a-v3"][:2] == [3, 4]
+    text = (cfg.results / "table.md").read_text()
+    assert "| unseen language: success | unseen language: difference | unseen scene: success |" in text
+    assert "--env.scene=unseen" in text and "seed1/b-v3/unseen_language" in text
+    # The train-only table is what it was: the conditions' cells are not read by a config without them.
+    summarize(cfg)
+    assert (cfg.results / "table.md").read_text() == train_only
+    for bad, match in ((["unseen_scene"], "'train' comes first"), (["train", "train"], "no condition twice"),
+                       (["train", "night"], r"eval_conditions \['night'\]: each is one of")):  # fmt: skip
+        with pytest.raises(ExperimentError, match=match):
+            dataclasses.replace(cfg, eval_conditions=bad).validate()
+
+
+def test_a_cell_copied_under_another_condition_is_refused(tmp_path):
+    cfg = dataclasses.replace(_cfg(tmp_path), eval_conditions=["train", "unseen_scene"])
+    run_cells(cfg, fake_train, fake_eval)
+    shutil.copy(cell_path(cfg.results, "no pretraining", 0, "a-v3"), cell_path(cfg.results, "no pretraining", 0, "a-v3", "unseen_scene"))
+    with pytest.raises(ExperimentError, match=r"holds the cell 'no pretraining'/seed0/a-v3 under train, not .* under unseen_scene"):
+        summarize(cfg)
+
+
+def test_evaluate_cell_sets_each_conditions_env_fields_on_the_training_look(tmp_path, monkeypatch):
+    from lerobot_arvrm import experiment, pipeline
+
+    calls = []
+    look = {"observation_height": 128, "observation_width": 128, "camera_name": "corner2", "shadows": False}
+    monkeypatch.setattr(pipeline, "training_data_look", lambda checkpoint: dict(look))
+    monkeypatch.setattr(pipeline, "evaluate", lambda ckpt, eval_dir, task, n, **kw: calls.append((eval_dir.name, kw["look"]))
+                        or {"per_task": [{"metrics": {"successes": [True] * n}}]})  # fmt: skip
+    monkeypatch.setattr(experiment, "_robot_data", lambda cfg: (tmp_path, {"a-v3": [0, 1, 2]}))
+    monkeypatch.setattr(experiment, "heldout_action_mse", lambda *args: {2: 0.5})
+    monkeypatch.setattr("lerobot_arvrm.envs.paraphrases.training_instruction", lambda task: task)
+    cfg = ExperimentConfig(tasks="a-v3", rows=[Row("r")], baseline="r", demos=2, heldout=1, eval_episodes=3, out=tmp_path)
+    trained = Trained(tmp_path / "ckpt", "weights")
+    results = {c: evaluate_cell(cfg, cfg.rows[0], 0, "a-v3", trained, c) for c in EVAL_CONDITIONS}
+    assert calls == [("r_seed0_a-v3", look), ("r_seed0_a-v3_unseen_language", {**look, "instruction_set": "paraphrase"}),
+                     ("r_seed0_a-v3_unseen_scene", {**look, "scene": "unseen"})]  # fmt: skip
+    assert results["train"]["heldout_mse"] == [0.5] and results["unseen_scene"]["heldout_mse"] == []
 
 
 def test_the_human_branch_screen_config_parses_and_its_rows_are_valid_policy_flags(tmp_path):

@@ -169,3 +169,24 @@ def test_collected_push_back_data_carries_the_envs_instruction(tmp_path):
     root = tmp_path / "push_back"
     collect(CollectConfig(tasks="push-back-v3", episodes_per_task=1, resolution=32, root=root, repo_id="local/pb", video=False, progress=False))
     assert LeRobotDataset("local/pb", root=root)[0]["task"] == make_gym_env("push-back-v3").task_description
+
+
+def test_no_paraphrase_is_a_narration_of_the_human_corpus():
+    """The unseen-language column must be unseen by stage 1 and retrieval too: no paraphrase is a
+    narration the corpus generator writes (raw or cleaned as arvrm-convert-human cleans it), at 30
+    videos per task and three generator seeds."""
+    from lerobot_arvrm.human.corpus.scenes import TASKS, draw_video_spec
+    from lerobot_arvrm.human.narration import clean_narration
+
+    narrations = set()
+    for seed in (0, 1, 2):
+        for task in TASKS:
+            for variant in range(30):
+                for entries in draw_video_spec(task, variant, seed=seed).narrations.values():
+                    for _, raw in entries:
+                        narrations.add(normalize(raw))
+                        if (text := clean_narration(raw).text) is not None:
+                            narrations.add(normalize(text))
+    assert len(narrations) > 100  # the generator's phrasing is varied: the check is not vacuous
+    shared = {p for ps in PARAPHRASES.values() for p in ps if normalize(p) in narrations}
+    assert not shared, shared

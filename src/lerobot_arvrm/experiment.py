@@ -2,8 +2,10 @@
 
 One command runs a table: every row (a set of stage-2 flags, or LeRobot's ACT) is trained once per
 training seed on the same demonstrations and step budget, and evaluated per task on the same eval
-seeds. A cell is (row, seed, task); each finished cell is one small JSON file under
-``--results`` (``cells/<row>/seed<s>/<task>.json``: the episodes' successes, the held-out action
+seeds, under each evaluation condition (``eval_conditions``: the training instructions and look,
+held-out paraphrases, an unseen scene). A cell is (row, seed, task, condition); each finished cell
+is one small JSON file under ``--results`` (``cells/<row>/seed<s>/[<condition>/]<task>.json``,
+no condition directory for ``train``: the episodes' successes, the held-out action
 MSE, the settings it was made with and the checkpoint it was evaluated from), written atomically,
 so a killed run continues with the first unfinished cell, and a later session (or another
 machine) continues from cells committed under ``benchmarks/results/``.
@@ -62,7 +64,7 @@ from . import stats
 from .resumable import atomic_write_bytes, atomic_write_json, file_digest, fingerprint_diff, installed_versions, output_lock
 
 __all__ = [
-    "ExperimentConfig", "ExperimentError", "NOT_CELL_SETTINGS", "Row", "Trained", "cell_path", "cell_settings",
+    "EVAL_CONDITIONS", "ExperimentConfig", "ExperimentError", "NOT_CELL_SETTINGS", "Row", "Trained", "cell_path", "cell_settings", "evaluate_cell",
     "ladder_rows", "main", "read_cell", "run_cells", "run_experiment", "split_episodes", "summarize",
 ]  # fmt: skip
 
@@ -102,6 +104,10 @@ class ExperimentConfig:
     """Meta-World tasks (comma list); every row trains one policy on all of them."""
     eval_tasks: str = ""
     """The tasks evaluated, a cell each (comma list, some of ``tasks``); empty: every one of ``tasks``."""
+    eval_conditions: list[str] = field(default_factory=lambda: ["train"])
+    """What each task is evaluated under, a cell each and a column of the table (``EVAL_CONDITIONS``):
+    ``train`` (the training instructions and look; the table's main column, always first),
+    ``unseen_language`` (held-out paraphrased instructions) and ``unseen_scene`` (a look training never saw)."""
     rows: list[Row] = field(default_factory=ladder_rows)
     """The rows compared (default: ``ladder_rows``, the paper's ablation ladder and ACT)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
@@ -141,6 +147,10 @@ class ExperimentConfig:
         """The evaluated tasks: a cell per row, seed and one of these."""
         return [t.strip() for t in self.eval_tasks.split(",") if t.strip()] or self.task_list()
 
+    def eval_units(self) -> list[tuple[str, str]]:
+        """(task, condition) of every cell of a row-seed: each evaluated task under each condition."""
+        return [(task, condition) for condition in self.eval_conditions for task in self.eval_task_list()]
+
     def validate(self) -> None:
         """Refuse a config whose rows cannot make a table: named errors, before any work."""
         names = [r.name for r in self.rows]
@@ -171,6 +181,22 @@ class ExperimentConfig:
             raise ExperimentError(f"eval_tasks {self.eval_task_list()} names a task twice")
         if extra := [t for t in self.eval_task_list() if t not in self.task_list()]:
             raise ExperimentError(f"eval_tasks {extra} are not among tasks {self.task_list()}: a row is evaluated on tasks it was trained on")
+        if unknown := [c for c in self.eval_conditions if c not in EVAL_CONDITIONS]:
+            raise ExperimentError(f"eval_conditions {unknown}: each is one of {list(EVAL_CONDITIONS)}")
+        if self.eval_conditions[:1] != ["train"] or len(set(self.eval_conditions)) != len(self.eval_conditions):
+            raise ExperimentError(
+                f"eval_conditions {self.eval_conditions}: 'train' comes first (the table's main column and the one the "
+                "other conditions are read against) and no condition twice"
+            )
+
+
+#: The evaluation conditions of ``ExperimentConfig.eval_conditions``: the ``arvrm_metaworld`` env
+#: fields each sets on top of the training data's look (``pipeline.training_data_look``).
+EVAL_CONDITIONS = {
+    "train": {},
+    "unseen_language": {"instruction_set": "paraphrase"},  # envs/paraphrases.py: none is a training text
+    "unseen_scene": {"scene": "unseen"},  # envs/metaworld_sim.py UNSEEN_SCENE: other look, same physics
+}
 
 
 def row_dir(name: str) -> str:
@@ -178,8 +204,10 @@ def row_dir(name: str) -> str:
     return name.replace(" ", "_").replace("/", "_").replace("+", "plus").replace("(", "").replace(")", "")
 
 
-def cell_path(results: Path, row: str, seed: int, task: str) -> Path:
-    return Path(results) / "cells" / row_dir(row) / f"seed{seed}" / f"{task}.json"
+def cell_path(results: Path, row: str, seed: int, task: str, condition: str = "train") -> Path:
+    """``cells/<row>/seed<s>/<task>.json``, under ``<condition>/`` for a condition other than ``train``."""
+    seed_dir = Path(results) / "cells" / row_dir(row) / f"seed{seed}"
+    return (seed_dir if condition == "train" else seed_dir / condition) / f"{task}.json"
 
 
 # lerobot-train flags the runner sets for every row (``train_row``); a row's flags come last, so
@@ -199,7 +227,7 @@ EVAL_PACKAGES = ("metaworld", "mujoco", "gymnasium")
 # Fields of ExperimentConfig that cannot change what a cell holds: where things are written, which
 # rows, seeds and evaluated tasks are run (a cell is of one row, seed and task, all in its path)
 # and which row the table compares with. Every other field, including any added later, is a cell setting.
-NOT_CELL_SETTINGS = ("out", "results", "rows", "seeds", "baseline", "eval_tasks")
+NOT_CELL_SETTINGS = ("out", "results", "rows", "seeds", "baseline", "eval_tasks", "eval_conditions")
 CELL_FIELDS = ("row", "seed", "task", "settings", "made_by", "made_on", "checkpoint", "successes", "heldout_episodes",
                "heldout_mse")  # fmt: skip
 
@@ -249,7 +277,7 @@ class Trained:
 
 
 TrainFn = Callable[[ExperimentConfig, Row, int], Trained]
-EvalFn = Callable[[ExperimentConfig, Row, int, str, Trained], dict]
+EvalFn = Callable[[ExperimentConfig, Row, int, str, Trained, str], dict]
 
 
 def read_cell(path: Path) -> dict:
@@ -271,13 +299,15 @@ def read_cell(path: Path) -> dict:
     return cell
 
 
-def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, path: Path) -> dict:
-    """A cell of this config (``read_cell``, then its place, settings and episode count checked)."""
+def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, condition: str, path: Path) -> dict:
+    """A cell of this config (``read_cell``, then its place, settings and episode count checked).
+    A cell without a ``condition`` is of ``train`` (cells were of it alone before conditions)."""
     cell = read_cell(path)
-    if (cell["row"], cell["seed"], cell["task"]) != (row.name, seed, task):
+    held = (cell["row"], cell["seed"], cell["task"], cell.get("condition", "train"))
+    if held != (row.name, seed, task, condition):
         raise ExperimentError(
-            f"cell file {path} holds the cell {cell['row']!r}/seed{cell['seed']}/{cell['task']}, not "
-            f"{row.name!r}/seed{seed}/{task}: it was moved or copied there; put it back or delete it."
+            f"cell file {path} holds the cell {held[0]!r}/seed{held[1]}/{held[2]} under {held[3]}, not "
+            f"{row.name!r}/seed{seed}/{task} under {condition}: it was moved or copied there; put it back or delete it."
         )
     if cell["settings"] != (settings := cell_settings(cfg, row)):
         raise ExperimentError(
@@ -290,18 +320,18 @@ def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, path: Pat
     return cell
 
 
-def _existing_cells(cfg: ExperimentConfig) -> dict[tuple[str, int, str], dict]:
-    """Every cell file of the table that exists, checked (``_check_cell``), by (row, seed, task);
+def _existing_cells(cfg: ExperimentConfig) -> dict[tuple[str, int, str, str], dict]:
+    """Every cell file of the table that exists, checked (``_check_cell``), by (row, seed, task, condition);
     one ``ExperimentError`` for all the files that fail, and one if the cells were made by more
     than one ``made_by`` or a seed's cells on more than one machine."""
     cells, errors = {}, []
     for seed in cfg.seeds:
         for row in cfg.rows:
-            for task in cfg.eval_task_list():
-                path = cell_path(cfg.results, row.name, seed, task)
+            for task, condition in cfg.eval_units():
+                path = cell_path(cfg.results, row.name, seed, task, condition)
                 if path.is_file():
                     try:
-                        cells[row.name, seed, task] = _check_cell(cfg, row, seed, task, path)
+                        cells[row.name, seed, task, condition] = _check_cell(cfg, row, seed, task, condition, path)
                     except ExperimentError as err:
                         errors.append(str(err))
     if errors:
@@ -334,8 +364,8 @@ def _row_seed_is_done(cells: list[dict | None]) -> bool:
 def _refuse_other_origin(cfg: ExperimentConfig, cells: dict) -> None:
     """Before the runner adds to ``cells``: they must have been made by this code and packages, and
     each seed it still has work in on this machine (a finished table is left as it is)."""
-    tasks = cfg.eval_task_list()
-    todo = [s for s in cfg.seeds if not all(_row_seed_is_done([cells.get((r.name, s, t)) for t in tasks]) for r in cfg.rows)]
+    units = cfg.eval_units()
+    todo = [s for s in cfg.seeds if not all(_row_seed_is_done([cells.get((r.name, s, *u)) for u in units]) for r in cfg.rows)]
     if not todo or not cells:
         return
     now_by, now_on = made_by(), made_on()["machine"]
@@ -356,7 +386,7 @@ def _refuse_other_origin(cfg: ExperimentConfig, cells: dict) -> None:
 
 
 def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list[Path]:
-    """Every (row, seed, task) cell without a result file, in order; returns all cell files.
+    """Every (row, seed, task, condition) cell without a result file, in order; returns all cell files.
 
     The caller holds the results directory (``run_experiment`` does). Every existing cell is
     checked first, so a cell made otherwise stops the run before any training. Then seed by seed,
@@ -364,38 +394,39 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
     seeds of the full table, which ``summarize`` compares row against row. A row-seed whose cells
     all exist and come from one checkpoint is skipped without training; otherwise
     ``train_fn`` gives its checkpoint, and every cell that is missing or was evaluated from other
-    weights is evaluated by ``eval_fn``, which returns ``{"successes": [bool, ...],
+    weights is evaluated by ``eval_fn(cfg, row, seed, task, trained, condition)``, which returns ``{"successes": [bool, ...],
     "heldout_episodes": [...], "heldout_mse": [float, ...]}``; the cell adds the minutes its
     evaluation took and those its checkpoint's training took (``Trained.training_minutes``). The
     file is written atomically once it returns, so a cell is either complete on disk or run again.
     """
     cfg.validate()
-    tasks = cfg.eval_task_list()
+    units = cfg.eval_units()
     existing = _existing_cells(cfg)
     _refuse_other_origin(cfg, existing)
     paths = []
     for seed in cfg.seeds:
         for row in cfg.rows:
-            cells = {t: existing.get((row.name, seed, t)) for t in tasks}
-            paths += [cell_path(cfg.results, row.name, seed, t) for t in tasks]
+            cells = {u: existing.get((row.name, seed, *u)) for u in units}
+            paths += [cell_path(cfg.results, row.name, seed, *u) for u in units]
             if _row_seed_is_done(list(cells.values())):
                 continue
             trained = train_fn(cfg, row, seed)
-            for task, cell in cells.items():
-                path = cell_path(cfg.results, row.name, seed, task)
+            for (task, condition), cell in cells.items():
+                path = cell_path(cfg.results, row.name, seed, task, condition)
                 if cell is not None and cell["checkpoint"] == trained.digest:
                     continue
                 if cell is not None:
                     print(f"{path}: evaluated from weights {cell['checkpoint'][:12]}, but this row-seed's checkpoint is now "
                           f"{trained.digest[:12]} (trained again since); evaluating it again", flush=True)  # fmt: skip
                 started = time.monotonic()
-                result = eval_fn(cfg, row, seed, task, trained)
+                result = eval_fn(cfg, row, seed, task, trained, condition)
                 if len(result["successes"]) != cfg.eval_episodes:
-                    raise ExperimentError(f"cell {row.name}/seed{seed}/{task}: {len(result['successes'])} episodes, expected {cfg.eval_episodes}")
+                    raise ExperimentError(f"cell {row.name}/seed{seed}/{task} under {condition}: {len(result['successes'])} "
+                                          f"episodes, expected {cfg.eval_episodes}")  # fmt: skip
                 minutes = {"training": trained.training_minutes, "evaluation": (time.monotonic() - started) / 60}
-                cell = {"row": row.name, "seed": seed, "task": task, "settings": cell_settings(cfg, row), "made_by": made_by(),
-                        "made_on": made_on(), "checkpoint": trained.digest, "heldout_episodes": [], "minutes": minutes,
-                        **result}  # fmt: skip
+                cell = {"row": row.name, "seed": seed, "task": task, "condition": condition, "settings": cell_settings(cfg, row),
+                        "made_by": made_by(), "made_on": made_on(), "checkpoint": trained.digest, "heldout_episodes": [],
+                        "minutes": minutes, **result}  # fmt: skip
                 atomic_write_json(path, cell)
                 print(f"cell done: {path}", flush=True)
     return paths
@@ -550,34 +581,39 @@ def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -
     return {ep: sum(v) / len(v) for ep, v in sums.items()}
 
 
-def evaluate_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, trained: Trained) -> dict:
-    """The row-seed's checkpoint evaluated on ``task`` (lerobot-eval) and its held-out MSE on ``task``."""
+def evaluate_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, trained: Trained, condition: str) -> dict:
+    """The row-seed's checkpoint evaluated on ``task`` under ``condition`` (lerobot-eval, the env
+    fields of ``EVAL_CONDITIONS`` on the training data's look) and, under ``train``, its held-out
+    MSE on ``task`` (the held-out demonstrations are of the training look and instructions)."""
     from .demo import ROBOT_REPO_ID
     from .envs.paraphrases import training_instruction
-    from .pipeline import evaluate
+    from .pipeline import evaluate, training_data_look
 
-    robot, by_task = _robot_data(cfg)
-    _, held = split_episodes(by_task, cfg.demos, cfg.heldout)
-    task_held = [e for e in held if e in set(by_task[training_instruction(task)])]
-    mse = heldout_action_mse(trained.path, robot, ROBOT_REPO_ID, task_held)
-    eval_dir = cfg.out.resolve() / "eval" / f"{row_dir(row.name)}_seed{seed}_{task}"
-    info = evaluate(trained.path, eval_dir, task, cfg.eval_episodes, seed=cfg.eval_seed, batch_size=cfg.eval_batch_size)
-    return {
-        "successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
-        "heldout_episodes": task_held,
-        "heldout_mse": [mse[e] for e in task_held],
-    }
+    heldout = {}
+    if condition == "train":
+        robot, by_task = _robot_data(cfg)
+        _, held = split_episodes(by_task, cfg.demos, cfg.heldout)
+        task_held = [e for e in held if e in set(by_task[training_instruction(task)])]
+        mse = heldout_action_mse(trained.path, robot, ROBOT_REPO_ID, task_held)
+        heldout = {"heldout_episodes": task_held, "heldout_mse": [mse[e] for e in task_held]}
+    name = f"{row_dir(row.name)}_seed{seed}_{task}" + ("" if condition == "train" else f"_{condition}")
+    look = {**training_data_look(trained.path), **EVAL_CONDITIONS[condition]}
+    info = evaluate(trained.path, cfg.out.resolve() / "eval" / name, task, cfg.eval_episodes, seed=cfg.eval_seed,
+                    batch_size=cfg.eval_batch_size, look=look)  # fmt: skip
+    return {"successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
+            "heldout_episodes": [], "heldout_mse": [], **heldout}  # fmt: skip
 
 
 # --------------------------------------------------------------------------------- the table
-def finished_seeds(cfg: ExperimentConfig, tasks: list[str]) -> list[int]:
-    """The seeds whose cells are finished for every row and task (the table compares rows on these)."""
-    return [s for s in cfg.seeds if all(cell_path(cfg.results, r.name, s, t).is_file() for r in cfg.rows for t in tasks)]
+def finished_seeds(cfg: ExperimentConfig) -> list[int]:
+    """The seeds whose cells are finished for every row, task and condition (the table compares rows on these)."""
+    return [s for s in cfg.seeds if all(cell_path(cfg.results, r.name, s, *u).is_file() for r in cfg.rows for u in cfg.eval_units())]
 
 
-def _load_cells(cfg: ExperimentConfig, tasks: list[str], seeds: list[int]) -> dict[str, list[list[dict]]]:
-    """row -> [seed][task] -> its cell over ``seeds`` ({} without seeds); every existing cell of the
-    config is checked (``_check_cell``), and the cells of a row-seed must come from one checkpoint."""
+def _load_cells(cfg: ExperimentConfig, seeds: list[int]) -> dict[str, list[list[dict]]]:
+    """row -> [seed][unit] -> its cell over ``seeds`` ({} without seeds), units in ``cfg.eval_units()``
+    order; every existing cell of the config is checked (``_check_cell``), and the cells of a
+    row-seed must come from one checkpoint."""
     existing = _existing_cells(cfg)
     if not seeds:
         return {}
@@ -585,7 +621,7 @@ def _load_cells(cfg: ExperimentConfig, tasks: list[str], seeds: list[int]) -> di
     for row in cfg.rows:
         table[row.name] = []
         for seed in seeds:
-            cells = [existing[row.name, seed, t] for t in tasks]
+            cells = [existing[row.name, seed, *u] for u in cfg.eval_units()]
             if len({c["checkpoint"] for c in cells}) > 1:
                 raise ExperimentError(
                     f"the cells of {row.name!r}/seed{seed} come from {len({c['checkpoint'] for c in cells})} different "
@@ -601,11 +637,16 @@ def summarize(cfg: ExperimentConfig) -> dict:
     every row (``finished_seeds``; a run stopped part-way is summarised on those). Every cell is
     checked as ``run_cells`` checks it: a table is never made from a cell of other settings."""
     cfg.validate()
-    tasks = cfg.eval_task_list()
-    seeds = finished_seeds(cfg, tasks)
-    cells = _load_cells(cfg, tasks, seeds)
-    values = lambda key: {name: [[[float(v) for v in c[key]] for c in per_seed] for per_seed in rows] for name, rows in cells.items()}  # noqa: E731
-    success, mse = values("successes"), values("heldout_mse")
+    tasks, units = cfg.eval_task_list(), cfg.eval_units()
+    seeds = finished_seeds(cfg)
+    cells = _load_cells(cfg, seeds)
+
+    def values(key: str, condition: str) -> dict[str, list[list[list[float]]]]:
+        """row -> [seed][task] -> the cell's ``key`` under ``condition``."""
+        at = [i for i, (_, c) in enumerate(units) if c == condition]
+        return {name: [[[float(v) for v in per_seed[i][key]] for i in at] for per_seed in rows] for name, rows in cells.items()}
+
+    success, mse = values("successes", "train"), values("heldout_mse", "train")
     n_row = len(seeds) * len(tasks) * cfg.eval_episodes
     base = success.get(cfg.baseline)
     rows = {}
@@ -613,24 +654,38 @@ def summarize(cfg: ExperimentConfig) -> dict:
         mean, low, high = stats.bootstrap_mean(row_cells)
         entry = {
             "success": [mean, low, high],
-            "cells": {f"seed{s}/{t}": [sum(c), len(c), *stats.wilson(int(sum(c)), len(c))]
-                      for s, per_seed in zip(seeds, row_cells) for t, c in zip(tasks, per_seed)},  # fmt: skip
+            "cells": {_unit_key(s, *u): _cell_summary(cell["successes"]) for s, per_seed in zip(seeds, cells[name])
+                      for u, cell in zip(units, per_seed)},  # fmt: skip
             "heldout_mse": list(stats.bootstrap_mean(mse[name])) if name in mse and all(c for s in mse[name] for c in s) else None,
             "made_on": sorted({c["made_on"]["machine"] for per_seed in cells[name] for c in per_seed}),
             "minutes_per_row_seed": _row_seed_minutes(cells[name]),
         }
         if base is not None and name != cfg.baseline:
             entry["difference_to_baseline"] = list(stats.bootstrap_paired_difference(row_cells, base))
+        if extra := cfg.eval_conditions[1:]:
+            entry["conditions"] = {}
+            for condition in extra:
+                under = values("successes", condition)
+                entry["conditions"][condition] = {"success": list(stats.bootstrap_mean(under[name]))}
+                if name != cfg.baseline:
+                    entry["conditions"][condition]["difference_to_baseline"] = list(
+                        stats.bootstrap_paired_difference(under[name], under[cfg.baseline]))
         rows[name] = entry
     detectable = stats.detectable_difference(rows[cfg.baseline]["success"][0], n_row) if cfg.baseline in rows else None
     result = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "finished_seeds": seeds, "episodes_per_row": n_row,
               "detectable_difference": detectable, "rows": rows}  # fmt: skip
     cfg.results.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(cfg.results / "table.json", (json.dumps(result, indent=1) + "\n").encode())
-    atomic_write_bytes(cfg.results / "table.md", _markdown(cfg, tasks, result).encode())
+    atomic_write_bytes(cfg.results / "table.md", _markdown(cfg, tasks, units, result).encode())
     if rows:
         _plot(rows, cfg.results / "success.png", f"{n_row} eval episodes per row, training seeds {seeds} of {cfg.seeds}")
     return result
+
+
+def _cell_summary(successes: list[bool]) -> list[float]:
+    """[successes, episodes, Wilson 95% low, high] of one cell."""
+    k = float(sum(successes))
+    return [k, len(successes), *stats.wilson(int(k), len(successes))]
 
 
 def _row_seed_minutes(per_seed: list[list[dict]]) -> dict[str, float | None]:
@@ -648,7 +703,17 @@ def _pc(values) -> str:
     return f"{100 * mean:.1f}% [{100 * low:.1f}, {100 * high:.1f}]"
 
 
-def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
+def _difference_text(diff: list[float] | None) -> str:
+    return f"{100 * diff[0]:+.1f} [{100 * diff[1]:+.1f}, {100 * diff[2]:+.1f}] pts" if diff else "-"
+
+
+def _unit_key(seed: int, task: str, condition: str) -> str:
+    """A cell's key in a row's ``cells`` of table.json (and its per-cell column)."""
+    return f"seed{seed}/{task}" + ("" if condition == "train" else f"/{condition}")
+
+
+def _markdown(cfg: ExperimentConfig, tasks: list[str], units: list[tuple[str, str]], result: dict) -> str:
+    extra = cfg.eval_conditions[1:]
     lines = [
         f"# {cfg.results.name}: few-shot Meta-World",
         "",
@@ -660,19 +725,20 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
         f"episodes per task per seed (eval seeds {cfg.eval_seed}+, the same for every row): "
         f"{result['episodes_per_row']} episodes per row.",
         "",
-        "| row | success, 95% CI | difference to " + cfg.baseline + ", 95% CI | held-out action MSE, 95% CI | "
-        "training, min per row-seed | evaluation, min per row-seed |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| row | success, 95% CI | difference to " + cfg.baseline + ", 95% CI | "
+        + "".join(f"{c.replace('_', ' ')}: success | {c.replace('_', ' ')}: difference | " for c in extra)
+        + "held-out action MSE, 95% CI | training, min per row-seed | evaluation, min per row-seed |",
+        "|---|---:|---:|" + "---:|---:|" * len(extra) + "---:|---:|---:|",
     ]
     minutes = lambda value: "-" if value is None else f"{value:.1f}"  # noqa: E731
     for name, r in result["rows"].items():
-        diff = r.get("difference_to_baseline")
-        diff_text = (f"{100 * diff[0]:+.1f} [{100 * diff[1]:+.1f}, {100 * diff[2]:+.1f}] pts" if diff else "-")
+        under = "".join(f"{_pc(r['conditions'][c]['success'])} | {_difference_text(r['conditions'][c].get('difference_to_baseline'))} | "
+                        for c in extra)  # fmt: skip
         mse = r["heldout_mse"]
         mse_text = f"{mse[0]:.4f} [{mse[1]:.4f}, {mse[2]:.4f}]" if mse else "-"
         cost = r["minutes_per_row_seed"]
-        lines.append(f"| {name} | {_pc(r['success'])} | {diff_text} | {mse_text} | {minutes(cost['training'])} | "
-                     f"{minutes(cost['evaluation'])} |")  # fmt: skip
+        lines.append(f"| {name} | {_pc(r['success'])} | {_difference_text(r.get('difference_to_baseline'))} | {under}"
+                     f"{mse_text} | {minutes(cost['training'])} | {minutes(cost['evaluation'])} |")  # fmt: skip
     detectable = result["detectable_difference"]
     lines += [
         "",
@@ -680,7 +746,11 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
         "the difference resamples both rows together (paired by seed and eval seed). Held-out MSE: the same "
         "bootstrap over seeds and held-out episodes. Minutes: wall clock, median over the seeds, the training of the "
         "row's own checkpoint (not the data and stage 1 its seed shares) and the evaluation of all its tasks; '-' where "
-        "the cells did not record them.",
+        "the cells did not record them."
+        + (" Columns by evaluation condition (`eval_conditions`): the same rows, seeds, tasks and eval seeds, evaluated "
+           "with " + " and ".join(f"{c} (--env." + ", --env.".join(f"{k}={v}" for k, v in EVAL_CONDITIONS[c].items()) + ")"
+                                  for c in extra)
+           + "; each difference is paired within its condition. Held-out MSE is of the training condition." if extra else ""),
         (f"Smallest detectable difference: {100 * detectable:.1f} points (two-sided two-proportion z-test, alpha 0.05, "
          f"80% power, {result['episodes_per_row']} episodes per row, around the baseline's rate; it treats episodes "
          "as independent, so with seed-to-seed variation the true figure is larger)." if detectable is not None
@@ -688,11 +758,11 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
         "",
         "Per cell (successes / episodes, Wilson 95% CI):",
         "",
-        "| row | " + " | ".join(f"seed{s}/{t}" for s in result["finished_seeds"] for t in tasks) + " |",
-        "|---|" + "---:|" * (len(result["finished_seeds"]) * len(tasks)),
+        "| row | " + " | ".join(_unit_key(s, *u) for s in result["finished_seeds"] for u in units) + " |",
+        "|---|" + "---:|" * (len(result["finished_seeds"]) * len(units)),
     ]
     for name, r in result["rows"].items():
-        cells = [r["cells"][f"seed{s}/{t}"] for s in result["finished_seeds"] for t in tasks]
+        cells = [r["cells"][_unit_key(s, *u)] for s in result["finished_seeds"] for u in units]
         lines.append(f"| {name} | " + " | ".join(f"{int(k)}/{n} [{100 * lo:.0f}, {100 * hi:.0f}]" for k, n, lo, hi in cells) + " |")
     machines = {name: r["made_on"] for name, r in result["rows"].items()}
     if machines:
@@ -703,21 +773,29 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
 
 
 def _plot(rows: dict, path: Path, title: str) -> None:
+    """Each row's success with its interval: one bar per evaluation condition (``train`` first)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     names = list(rows)
-    means = [100 * rows[n]["success"][0] for n in names]
-    errors = [[m - 100 * rows[n]["success"][1] for n, m in zip(names, means)], [100 * rows[n]["success"][2] - m for n, m in zip(names, means)]]
-    fig, ax = plt.subplots(figsize=(1.3 * len(names) + 2, 3.4))
-    ax.bar(range(len(names)), means, yerr=errors, capsize=5, color="tab:blue", alpha=0.8)
+    conditions = ["train", *rows[names[0]].get("conditions", {})]
+    width = 0.8 / len(conditions)
+    fig, ax = plt.subplots(figsize=(1.3 * len(names) * (1 + 0.5 * (len(conditions) - 1)) + 2, 3.4))
+    for k, (condition, colour) in enumerate(zip(conditions, ("tab:blue", "tab:orange", "tab:green"), strict=False)):
+        ci = [rows[n]["success"] if condition == "train" else rows[n]["conditions"][condition]["success"] for n in names]
+        means = [100 * c[0] for c in ci]
+        errors = [[m - 100 * c[1] for c, m in zip(ci, means)], [100 * c[2] - m for c, m in zip(ci, means)]]
+        ax.bar([i + (k - (len(conditions) - 1) / 2) * width for i in range(len(names))], means, width=width if len(conditions) > 1 else 0.8,
+               yerr=errors, capsize=5, color=colour, alpha=0.8, label=condition.replace("_", " "))  # fmt: skip
     ax.set_xticks(range(len(names)), names, rotation=20, ha="right")
     ax.set_ylabel("success % (95% CI)")
     ax.set_ylim(0, 100)
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
+    if len(conditions) > 1:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

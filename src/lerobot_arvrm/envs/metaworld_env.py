@@ -19,9 +19,10 @@ Episodes end at a per-task step cap (``episode_length``, below) instead of alway
 ``FreezeAfterEpisodeEnd``; ``lerobot-eval`` keeps stepping finished sub-envs until the whole batch is
 done and ignores those steps), so ``--eval.batch_size=N`` costs what its episodes need.
 
-And one evaluation option, off by default: ``instruction_set=paraphrase`` replaces each task's
+And two evaluation options, off by default: ``instruction_set=paraphrase`` replaces each task's
 instruction (``task_description``) by held-out paraphrases (``lerobot_arvrm.envs.paraphrases``) for
-the "unseen instruction" evaluation.
+the "unseen instruction" evaluation, and ``scene=unseen`` renders a look training never saw
+(``metaworld_sim.UNSEEN_SCENE``) for the "unseen scene" evaluation.
 
 Everything else is inherited unchanged from LeRobot: the ``corner2`` camera and its position patch,
 the 180-degree image flip, observation keys (``pixels`` HWC uint8 and ``agent_pos`` (4,) float64,
@@ -53,6 +54,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, MetaworldEnv, _make_vec_env_cls
 from lerobot.utils.constants import OBS_IMAGE
 
+from .metaworld_sim import SCENES
 from .paraphrases import INSTRUCTION_SETS
 
 __all__ = [
@@ -157,6 +159,10 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
       from push-v3). ``paraphrase`` gives a held-out paraphrase instead, chosen from each
       episode's reset seed (``lerobot_arvrm.envs.paraphrases.paraphrase_for_seed``): the "unseen
       instruction" evaluation.
+    * ``scene``: ``train`` (default) renders Meta-World's look, the training data's. ``unseen``
+      renders a look training never saw (``metaworld_sim.UNSEEN_SCENE``: another table top, floor
+      and rim colours, lights, and four distractor objects that are drawn but not simulated), with
+      the same physics, reward and success check: the "unseen scene" evaluation.
     * ``features`` / ``features_map``: derived in ``__post_init__`` like LeRobot's (``pixels`` ->
       ``observation.image``, ``agent_pos`` -> ``observation.state``, ``action`` (4,)), with the
       configured image shape and the camera under ``pixels`` instead of ``pixels/top`` / ``top``.
@@ -175,12 +181,18 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
     multisamples: int = 0
     reflections: bool = False
     instruction_set: str = "train"
+    scene: str = "train"
 
     def __post_init__(self):
         if self.instruction_set not in INSTRUCTION_SETS:
             raise ValueError(
                 f"--env.instruction_set={self.instruction_set!r} is not valid; use one of "
                 f"{', '.join(INSTRUCTION_SETS)} (train: LeRobot's instructions, paraphrase: held-out ones)."
+            )
+        if self.scene not in SCENES:
+            raise ValueError(
+                f"--env.scene={self.scene!r} is not valid; use one of {', '.join(SCENES)} (train: Meta-World's look, "
+                "unseen: another table, colours, lights and distractors, the same physics)."
             )
         if self.episode_length is not None and not 1 <= self.episode_length <= 500:
             raise ValueError(
@@ -211,6 +223,7 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
             "multisamples": self.multisamples,
             "reflections": self.reflections,
             "instruction_set": self.instruction_set,
+            "scene": self.scene,
         }
 
     def episode_cap(self, task: str) -> int:
@@ -244,7 +257,7 @@ class ArvrmMetaworldEnvConfig(MetaworldEnv):
             f"Creating Meta-World envs | task_groups={list(groups)} | n_envs(per task)={n_envs} | "
             f"{self.observation_height}x{self.observation_width} shadows={self.shadows} "
             f"multisamples={self.multisamples} reflections={self.reflections} "
-            f"instructions={self.instruction_set}"
+            f"instructions={self.instruction_set} scene={self.scene}"
         )
         out: dict[str, dict[int, Any]] = {}
         cached = None

@@ -11,7 +11,8 @@ default so that the env behaves exactly like LeRobot's:
 * ``last_raw_obs``: the full 39-d Meta-World state vector behind the latest observation (what the
   scripted experts in ``metaworld.policies`` need; LeRobot only exposes its first 4 entries).
 
-Two additions for evaluation, both off by default (Meta-World's 500 steps, ``instruction_set="train"``):
+Three additions for evaluation, all off by default (Meta-World's 500 steps, ``instruction_set="train"``,
+``scene="train"``):
 
 * ``max_episode_steps``: the episode is truncated (``truncated=True``) after that many steps, and
   ``_max_episode_steps`` (the step limit ``lerobot-eval``'s rollout reads) says the same. The
@@ -23,6 +24,16 @@ Two additions for evaluation, both off by default (Meta-World's 500 steps, ``ins
   and every ``reset(seed=s)`` sets it to ``paraphrase_for_seed(task, s)``. A reset without a seed
   (LeRobot's own reset inside ``step`` on success, Gymnasium's autoreset) keeps the current one, so
   an episode's instruction depends only on the seed it was started with.
+
+* ``scene="unseen"`` renders the task in a look that training never saw (the "unseen scene"
+  evaluation, the paper's ABC -> D in spirit): another table top (the floor's tile texture, tinted
+  blue, in place of the wood), other colours for the floor and the table's rim, warmer lights
+  shining from another direction, and four distractor objects at the table's edges
+  (:data:`UNSEEN_SCENE`). Every change is to what MuJoCo draws, never to what it simulates: the
+  materials and lights are rendering-only fields of the model, and the distractors are extra
+  geoms of the rendered scene (MuJoCo's ``mjvScene``), not bodies of the model, so they have no
+  mass and no contacts, and leave the state, the reward and the success check as they are. The
+  arm can pass through one; they sit where the ladder's tasks do not reach.
 
 The class is created on first access (PEP 562 module ``__getattr__``) because defining it requires
 importing ``lerobot.envs.metaworld``, which imports ``metaworld``/``mujoco``; this keeps every module
@@ -36,7 +47,32 @@ from __future__ import annotations
 import functools
 from typing import Any
 
-__all__ = ["ArvrmMetaworldGymEnv", "make_gym_env"]
+__all__ = ["ArvrmMetaworldGymEnv", "SCENES", "UNSEEN_SCENE", "make_gym_env"]
+
+#: Values of ``scene``: ``train`` is Meta-World's look (the training data's), ``unseen`` :data:`UNSEEN_SCENE`.
+SCENES = ("train", "unseen")
+
+#: What ``scene="unseen"`` changes. ``materials``: Meta-World's material name -> the RGBA that tints
+#: it, and for ``table_wood`` the texture it takes instead of its own (``texture``, with its
+#: ``texrepeat``); a material marked ``where_present`` is changed in the tasks whose model has it,
+#: every other one must exist. ``lights``: every light's diffuse and ambient colour, and the direction each one
+#: shines from (the lights stay where they are). ``distractors``: rendered-only geoms (MuJoCo geom
+#: type name, half-sizes in metres, position in the world frame, RGBA) at the table's edges, which
+#: none of the ladder's tasks reaches.
+UNSEEN_SCENE = {
+    "materials": {
+        "table_wood": {"rgba": (0.4, 0.55, 0.95, 1.0), "texture": "T_floor", "texrepeat": (6.0, 6.0)},
+        "basic_floor": {"rgba": (0.35, 0.55, 0.35, 1.0)},
+        "wall_metal": {"rgba": (0.95, 0.62, 0.42, 1.0), "where_present": True},  # the rim: hand-insert's and sweep-into's tables have none
+    },
+    "lights": {"diffuse": (0.46, 0.38, 0.28), "ambient": (0.08, 0.07, 0.06), "dir": (0.35, -0.25, -1.0)},
+    "distractors": (
+        {"type": "cylinder", "size": (0.035, 0.035, 0.05), "pos": (-0.45, 0.45, 0.05), "rgba": (0.15, 0.35, 0.85, 1.0)},
+        {"type": "box", "size": (0.05, 0.04, 0.03), "pos": (0.45, 0.40, 0.03), "rgba": (0.95, 0.8, 0.1, 1.0)},
+        {"type": "sphere", "size": (0.035, 0.035, 0.035), "pos": (-0.3, 0.95, 0.035), "rgba": (0.95, 0.45, 0.1, 1.0)},
+        {"type": "box", "size": (0.06, 0.06, 0.02), "pos": (0.2, 0.3, 0.02), "rgba": (0.8, 0.3, 0.8, 1.0)},
+    ),
+}
 
 
 @functools.lru_cache(maxsize=64)  # one per Meta-World task at most (50 in MT50)
@@ -57,6 +93,47 @@ def _build_class():
     from lerobot.envs import metaworld as lerobot_metaworld
 
     from .paraphrases import INSTRUCTION_SETS, paraphrase_for_seed, paraphrases_of, training_instruction
+
+    def apply_unseen_scene(model) -> None:
+        """:data:`UNSEEN_SCENE`'s materials and lights written into ``model``: before the offscreen
+        viewer is made, since MuJoCo's render context copies the materials' textures when it is made."""
+        for name, change in UNSEEN_SCENE["materials"].items():
+            material = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name)
+            if material < 0 and change.get("where_present"):
+                continue
+            if material < 0:
+                raise RuntimeError(f"scene='unseen': this Meta-World model has no material {name!r} to change")
+            model.mat_rgba[material] = change["rgba"]
+            if "texture" in change:
+                texture = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, change["texture"])
+                if texture < 0:
+                    raise RuntimeError(f"scene='unseen': this Meta-World model has no texture {change['texture']!r}")
+                model.mat_texid[material, mujoco.mjtTextureRole.mjTEXROLE_RGB] = texture
+                model.mat_texrepeat[material] = change["texrepeat"]
+        lights = UNSEEN_SCENE["lights"]
+        model.light_diffuse[:] = lights["diffuse"]
+        model.light_ambient[:] = lights["ambient"]
+        model.light_dir[:] = np.asarray(lights["dir"]) / np.linalg.norm(lights["dir"])
+
+    def draw_distractors(viewer) -> None:
+        """Every render of ``viewer`` adds :data:`UNSEEN_SCENE`'s distractors to the scene it draws.
+
+        Gymnasium's viewer rebuilds its ``mjvScene`` from the model on each render, then adds the
+        markers queued with ``add_marker`` and forgets them, so they are queued before each render.
+        """
+        markers = [
+            {"type": getattr(mujoco.mjtGeom, f"mjGEOM_{d['type'].upper()}"), "size": np.asarray(d["size"], float),
+             "pos": np.asarray(d["pos"], float), "rgba": np.asarray(d["rgba"], np.float32)}
+            for d in UNSEEN_SCENE["distractors"]
+        ]  # fmt: skip
+        render = viewer.render
+
+        def render_with_distractors(*args, **kwargs):
+            for marker in markers:
+                viewer.add_marker(**marker)
+            return render(*args, **kwargs)
+
+        viewer.render = render_with_distractors
 
     class ArvrmMetaworldGymEnv(lerobot_metaworld.MetaworldEnv):
         """LeRobot's Meta-World env rendering ``observation_height x observation_width`` frames.
@@ -79,6 +156,8 @@ def _build_class():
                 ``task_description`` unless two tasks share it) or ``paraphrase`` (a held-out
                 paraphrase chosen from the reset seed).
             max_episode_steps: truncate episodes after this many steps (1..500; Meta-World: 500).
+            scene: ``train`` (Meta-World's look) or ``unseen`` (:data:`UNSEEN_SCENE`: other
+                table, colours, lights and four rendered-only distractors; the same physics).
         """
 
         def __init__(
@@ -95,6 +174,7 @@ def _build_class():
             reset_on_success: bool = True,
             instruction_set: str = "train",
             max_episode_steps: int = 500,
+            scene: str = "train",
         ):
             if not 1 <= int(max_episode_steps) <= 500:
                 raise ValueError(
@@ -106,6 +186,8 @@ def _build_class():
                     f"instruction_set={instruction_set!r} is not one of {INSTRUCTION_SETS} "
                     "(--env.instruction_set of --env.type=arvrm_metaworld)."
                 )
+            if scene not in SCENES:
+                raise ValueError(f"scene={scene!r} is not one of {SCENES} (--env.scene of --env.type=arvrm_metaworld).")
             super().__init__(
                 task=task,
                 camera_name=camera_name,
@@ -125,6 +207,7 @@ def _build_class():
             self.last_raw_obs: np.ndarray | None = None
             self._in_step = False
             self.instruction_set = instruction_set
+            self.scene = scene
             self._last_frame: np.ndarray | None = None
             self._max_episode_steps = int(max_episode_steps)
             self._elapsed_steps = 0
@@ -161,6 +244,8 @@ def _build_class():
             if not self.shadows:
                 model.vis.quality.shadowsize = 0
                 model.light_castshadow[:] = 0
+            if self.scene == "unseen":
+                apply_unseen_scene(model)
             renderer = env.mujoco_renderer
             if renderer._viewers:  # pragma: no cover - LeRobot's _ensure_env does not render
                 raise RuntimeError("Meta-World env was rendered before its resolution could be set")
@@ -168,6 +253,8 @@ def _build_class():
             env.width, env.height = w, h
             viewer = renderer._get_viewer(env.render_mode)  # the mode the inner env renders in
             viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.reflections)
+            if self.scene == "unseen":
+                draw_distractors(viewer)
 
         def _format_raw_obs(self, raw_obs):
             self.last_raw_obs = np.array(raw_obs, dtype=np.float64, copy=True)

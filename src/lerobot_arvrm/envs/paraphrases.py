@@ -10,6 +10,8 @@ language-conditioned policy could not tell them apart. ``arvrm-collect-metaworld
 more or less detail) and meet these rules, which ``tests/test_paraphrases.py`` checks:
 
 * none of them equals any task's training instruction, ignoring case, spacing and punctuation;
+* none of them is a narration the human-corpus generator writes (``human.corpus.scenes``), raw or
+  cleaned, so the instruction is unseen by stage 1 and by retrieval's texts as well;
 * each paraphrase belongs to one task only, so it still names the task unambiguously.
 
 Which paraphrase an episode gets depends only on its reset seed (:func:`paraphrase_for_seed`), so
@@ -120,7 +122,7 @@ PARAPHRASES: dict[str, tuple[str, ...]] = {
         "Pull the ring up and off the peg",
     ),
     "door-close-v3": (
-        "Shut the door",
+        "Swing the hinged door until it is shut",
         "Swing the door closed",
         "Push the hinged door shut",
         "Close the open door",
@@ -151,7 +153,7 @@ PARAPHRASES: dict[str, tuple[str, ...]] = {
     ),
     "drawer-close-v3": (
         "Shut the drawer",
-        "Push the drawer closed",
+        "Push the drawer all the way in",
         "Slide the drawer back in",
         "Close the open drawer",
     ),
@@ -252,7 +254,7 @@ PARAPHRASES: dict[str, tuple[str, ...]] = {
         "Carry the puck to the target",
     ),
     "plate-slide-v3": (
-        "Push the plate into the cabinet",
+        "Guide the plate into the cabinet",
         "Slide the plate into the cabinet's slot",
         "Move the plate into the cabinet by sliding it",
         "Shove the plate into the cabinet",
@@ -264,9 +266,9 @@ PARAPHRASES: dict[str, tuple[str, ...]] = {
         "Shove the plate into the cabinet sideways",
     ),
     "plate-slide-back-v3": (
-        "Pull the plate out of the cabinet",
+        "Draw the plate back out from the cabinet",
         "Slide the plate back out of the cabinet",
-        "Take the plate out of the cabinet",
+        "Retrieve the plate from inside the cabinet",
         "Drag the plate out of the cabinet",
     ),
     "plate-slide-back-side-v3": (
@@ -330,14 +332,14 @@ PARAPHRASES: dict[str, tuple[str, ...]] = {
         "Brush the puck off the table",
     ),
     "window-open-v3": (
-        "Slide the window open",
-        "Open the window",
+        "Push the window pane aside to open it",
+        "Open up the sliding window",
         "Push the window open sideways",
         "Slide the window pane to open it",
     ),
     "window-close-v3": (
-        "Slide the window closed",
-        "Close the window",
+        "Push the window pane back to close it",
+        "Close the sliding window",
         "Push the window shut sideways",
         "Slide the window pane to close it",
     ),
