@@ -787,7 +787,7 @@ def _plot(rows: dict, path: Path, title: str) -> None:
         ci = [rows[n]["success"] if condition == "train" else rows[n]["conditions"][condition]["success"] for n in names]
         means = [100 * c[0] for c in ci]
         errors = [[m - 100 * c[1] for c, m in zip(ci, means)], [100 * c[2] - m for c, m in zip(ci, means)]]
-        ax.bar([i + (k - (len(conditions) - 1) / 2) * width for i in range(len(names))], means, width=width if len(conditions) > 1 else 0.8,
+        ax.bar([i + (k - (len(conditions) - 1) / 2) * width for i in range(len(names))], means, width=width,
                yerr=errors, capsize=5, color=colour, alpha=0.8, label=condition.replace("_", " "))  # fmt: skip
     ax.set_xticks(range(len(names)), names, rotation=20, ha="right")
     ax.set_ylabel("success % (95% CI)")
