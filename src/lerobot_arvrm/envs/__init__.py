@@ -3,7 +3,8 @@
 Importing this package registers ``--env.type=arvrm_metaworld`` (``metaworld_env``); Meta-World itself
 is only imported when envs are created. ``metaworld_collect`` is the ``arvrm-collect-metaworld`` CLI,
 ``fewshot`` the ``arvrm-fewshot-split`` CLI (a deterministic fraction of episodes per task), and
-``paraphrases`` the held-out instructions of ``--env.instruction_set=paraphrase``.
+``paraphrases`` the held-out instructions of ``--env.instruction_set=paraphrase``, and
+``libero_setup`` the ``arvrm-libero-setup`` CLI (LIBERO's assets and config, offline, in a venv of its own).
 """
 
 from .metaworld_env import ArvrmMetaworldEnvConfig
