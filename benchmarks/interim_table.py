@@ -28,7 +28,7 @@ def main() -> None:
     args, overrides = parser.parse_known_args()
     cfg = draccus.parse(ExperimentConfig, args=[f"--config_path={args.config_path}", *overrides])
     seeds = [int(s) for s in args.seeds.split(",")]
-    done = [r for r in cfg.rows if all(cell_path(cfg.results, r.name, s, *u).is_file() for s in seeds for u in cfg.eval_units())]
+    done = [r for r in cfg.rows if all(cell_path(cfg.results, r.name, s, *u).is_file() for s in seeds for u in cfg.eval_units(s))]
     if not any(r.name == cfg.baseline for r in done):
         raise SystemExit(f"the baseline {cfg.baseline!r} is not finished at seeds {seeds}: no interim table")
     summarize(dataclasses.replace(cfg, rows=done, seeds=seeds))

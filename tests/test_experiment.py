@@ -576,8 +576,8 @@ def test_eval_conditions_are_cells_and_columns_of_their_own_and_are_added_to_a_f
     assert full["conditions"]["unseen_scene"]["success"][0] == pytest.approx(1 / 4)
     assert full["cells"]["seed0/a-v3/unseen_scene"][:2] == [1, 4] and full["cells"]["seed0/a-v3"][:2] == [3, 4]
     text = (cfg.results / "table.md").read_text()
-    assert "| unseen language: success | unseen language: difference | unseen scene: success |" in text
-    assert "--env.scene=unseen" in text and "seed1/b-v3/unseen_language" in text
+    assert "## unseen scene (`--env.scene=unseen`)" in text and "## unseen language (`--env.instruction_set=paraphrase`)" in text
+    assert "| full AR-VRM | 25.0% [" in text.split("## unseen scene")[1] and "seed1/b-v3/unseen_language" in text
     # The train-only table is what it was: the conditions' cells are not read by a config without them.
     summarize(cfg)
     assert (cfg.results / "table.md").read_text() == train_only
@@ -585,6 +585,44 @@ def test_eval_conditions_are_cells_and_columns_of_their_own_and_are_added_to_a_f
                        (["train", "night"], r"eval_conditions \['night'\]: each is one of")):  # fmt: skip
         with pytest.raises(ExperimentError, match=match):
             dataclasses.replace(cfg, eval_conditions=bad).validate()
+
+
+def test_conditions_at_fewer_seeds_and_episodes_and_a_second_comparison_row(tmp_path):
+    """The unseen columns at 2 of 3 seeds and 2 of 4 episodes (the first eval seeds), every row also
+    compared with "video pretraining": differences paired within each condition over its own seeds."""
+    calls = []
+
+    def eval_fn(cfg, row, seed, task, trained, condition):
+        calls.append((seed, condition, cfg.episodes(condition)))
+        k = {"no pretraining": 1, "video pretraining": 2, "full AR-VRM": 3}[row.name]
+        return {"successes": [i < k for i in range(cfg.episodes(condition))], "heldout_mse": [0.1] if condition == "train" else []}
+
+    rows = [Row("no pretraining"), Row("video pretraining"), Row("full AR-VRM")]
+    cfg = ExperimentConfig(tasks="a-v3", rows=rows, seeds=[0, 1, 2], eval_episodes=4, results=tmp_path / "res",
+                           eval_conditions=["train", "unseen_scene"], condition_seeds=[0, 2], condition_episodes=2,
+                           compare_to=["video pretraining"])  # fmt: skip
+    run_cells(cfg, fake_train, eval_fn)
+    assert sorted(set(calls)) == [(0, "train", 4), (0, "unseen_scene", 2), (1, "train", 4), (2, "train", 4), (2, "unseen_scene", 2)]
+    table = summarize(cfg)
+    scene = table["conditions"]["unseen_scene"]
+    assert table["finished_seeds"] == [0, 1, 2] and (scene["seeds"], scene["episodes_per_row"]) == ([0, 2], 4)
+    assert math.isnan(scene["detectable_difference"])  # 4 episodes per row detect nothing, and the table says so
+    full = table["rows"]["full AR-VRM"]
+    assert full["differences"]["video pretraining"][0] == pytest.approx(0.25)  # 3/4 against 2/4
+    assert full["conditions"]["unseen_scene"]["success"][0] == pytest.approx(1.0)  # 2 of 2 at both seeds
+    assert full["conditions"]["unseen_scene"]["differences"]["video pretraining"][0] == pytest.approx(0.0)
+    assert "differences" not in table["rows"]["video pretraining"]
+    text = (cfg.results / "table.md").read_text()
+    assert "| difference to no pretraining, 95% CI | difference to video pretraining, 95% CI |" in text
+    assert "at training seeds [0, 2], 2 episodes per task per seed" in text
+    for bad, match in ((dict(condition_seeds=[7]), r"condition_seeds \[7\] are not among seeds"),
+                       (dict(condition_episodes=5), r"condition_episodes=5: 0 \(eval_episodes\) or 1..4"),
+                       (dict(compare_to=["no pretraining"]), r"compare_to \['no pretraining'\]: each must be a row")):  # fmt: skip
+        with pytest.raises(ExperimentError, match=match):
+            dataclasses.replace(cfg, **bad).validate()
+    # Fewer episodes under a condition than a cell there holds is a named error, not a silent mix.
+    with pytest.raises(ExperimentError, match=r"unseen_scene/a-v3.json holds 2 episodes, expected 1"):
+        summarize(dataclasses.replace(cfg, condition_episodes=1))
 
 
 def test_a_cell_copied_under_another_condition_is_refused(tmp_path):

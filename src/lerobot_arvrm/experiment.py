@@ -108,6 +108,12 @@ class ExperimentConfig:
     """What each task is evaluated under, a cell each and a column of the table (``EVAL_CONDITIONS``):
     ``train`` (the training instructions and look; the table's main column, always first),
     ``unseen_language`` (held-out paraphrased instructions) and ``unseen_scene`` (a look training never saw)."""
+    condition_seeds: list[int] = field(default_factory=list)
+    """The training seeds whose checkpoints are evaluated under the conditions other than ``train``
+    too (some of ``seeds``); empty: every seed."""
+    condition_episodes: int = 0
+    """Eval episodes per cell under the conditions other than ``train`` (their eval seeds are the
+    first of ``eval_seed ..``); 0: ``eval_episodes``."""
     rows: list[Row] = field(default_factory=ladder_rows)
     """The rows compared (default: ``ladder_rows``, the paper's ablation ladder and ACT)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
@@ -134,6 +140,8 @@ class ExperimentConfig:
     """Episodes evaluated side by side (``lerobot-eval --eval.batch_size``)."""
     baseline: str = "no pretraining"
     """The row every other row is compared with (paired difference)."""
+    compare_to: list[str] = field(default_factory=list)
+    """More rows every row is compared with, paired, beside ``baseline`` (a column each)."""
     out: Path = Path("outputs/experiment")
     """Data and checkpoints (not committed)."""
     results: Path = Path("benchmarks/results/experiment")
@@ -147,9 +155,15 @@ class ExperimentConfig:
         """The evaluated tasks: a cell per row, seed and one of these."""
         return [t.strip() for t in self.eval_tasks.split(",") if t.strip()] or self.task_list()
 
-    def eval_units(self) -> list[tuple[str, str]]:
-        """(task, condition) of every cell of a row-seed: each evaluated task under each condition."""
-        return [(task, condition) for condition in self.eval_conditions for task in self.eval_task_list()]
+    def eval_units(self, seed: int) -> list[tuple[str, str]]:
+        """(task, condition) of every cell of a row-seed: each evaluated task under ``train``, and
+        under the other conditions where ``seed`` is one of ``condition_seeds``."""
+        conditions = self.eval_conditions if self.condition_seeds == [] or seed in self.condition_seeds else ["train"]
+        return [(task, condition) for condition in conditions for task in self.eval_task_list()]
+
+    def episodes(self, condition: str) -> int:
+        """Eval episodes of a cell under ``condition``."""
+        return self.condition_episodes if condition != "train" and self.condition_episodes else self.eval_episodes
 
     def validate(self) -> None:
         """Refuse a config whose rows cannot make a table: named errors, before any work."""
@@ -175,6 +189,15 @@ class ExperimentConfig:
                 )
         if self.baseline not in names:
             raise ExperimentError(f"rows {names}: the baseline={self.baseline!r} is not one of them (--baseline)")
+        if unknown := [r for r in self.compare_to if r not in names or r == self.baseline]:
+            raise ExperimentError(f"compare_to {unknown}: each must be a row ({names}) other than the baseline")
+        if extra := [s for s in self.condition_seeds if s not in self.seeds]:
+            raise ExperimentError(f"condition_seeds {extra} are not among seeds {self.seeds}")
+        if self.condition_episodes < 0 or self.condition_episodes > self.eval_episodes:
+            raise ExperimentError(
+                f"condition_episodes={self.condition_episodes}: 0 (eval_episodes) or 1..{self.eval_episodes} (their eval seeds "
+                "are the first ones of the train column's, so a condition's cell pairs with the first episodes of its train cell)"
+            )
         if not self.task_list():
             raise ExperimentError("tasks is empty (--tasks=a-v3,b-v3)")
         if len(set(self.eval_task_list())) != len(self.eval_task_list()):
@@ -227,7 +250,8 @@ EVAL_PACKAGES = ("metaworld", "mujoco", "gymnasium")
 # Fields of ExperimentConfig that cannot change what a cell holds: where things are written, which
 # rows, seeds and evaluated tasks are run (a cell is of one row, seed and task, all in its path)
 # and which row the table compares with. Every other field, including any added later, is a cell setting.
-NOT_CELL_SETTINGS = ("out", "results", "rows", "seeds", "baseline", "eval_tasks", "eval_conditions")
+NOT_CELL_SETTINGS = ("out", "results", "rows", "seeds", "baseline", "compare_to", "eval_tasks", "eval_conditions",
+                     "condition_seeds", "condition_episodes")  # fmt: skip
 CELL_FIELDS = ("row", "seed", "task", "settings", "made_by", "made_on", "checkpoint", "successes", "heldout_episodes",
                "heldout_mse")  # fmt: skip
 
@@ -315,8 +339,8 @@ def _check_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, condition
             f"({fingerprint_diff(cell['settings'], settings)}); use another --results directory, "
             "or delete the cell files to rerun them."
         )
-    if len(cell["successes"]) != cfg.eval_episodes:
-        raise ExperimentError(f"cell file {path} holds {len(cell['successes'])} episodes, expected {cfg.eval_episodes}: delete it to run it again.")
+    if len(cell["successes"]) != cfg.episodes(condition):
+        raise ExperimentError(f"cell file {path} holds {len(cell['successes'])} episodes, expected {cfg.episodes(condition)}: delete it to run it again.")
     return cell
 
 
@@ -327,7 +351,7 @@ def _existing_cells(cfg: ExperimentConfig) -> dict[tuple[str, int, str, str], di
     cells, errors = {}, []
     for seed in cfg.seeds:
         for row in cfg.rows:
-            for task, condition in cfg.eval_units():
+            for task, condition in cfg.eval_units(seed):
                 path = cell_path(cfg.results, row.name, seed, task, condition)
                 if path.is_file():
                     try:
@@ -364,8 +388,7 @@ def _row_seed_is_done(cells: list[dict | None]) -> bool:
 def _refuse_other_origin(cfg: ExperimentConfig, cells: dict) -> None:
     """Before the runner adds to ``cells``: they must have been made by this code and packages, and
     each seed it still has work in on this machine (a finished table is left as it is)."""
-    units = cfg.eval_units()
-    todo = [s for s in cfg.seeds if not all(_row_seed_is_done([cells.get((r.name, s, *u)) for u in units]) for r in cfg.rows)]
+    todo = [s for s in cfg.seeds if not all(_row_seed_is_done([cells.get((r.name, s, *u)) for u in cfg.eval_units(s)]) for r in cfg.rows)]
     if not todo or not cells:
         return
     now_by, now_on = made_by(), made_on()["machine"]
@@ -400,11 +423,11 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
     file is written atomically once it returns, so a cell is either complete on disk or run again.
     """
     cfg.validate()
-    units = cfg.eval_units()
     existing = _existing_cells(cfg)
     _refuse_other_origin(cfg, existing)
     paths = []
     for seed in cfg.seeds:
+        units = cfg.eval_units(seed)
         for row in cfg.rows:
             cells = {u: existing.get((row.name, seed, *u)) for u in units}
             paths += [cell_path(cfg.results, row.name, seed, *u) for u in units]
@@ -420,9 +443,9 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
                           f"{trained.digest[:12]} (trained again since); evaluating it again", flush=True)  # fmt: skip
                 started = time.monotonic()
                 result = eval_fn(cfg, row, seed, task, trained, condition)
-                if len(result["successes"]) != cfg.eval_episodes:
+                if len(result["successes"]) != cfg.episodes(condition):
                     raise ExperimentError(f"cell {row.name}/seed{seed}/{task} under {condition}: {len(result['successes'])} "
-                                          f"episodes, expected {cfg.eval_episodes}")  # fmt: skip
+                                          f"episodes, expected {cfg.episodes(condition)}")  # fmt: skip
                 minutes = {"training": trained.training_minutes, "evaluation": (time.monotonic() - started) / 60}
                 cell = {"row": row.name, "seed": seed, "task": task, "condition": condition, "settings": cell_settings(cfg, row),
                         "made_by": made_by(), "made_on": made_on(), "checkpoint": trained.digest, "heldout_episodes": [],
@@ -598,7 +621,7 @@ def evaluate_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, trained
         heldout = {"heldout_episodes": task_held, "heldout_mse": [mse[e] for e in task_held]}
     name = f"{row_dir(row.name)}_seed{seed}_{task}" + ("" if condition == "train" else f"_{condition}")
     look = {**training_data_look(trained.path), **EVAL_CONDITIONS[condition]}
-    info = evaluate(trained.path, cfg.out.resolve() / "eval" / name, task, cfg.eval_episodes, seed=cfg.eval_seed,
+    info = evaluate(trained.path, cfg.out.resolve() / "eval" / name, task, cfg.episodes(condition), seed=cfg.eval_seed,
                     batch_size=cfg.eval_batch_size, look=look)  # fmt: skip
     return {"successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
             "heldout_episodes": [], "heldout_mse": [], **heldout}  # fmt: skip
@@ -606,14 +629,14 @@ def evaluate_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, trained
 
 # --------------------------------------------------------------------------------- the table
 def finished_seeds(cfg: ExperimentConfig) -> list[int]:
-    """The seeds whose cells are finished for every row, task and condition (the table compares rows on these)."""
-    return [s for s in cfg.seeds if all(cell_path(cfg.results, r.name, s, *u).is_file() for r in cfg.rows for u in cfg.eval_units())]
+    """The seeds whose cells are finished for every row and unit (the table compares rows on these)."""
+    return [s for s in cfg.seeds if all(cell_path(cfg.results, r.name, s, *u).is_file() for r in cfg.rows for u in cfg.eval_units(s))]
 
 
-def _load_cells(cfg: ExperimentConfig, seeds: list[int]) -> dict[str, list[list[dict]]]:
-    """row -> [seed][unit] -> its cell over ``seeds`` ({} without seeds), units in ``cfg.eval_units()``
-    order; every existing cell of the config is checked (``_check_cell``), and the cells of a
-    row-seed must come from one checkpoint."""
+def _load_cells(cfg: ExperimentConfig, seeds: list[int]) -> dict[str, list[dict[tuple[str, str], dict]]]:
+    """row -> [seed] -> {(task, condition): its cell} over ``seeds`` ({} without seeds); every
+    existing cell of the config is checked (``_check_cell``), and the cells of a row-seed must come
+    from one checkpoint."""
     existing = _existing_cells(cfg)
     if not seeds:
         return {}
@@ -621,62 +644,73 @@ def _load_cells(cfg: ExperimentConfig, seeds: list[int]) -> dict[str, list[list[
     for row in cfg.rows:
         table[row.name] = []
         for seed in seeds:
-            cells = [existing[row.name, seed, *u] for u in cfg.eval_units()]
-            if len({c["checkpoint"] for c in cells}) > 1:
+            cells = {u: existing[row.name, seed, *u] for u in cfg.eval_units(seed)}
+            if len(trainings := {c["checkpoint"] for c in cells.values()}) > 1:
                 raise ExperimentError(
-                    f"the cells of {row.name!r}/seed{seed} come from {len({c['checkpoint'] for c in cells})} different "
-                    f"trainings ({', '.join(sorted({c['checkpoint'][:12] for c in cells}))}): rerun arvrm-experiment, "
+                    f"the cells of {row.name!r}/seed{seed} come from {len(trainings)} different "
+                    f"trainings ({', '.join(sorted(t[:12] for t in trainings))}): rerun arvrm-experiment, "
                     "which evaluates the older ones again from the row-seed's checkpoint."
                 )
             table[row.name].append(cells)
     return table
 
 
+def _compare(cfg: ExperimentConfig, success: dict[str, list[list[list[float]]]], name: str) -> dict:
+    """A row's success and its paired differences to the baseline and the ``compare_to`` rows, over ``success``'s cells."""
+    entry = {"success": list(stats.bootstrap_mean(success[name]))}
+    if name != cfg.baseline:
+        entry["difference_to_baseline"] = list(stats.bootstrap_paired_difference(success[name], success[cfg.baseline]))
+    if others := [r for r in cfg.compare_to if r != name]:
+        entry["differences"] = {r: list(stats.bootstrap_paired_difference(success[name], success[r])) for r in others}
+    return entry
+
+
 def summarize(cfg: ExperimentConfig) -> dict:
     """table.md, table.json and success.png under ``cfg.results`` from the seeds finished for
     every row (``finished_seeds``; a run stopped part-way is summarised on those). Every cell is
-    checked as ``run_cells`` checks it: a table is never made from a cell of other settings."""
+    checked as ``run_cells`` checks it: a table is never made from a cell of other settings.
+    The training condition is summarised over the finished seeds, each other condition over those
+    of them it was evaluated at (``condition_seeds``)."""
     cfg.validate()
-    tasks, units = cfg.eval_task_list(), cfg.eval_units()
+    tasks = cfg.eval_task_list()
     seeds = finished_seeds(cfg)
     cells = _load_cells(cfg, seeds)
 
     def values(key: str, condition: str) -> dict[str, list[list[list[float]]]]:
-        """row -> [seed][task] -> the cell's ``key`` under ``condition``."""
-        at = [i for i, (_, c) in enumerate(units) if c == condition]
-        return {name: [[[float(v) for v in per_seed[i][key]] for i in at] for per_seed in rows] for name, rows in cells.items()}
+        """row -> [seed][task] -> the cell's ``key`` under ``condition``, over the seeds that have it."""
+        return {name: [[[float(v) for v in per_seed[t, condition][key]] for t in tasks] for per_seed in rows if (tasks[0], condition) in per_seed]
+                for name, rows in cells.items()}  # fmt: skip
 
     success, mse = values("successes", "train"), values("heldout_mse", "train")
     n_row = len(seeds) * len(tasks) * cfg.eval_episodes
-    base = success.get(cfg.baseline)
+    under = {c: values("successes", c) for c in cfg.eval_conditions[1:]}
     rows = {}
-    for name, row_cells in success.items():
-        mean, low, high = stats.bootstrap_mean(row_cells)
-        entry = {
-            "success": [mean, low, high],
+    for name in success:
+        entry = _compare(cfg, success, name)
+        entry.update({
             "cells": {_unit_key(s, *u): _cell_summary(cell["successes"]) for s, per_seed in zip(seeds, cells[name])
-                      for u, cell in zip(units, per_seed)},  # fmt: skip
+                      for u, cell in per_seed.items()},
             "heldout_mse": list(stats.bootstrap_mean(mse[name])) if name in mse and all(c for s in mse[name] for c in s) else None,
-            "made_on": sorted({c["made_on"]["machine"] for per_seed in cells[name] for c in per_seed}),
+            "made_on": sorted({c["made_on"]["machine"] for per_seed in cells[name] for c in per_seed.values()}),
             "minutes_per_row_seed": _row_seed_minutes(cells[name]),
-        }
-        if base is not None and name != cfg.baseline:
-            entry["difference_to_baseline"] = list(stats.bootstrap_paired_difference(row_cells, base))
-        if extra := cfg.eval_conditions[1:]:
-            entry["conditions"] = {}
-            for condition in extra:
-                under = values("successes", condition)
-                entry["conditions"][condition] = {"success": list(stats.bootstrap_mean(under[name]))}
-                if name != cfg.baseline:
-                    entry["conditions"][condition]["difference_to_baseline"] = list(
-                        stats.bootstrap_paired_difference(under[name], under[cfg.baseline]))
+        })  # fmt: skip
+        if under:
+            entry["conditions"] = {c: _compare(cfg, values_c, name) for c, values_c in under.items() if values_c[name]}
         rows[name] = entry
     detectable = stats.detectable_difference(rows[cfg.baseline]["success"][0], n_row) if cfg.baseline in rows else None
     result = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "finished_seeds": seeds, "episodes_per_row": n_row,
               "detectable_difference": detectable, "rows": rows}  # fmt: skip
+    if under:
+        result["conditions"] = {}
+        for condition in under:
+            at = [s for s in seeds if (tasks[0], condition) in cfg.eval_units(s)]
+            n = len(at) * len(tasks) * cfg.episodes(condition)
+            base = rows.get(cfg.baseline, {}).get("conditions", {}).get(condition)
+            result["conditions"][condition] = {"seeds": at, "episodes_per_row": n,
+                                               "detectable_difference": stats.detectable_difference(base["success"][0], n) if base else None}  # fmt: skip
     cfg.results.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(cfg.results / "table.json", (json.dumps(result, indent=1) + "\n").encode())
-    atomic_write_bytes(cfg.results / "table.md", _markdown(cfg, tasks, units, result).encode())
+    atomic_write_bytes(cfg.results / "table.md", _markdown(cfg, tasks, result).encode())
     if rows:
         _plot(rows, cfg.results / "success.png", f"{n_row} eval episodes per row, training seeds {seeds} of {cfg.seeds}")
     return result
@@ -688,9 +722,10 @@ def _cell_summary(successes: list[bool]) -> list[float]:
     return [k, len(successes), *stats.wilson(int(k), len(successes))]
 
 
-def _row_seed_minutes(per_seed: list[list[dict]]) -> dict[str, float | None]:
+def _row_seed_minutes(per_seed: list[dict[tuple[str, str], dict]]) -> dict[str, float | None]:
     """Median over a row's seeds of its training minutes and of its evaluation minutes (summed over
     the tasks); None where no seed recorded them (cells made before cells recorded minutes)."""
+    per_seed = [list(cells.values()) for cells in per_seed]
     training = [cells[0]["minutes"]["training"] for cells in per_seed if "minutes" in cells[0]]
     evaluation = [sum(c["minutes"]["evaluation"] for c in cells) for cells in per_seed if all("minutes" in c for c in cells)]
     training = [m for m in training if m is not None]
@@ -712,8 +747,21 @@ def _unit_key(seed: int, task: str, condition: str) -> str:
     return f"seed{seed}/{task}" + ("" if condition == "train" else f"/{condition}")
 
 
-def _markdown(cfg: ExperimentConfig, tasks: list[str], units: list[tuple[str, str]], result: dict) -> str:
-    extra = cfg.eval_conditions[1:]
+def _differences_text(cfg: ExperimentConfig, entry: dict) -> str:
+    """The cells ``| difference to baseline | difference to each compare_to row |`` of one row."""
+    return "".join(f" {_difference_text(d)} |" for d in [entry.get("difference_to_baseline"), *(entry.get("differences", {}).get(r) for r in cfg.compare_to)])
+
+
+def _detectable_text(detectable: float | None, episodes: int) -> str:
+    if detectable is None:
+        return "Smallest detectable difference: the baseline row is not finished."
+    return (f"Smallest detectable difference: {100 * detectable:.1f} points (two-sided two-proportion z-test, alpha 0.05, "
+            f"80% power, {episodes} episodes per row, around the baseline's rate; it treats episodes "
+            "as independent, so with seed-to-seed variation the true figure is larger).")  # fmt: skip
+
+
+def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
+    compared = "".join(f" difference to {r}, 95% CI |" for r in [cfg.baseline, *cfg.compare_to])
     lines = [
         f"# {cfg.results.name}: few-shot Meta-World",
         "",
@@ -725,44 +773,48 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], units: list[tuple[str, st
         f"episodes per task per seed (eval seeds {cfg.eval_seed}+, the same for every row): "
         f"{result['episodes_per_row']} episodes per row.",
         "",
-        "| row | success, 95% CI | difference to " + cfg.baseline + ", 95% CI | "
-        + "".join(f"{c.replace('_', ' ')}: success | {c.replace('_', ' ')}: difference | " for c in extra)
-        + "held-out action MSE, 95% CI | training, min per row-seed | evaluation, min per row-seed |",
-        "|---|---:|---:|" + "---:|---:|" * len(extra) + "---:|---:|---:|",
+        f"| row | success, 95% CI |{compared} held-out action MSE, 95% CI | training, min per row-seed | evaluation, min per row-seed |",
+        "|---|---:|" + "---:|" * (1 + len(cfg.compare_to)) + "---:|---:|---:|",
     ]
     minutes = lambda value: "-" if value is None else f"{value:.1f}"  # noqa: E731
     for name, r in result["rows"].items():
-        under = "".join(f"{_pc(r['conditions'][c]['success'])} | {_difference_text(r['conditions'][c].get('difference_to_baseline'))} | "
-                        for c in extra)  # fmt: skip
         mse = r["heldout_mse"]
         mse_text = f"{mse[0]:.4f} [{mse[1]:.4f}, {mse[2]:.4f}]" if mse else "-"
         cost = r["minutes_per_row_seed"]
-        lines.append(f"| {name} | {_pc(r['success'])} | {_difference_text(r.get('difference_to_baseline'))} | {under}"
-                     f"{mse_text} | {minutes(cost['training'])} | {minutes(cost['evaluation'])} |")  # fmt: skip
-    detectable = result["detectable_difference"]
+        lines.append(f"| {name} | {_pc(r['success'])} |{_differences_text(cfg, r)} {mse_text} | {minutes(cost['training'])} | "
+                     f"{minutes(cost['evaluation'])} |")  # fmt: skip
     lines += [
         "",
         "Success CI: bootstrap over training seeds and, within each (seed, task) cell, its episodes (2000 draws); "
         "the difference resamples both rows together (paired by seed and eval seed). Held-out MSE: the same "
         "bootstrap over seeds and held-out episodes. Minutes: wall clock, median over the seeds, the training of the "
         "row's own checkpoint (not the data and stage 1 its seed shares) and the evaluation of all its tasks; '-' where "
-        "the cells did not record them."
-        + (" Columns by evaluation condition (`eval_conditions`): the same rows, seeds, tasks and eval seeds, evaluated "
-           "with " + " and ".join(f"{c} (--env." + ", --env.".join(f"{k}={v}" for k, v in EVAL_CONDITIONS[c].items()) + ")"
-                                  for c in extra)
-           + "; each difference is paired within its condition. Held-out MSE is of the training condition." if extra else ""),
-        (f"Smallest detectable difference: {100 * detectable:.1f} points (two-sided two-proportion z-test, alpha 0.05, "
-         f"80% power, {result['episodes_per_row']} episodes per row, around the baseline's rate; it treats episodes "
-         "as independent, so with seed-to-seed variation the true figure is larger)." if detectable is not None
-         else "Smallest detectable difference: the baseline row is not finished."),
+        "the cells did not record them.",
+        _detectable_text(result["detectable_difference"], result["episodes_per_row"]),
+    ]
+    for condition, about in result.get("conditions", {}).items():
+        flags = ", ".join(f"--env.{k}={v}" for k, v in EVAL_CONDITIONS[condition].items())
+        lines += [
+            "", f"## {condition.replace('_', ' ')} (`{flags}`)", "",
+            f"The same checkpoints and tasks evaluated with `{flags}` at training seeds {about['seeds']}, "
+            f"{cfg.episodes(condition)} episodes per task per seed (eval seeds {cfg.eval_seed}+): "
+            f"{about['episodes_per_row']} episodes per row; the differences are paired within this condition.", "",
+            f"| row | success, 95% CI |{compared}", "|---|---:|" + "---:|" * (1 + len(cfg.compare_to)),
+        ]  # fmt: skip
+        for name, r in result["rows"].items():
+            if entry := r.get("conditions", {}).get(condition):
+                lines.append(f"| {name} | {_pc(entry['success'])} |{_differences_text(cfg, entry)}")
+        lines += ["", _detectable_text(about["detectable_difference"], about["episodes_per_row"])]
+    columns = [(s, *u) for s in result["finished_seeds"] for u in cfg.eval_units(s)]
+    lines += [
         "",
         "Per cell (successes / episodes, Wilson 95% CI):",
         "",
-        "| row | " + " | ".join(_unit_key(s, *u) for s in result["finished_seeds"] for u in units) + " |",
-        "|---|" + "---:|" * (len(result["finished_seeds"]) * len(units)),
+        "| row | " + " | ".join(_unit_key(*c) for c in columns) + " |",
+        "|---|" + "---:|" * len(columns),
     ]
     for name, r in result["rows"].items():
-        cells = [r["cells"][_unit_key(s, *u)] for s in result["finished_seeds"] for u in units]
+        cells = [r["cells"][_unit_key(*c)] for c in columns]
         lines.append(f"| {name} | " + " | ".join(f"{int(k)}/{n} [{100 * lo:.0f}, {100 * hi:.0f}]" for k, n, lo, hi in cells) + " |")
     machines = {name: r["made_on"] for name, r in result["rows"].items()}
     if machines:
