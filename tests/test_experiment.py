@@ -625,6 +625,26 @@ def test_conditions_at_fewer_seeds_and_episodes_and_a_second_comparison_row(tmp_
         summarize(dataclasses.replace(cfg, condition_episodes=1))
 
 
+def test_a_condition_added_part_way_leaves_the_training_columns_seeds_as_they_were(tmp_path):
+    """A finished train-only table, then a run with an unseen condition stopped after its first
+    seed: the train column stays over all three seeds, the new section stands on the one seed it has."""
+    cfg = dataclasses.replace(_cfg(tmp_path), seeds=[0, 1, 2])
+    run_cells(cfg, fake_train, fake_eval)
+    before = summarize(cfg)
+    wider = dataclasses.replace(cfg, eval_conditions=["train", "unseen_scene"])
+    run_cells(dataclasses.replace(wider, seeds=[0]), fake_train, fake_eval)  # stopped after seed 0
+    table = summarize(wider)
+    assert table["finished_seeds"] == [0, 1, 2] and table["episodes_per_row"] == before["episodes_per_row"] == 24
+    assert table["rows"]["full AR-VRM"]["success"] == before["rows"]["full AR-VRM"]["success"]
+    assert table["conditions"]["unseen_scene"]["seeds"] == [0]
+    text = (cfg.results / "table.md").read_text()
+    assert "seed0/a-v3/unseen_scene" in text and "seed1/a-v3/unseen_scene" not in text
+    # No seed of the condition finished yet: the section says so, with no empty table.
+    shutil.rmtree(cfg.results / "cells" / "full_AR-VRM" / "seed0" / "unseen_scene")
+    assert summarize(wider)["conditions"]["unseen_scene"]["seeds"] == []
+    assert "Not finished for every row at any finished training seed yet." in (cfg.results / "table.md").read_text()
+
+
 def test_a_cell_copied_under_another_condition_is_refused(tmp_path):
     cfg = dataclasses.replace(_cfg(tmp_path), eval_conditions=["train", "unseen_scene"])
     run_cells(cfg, fake_train, fake_eval)

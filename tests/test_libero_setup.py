@@ -93,13 +93,35 @@ def test_another_installs_config_is_named_and_replaced_only_with_force(machine, 
     config_file().write_text("- not\n- a mapping\n")
     with pytest.raises(LiberoSetupError, match=r"config.yaml holds list, not hf-libero's mapping"):
         check_libero()
+    set_up(force=True)  # an unreadable config is replaced as well
+    assert check_libero() == package
+
+
+def test_hf_libero_s_own_reading_of_its_paths(machine, monkeypatch, tmp_path):
+    """hf-libero does not expand '~' in LIBERO_CONFIG_PATH, takes an assets folder beside its package
+    whatever it holds, and follows a broken link no further: each is named, not set up wrongly."""
+    site, _ = machine
+    package = _install(site)
+    monkeypatch.setenv("LIBERO_CONFIG_PATH", "~/libero-config")
+    with pytest.raises(LiberoSetupError, match=r"LIBERO_CONFIG_PATH=~/libero-config: hf-libero does not expand '~'"):
+        set_up()
+    assert not cache_assets_dir().parent.exists()  # refused before it changed anything
+    monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path / "cfg"))
+    cache_assets_dir().parent.mkdir(parents=True)
+    cache_assets_dir().symlink_to(tmp_path / "gone")
+    with pytest.raises(LiberoSetupError, match=rf"is a link to {tmp_path / 'gone'}, not a link to"):
+        set_up()
+    set_up(force=True)
+    (package / "assets" / "scenes").mkdir(parents=True)  # beside the package: hf-libero's first choice
+    with pytest.raises(LiberoSetupError, match=r"takes its assets from .*libero/assets, which lacks articulated_objects"):
+        check_libero()
 
 
 def test_a_cache_folder_of_its_own_is_never_deleted(machine):
     site, _ = machine
     _install(site)
     (cache_assets_dir() / "scenes").mkdir(parents=True)  # a partial download of hf-libero's
-    with pytest.raises(LiberoSetupError, match=r"exists and is not a link .* --force"):
+    with pytest.raises(LiberoSetupError, match=r"is a folder \(a download of hf-libero's\?\), not a link to .*--force=true"):
         set_up()
     with pytest.raises(LiberoSetupError, match=r"is a folder: move it away or delete it"):
         set_up(force=True)

@@ -628,23 +628,25 @@ def evaluate_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, trained
 
 
 # --------------------------------------------------------------------------------- the table
-def finished_seeds(cfg: ExperimentConfig) -> list[int]:
-    """The seeds whose cells are finished for every row and unit (the table compares rows on these)."""
-    return [s for s in cfg.seeds if all(cell_path(cfg.results, r.name, s, *u).is_file() for r in cfg.rows for u in cfg.eval_units(s))]
+def finished_seeds(cfg: ExperimentConfig, condition: str = "train") -> list[int]:
+    """The seeds whose cells under ``condition`` are finished for every row and task (the table
+    compares rows on these: a condition added later, part-way, leaves the others' seeds as they were)."""
+    tasks = cfg.eval_task_list()
+    return [s for s in cfg.seeds if (tasks[0], condition) in cfg.eval_units(s)
+            and all(cell_path(cfg.results, r.name, s, t, condition).is_file() for r in cfg.rows for t in tasks)]  # fmt: skip
 
 
-def _load_cells(cfg: ExperimentConfig, seeds: list[int]) -> dict[str, list[dict[tuple[str, str], dict]]]:
-    """row -> [seed] -> {(task, condition): its cell} over ``seeds`` ({} without seeds); every
+def _load_cells(cfg: ExperimentConfig, seeds: dict[str, list[int]]) -> dict[str, list[dict[tuple[str, str], dict]]]:
+    """row -> [seed] -> {(task, condition): its cell} over the training condition's seeds
+    (``seeds["train"]``) and, at each, the conditions finished there (``seeds[condition]``); every
     existing cell of the config is checked (``_check_cell``), and the cells of a row-seed must come
     from one checkpoint."""
     existing = _existing_cells(cfg)
-    if not seeds:
-        return {}
     table = {}
-    for row in cfg.rows:
+    for row in cfg.rows if seeds["train"] else ():
         table[row.name] = []
-        for seed in seeds:
-            cells = {u: existing[row.name, seed, *u] for u in cfg.eval_units(seed)}
+        for seed in seeds["train"]:
+            cells = {(t, c): existing[row.name, seed, t, c] for t, c in cfg.eval_units(seed) if seed in seeds[c]}
             if len(trainings := {c["checkpoint"] for c in cells.values()}) > 1:
                 raise ExperimentError(
                     f"the cells of {row.name!r}/seed{seed} come from {len(trainings)} different "
@@ -674,7 +676,8 @@ def summarize(cfg: ExperimentConfig) -> dict:
     cfg.validate()
     tasks = cfg.eval_task_list()
     seeds = finished_seeds(cfg)
-    cells = _load_cells(cfg, seeds)
+    at = {c: [s for s in finished_seeds(cfg, c) if s in seeds] for c in cfg.eval_conditions}
+    cells = _load_cells(cfg, at)
 
     def values(key: str, condition: str) -> dict[str, list[list[list[float]]]]:
         """row -> [seed][task] -> the cell's ``key`` under ``condition``, over the seeds that have it."""
@@ -703,10 +706,9 @@ def summarize(cfg: ExperimentConfig) -> dict:
     if under:
         result["conditions"] = {}
         for condition in under:
-            at = [s for s in seeds if (tasks[0], condition) in cfg.eval_units(s)]
-            n = len(at) * len(tasks) * cfg.episodes(condition)
+            n = len(at[condition]) * len(tasks) * cfg.episodes(condition)
             base = rows.get(cfg.baseline, {}).get("conditions", {}).get(condition)
-            result["conditions"][condition] = {"seeds": at, "episodes_per_row": n,
+            result["conditions"][condition] = {"seeds": at[condition], "episodes_per_row": n,
                                                "detectable_difference": stats.detectable_difference(base["success"][0], n) if base else None}  # fmt: skip
     cfg.results.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(cfg.results / "table.json", (json.dumps(result, indent=1) + "\n").encode())
@@ -794,6 +796,9 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
     ]
     for condition, about in result.get("conditions", {}).items():
         flags = ", ".join(f"--env.{k}={v}" for k, v in EVAL_CONDITIONS[condition].items())
+        if not about["seeds"]:
+            lines += ["", f"## {condition.replace('_', ' ')} (`{flags}`)", "", "Not finished for every row at any finished training seed yet."]
+            continue
         lines += [
             "", f"## {condition.replace('_', ' ')} (`{flags}`)", "",
             f"The same checkpoints and tasks evaluated with `{flags}` at training seeds {about['seeds']}, "
@@ -805,7 +810,8 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
             if entry := r.get("conditions", {}).get(condition):
                 lines.append(f"| {name} | {_pc(entry['success'])} |{_differences_text(cfg, entry)}")
         lines += ["", _detectable_text(about["detectable_difference"], about["episodes_per_row"])]
-    columns = [(s, *u) for s in result["finished_seeds"] for u in cfg.eval_units(s)]
+    summarised = next(iter(result["rows"].values()))["cells"] if result["rows"] else {}
+    columns = [(s, *u) for s in result["finished_seeds"] for u in cfg.eval_units(s) if _unit_key(s, *u) in summarised]
     lines += [
         "",
         "Per cell (successes / episodes, Wilson 95% CI):",

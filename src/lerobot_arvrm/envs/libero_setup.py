@@ -58,8 +58,15 @@ class LiberoSetupError(RuntimeError):
 
 
 def config_file() -> Path:
-    """hf-libero's config: ``$LIBERO_CONFIG_PATH/config.yaml``, ``~/.libero/config.yaml`` by default."""
-    return Path(os.environ.get("LIBERO_CONFIG_PATH", "~/.libero")).expanduser() / "config.yaml"
+    """hf-libero's config: ``$LIBERO_CONFIG_PATH/config.yaml``, ``~/.libero/config.yaml`` by default,
+    read as hf-libero reads it (it expands ``~`` in its default only, so one in the variable is refused)."""
+    folder = os.environ.get("LIBERO_CONFIG_PATH")
+    if folder is not None and folder.startswith("~"):
+        raise LiberoSetupError(
+            f"LIBERO_CONFIG_PATH={folder}: hf-libero does not expand '~' there (it would read ./{folder}/config.yaml "
+            "under the current folder): set it to an absolute path"
+        )
+    return Path(folder if folder is not None else os.path.expanduser("~/.libero")) / "config.yaml"
 
 
 def cache_assets_dir() -> Path:
@@ -149,15 +156,21 @@ def check_libero() -> Path:
     """hf-libero's package folder, once its extra, assets and config are right; else a ``LiberoSetupError``."""
     package = _package_dir()
     wheel_assets = _wheel_assets_dir()
-    cache = cache_assets_dir()
-    if not (package / "assets").is_dir() and not all((cache / f).is_dir() for f in OBJECT_FOLDERS):
+    cache, local = cache_assets_dir(), package / "assets"
+    if os.path.exists(local):  # hf-libero takes this folder whatever it holds
+        if lacking := [f for f in OBJECT_FOLDERS if not (local / f).is_dir()]:
+            raise LiberoSetupError(
+                f"hf-libero takes its assets from {local}, which lacks {', '.join(lacking)}: remove that folder (the "
+                f"installed assets are in {wheel_assets}) and run `{SETUP}`."
+            )
+    elif not all((cache / f).is_dir() for f in OBJECT_FOLDERS):
         raise LiberoSetupError(
-            f"hf-libero would download its assets from a hub (offline: fail), since neither {package / 'assets'} nor "
+            f"hf-libero would download its assets from a hub (offline: fail), since neither {local} nor "
             f"{cache} holds them; the installed ones are in {wheel_assets}. Run `{SETUP}` (it links {cache} to them)."
         )
     if problem := _config_problem(config_file(), package):
         raise LiberoSetupError(
-            f"hf-libero's config is not this install's: {problem}. Run `{SETUP}` (`--force` to replace a foreign one), "
+            f"hf-libero's config is not this install's: {problem}. Run `{SETUP}` (`--force=true` to replace a foreign one), "
             "or point LIBERO_CONFIG_PATH at a folder of its own."
         )
     return package
@@ -171,16 +184,17 @@ def set_up(force: bool = False) -> list[str]:
     """
     import yaml
 
-    package, wheel_assets = _package_dir(), _wheel_assets_dir()
+    package, wheel_assets, path = _package_dir(), _wheel_assets_dir(), config_file()  # every refusal before any change
     done = []
     cache = cache_assets_dir()
     if cache.is_symlink() and cache.resolve() == wheel_assets.resolve():
         pass
     elif cache.exists() or cache.is_symlink():
+        what = f"a link to {os.readlink(cache)}" if cache.is_symlink() else "a folder (a download of hf-libero's?)"
         if not force:
             raise LiberoSetupError(
-                f"{cache} exists and is not a link to {wheel_assets} (a download of hf-libero's, or another install's): "
-                f"rerun with `{SETUP} --force` to replace it by the link, or delete it."
+                f"{cache} is {what}, not a link to {wheel_assets}: rerun with `{SETUP} --force=true` to replace a link, "
+                "or move a folder away."
             )
         if cache.is_dir() and not cache.is_symlink():
             raise LiberoSetupError(f"{cache} is a folder: move it away or delete it (its files are not this tool's to delete), then rerun `{SETUP}`")
@@ -189,10 +203,15 @@ def set_up(force: bool = False) -> list[str]:
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.symlink_to(wheel_assets, target_is_directory=True)
         done.append(f"linked {cache} -> {wheel_assets}")
-    path = config_file()
-    if problem := _config_problem(path, package):
+    try:
+        problem = _config_problem(path, package)
+    except LiberoSetupError as unreadable:
+        if not force:
+            raise
+        problem = str(unreadable)
+    if problem:
         if path.is_file() and not force:
-            raise LiberoSetupError(f"{problem}: rerun with `{SETUP} --force` to write this install's config in its place")
+            raise LiberoSetupError(f"{problem}: rerun with `{SETUP} --force=true` to write this install's config in its place")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         tmp.write_text(yaml.safe_dump(expected_config(package)))

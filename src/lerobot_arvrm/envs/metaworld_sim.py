@@ -28,12 +28,13 @@ Three additions for evaluation, all off by default (Meta-World's 500 steps, ``in
 * ``scene="unseen"`` renders the task in a look that training never saw (the "unseen scene"
   evaluation, the paper's ABC -> D in spirit): another table top (the floor's tile texture, tinted
   blue, in place of the wood), other colours for the floor and the table's rim, warmer lights
-  shining from another direction, and four distractor objects at the table's edges
+  shining straight down (Meta-World's come in at an angle; at an angle the tiles' shadows
+  speckle), and four distractor objects on the table, clear of every MT10 task
   (:data:`UNSEEN_SCENE`). Every change is to what MuJoCo draws, never to what it simulates: the
   materials and lights are rendering-only fields of the model, and the distractors are extra
   geoms of the rendered scene (MuJoCo's ``mjvScene``), not bodies of the model, so they have no
   mass and no contacts, and leave the state, the reward and the success check as they are. The
-  arm can pass through one; they sit where the ladder's tasks do not reach.
+  arm can pass through one; none stands where an MT10 task's objects, fixtures or expert paths come.
 
 The class is created on first access (PEP 562 module ``__getattr__``) because defining it requires
 importing ``lerobot.envs.metaworld``, which imports ``metaworld``/``mujoco``; this keeps every module
@@ -56,21 +57,24 @@ SCENES = ("train", "unseen")
 #: it, and for ``table_wood`` the texture it takes instead of its own (``texture``, with its
 #: ``texrepeat``); a material marked ``where_present`` is changed in the tasks whose model has it,
 #: every other one must exist. ``lights``: every light's diffuse and ambient colour, and the direction each one
-#: shines from (the lights stay where they are). ``distractors``: rendered-only geoms (MuJoCo geom
-#: type name, half-sizes in metres, position in the world frame, RGBA) at the table's edges, which
-#: none of the ladder's tasks reaches.
+#: shines in, straight down (the lights stay where they are; lit at a slant, the tile texture's
+#: shadows speckle when shadows are on). ``distractors``: rendered-only geoms (MuJoCo geom
+#: type name, half-sizes in metres, the (x, y) of their centre in the world frame, RGBA), standing
+#: on the table top there (5 cm higher in hand-insert and sweep-into), clear of every MT10 task's
+#: objects and fixtures (3 cm or more at 25 eval seeds) and expert paths (5 cm or more):
+#: ``tests/test_unseen_scene.py``.
 UNSEEN_SCENE = {
     "materials": {
         "table_wood": {"rgba": (0.4, 0.55, 0.95, 1.0), "texture": "T_floor", "texrepeat": (6.0, 6.0)},
         "basic_floor": {"rgba": (0.35, 0.55, 0.35, 1.0)},
         "wall_metal": {"rgba": (0.95, 0.62, 0.42, 1.0), "where_present": True},  # the rim: hand-insert's and sweep-into's tables have none
     },
-    "lights": {"diffuse": (0.46, 0.38, 0.28), "ambient": (0.08, 0.07, 0.06), "dir": (0.35, -0.25, -1.0)},
+    "lights": {"diffuse": (0.46, 0.38, 0.28), "ambient": (0.08, 0.07, 0.06), "dir": (0.0, 0.0, -1.0)},
     "distractors": (
-        {"type": "cylinder", "size": (0.035, 0.035, 0.05), "pos": (-0.45, 0.45, 0.05), "rgba": (0.15, 0.35, 0.85, 1.0)},
-        {"type": "box", "size": (0.05, 0.04, 0.03), "pos": (0.45, 0.40, 0.03), "rgba": (0.95, 0.8, 0.1, 1.0)},
-        {"type": "sphere", "size": (0.035, 0.035, 0.035), "pos": (-0.3, 0.95, 0.035), "rgba": (0.95, 0.45, 0.1, 1.0)},
-        {"type": "box", "size": (0.06, 0.06, 0.02), "pos": (0.2, 0.3, 0.02), "rgba": (0.8, 0.3, 0.8, 1.0)},
+        {"type": "cylinder", "size": (0.035, 0.035, 0.05), "xy": (-0.6, 0.7), "rgba": (0.15, 0.35, 0.85, 1.0)},
+        {"type": "box", "size": (0.05, 0.04, 0.03), "xy": (0.35, 0.3), "rgba": (0.95, 0.8, 0.1, 1.0)},
+        {"type": "sphere", "size": (0.035, 0.035, 0.035), "xy": (0.2, 0.25), "rgba": (0.95, 0.45, 0.1, 1.0)},
+        {"type": "box", "size": (0.06, 0.06, 0.02), "xy": (0.4, 0.45), "rgba": (0.8, 0.3, 0.8, 1.0)},
     ),
 }
 
@@ -115,17 +119,32 @@ def _build_class():
         model.light_ambient[:] = lights["ambient"]
         model.light_dir[:] = np.asarray(lights["dir"]) / np.linalg.norm(lights["dir"])
 
-    def draw_distractors(viewer) -> None:
-        """Every render of ``viewer`` adds :data:`UNSEEN_SCENE`'s distractors to the scene it draws.
+    def table_top(model, data, xy) -> float:
+        """The height of the table top (the geoms of material ``table_wood``) above ``xy``."""
+        material = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "table_wood")
+        tops = []
+        for g in np.flatnonzero(model.geom_matid == material):
+            rotation = data.geom_xmat[g].reshape(3, 3)
+            centre = data.geom_xpos[g] + rotation @ model.geom_aabb[g][:3]
+            half = np.abs(rotation) @ model.geom_aabb[g][3:]
+            if np.all(np.abs(np.asarray(xy) - centre[:2]) <= half[:2]):
+                tops.append(centre[2] + half[2])
+        if not tops:
+            raise RuntimeError(f"scene='unseen': no table top under the distractor at {xy} in this Meta-World model")
+        return float(max(tops))
+
+    def draw_distractors(viewer, model, data) -> None:
+        """Every render of ``viewer`` adds :data:`UNSEEN_SCENE`'s distractors, standing on the table.
 
         Gymnasium's viewer rebuilds its ``mjvScene`` from the model on each render, then adds the
         markers queued with ``add_marker`` and forgets them, so they are queued before each render.
         """
-        markers = [
-            {"type": getattr(mujoco.mjtGeom, f"mjGEOM_{d['type'].upper()}"), "size": np.asarray(d["size"], float),
-             "pos": np.asarray(d["pos"], float), "rgba": np.asarray(d["rgba"], np.float32)}
-            for d in UNSEEN_SCENE["distractors"]
-        ]  # fmt: skip
+        markers = []
+        for d in UNSEEN_SCENE["distractors"]:
+            size = np.asarray(d["size"], float)
+            pos = np.array([*d["xy"], table_top(model, data, d["xy"]) + size[2]])
+            markers.append({"type": getattr(mujoco.mjtGeom, f"mjGEOM_{d['type'].upper()}"), "size": size, "pos": pos,
+                            "rgba": np.asarray(d["rgba"], np.float32)})  # fmt: skip
         render = viewer.render
 
         def render_with_distractors(*args, **kwargs):
@@ -233,7 +252,6 @@ def _build_class():
             env.reset()
             env._freeze_rand_vec = False  # otherwise no randomization
             env.seeded_rand_vec = True  # use seeded RNG so reset(seed=X) controls object positions
-            self._env = env
             w, h = int(self.observation_width), int(self.observation_height)
             model = env.model
             # Read by MjrContext when the offscreen viewer is created (below). The offscreen
@@ -254,7 +272,9 @@ def _build_class():
             viewer = renderer._get_viewer(env.render_mode)  # the mode the inner env renders in
             viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.reflections)
             if self.scene == "unseen":
-                draw_distractors(viewer)
+                draw_distractors(viewer, model, env.data)
+            # Last: an env whose set-up failed (a scene its model cannot take) fails again on the next call.
+            self._env = env
 
         def _format_raw_obs(self, raw_obs):
             self.last_raw_obs = np.array(raw_obs, dtype=np.float64, copy=True)
