@@ -36,7 +36,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=30
 
 # LIBERO (LeRobot's --env.type=libero) in an environment of its own: hf-libero needs mujoco < 3.4,
 # Meta-World's extra pins 3.8.1. Then links hf-libero's asset cache to the asset wheels and writes

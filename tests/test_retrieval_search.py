@@ -553,3 +553,70 @@ def test_exact_scan_is_bf16_where_the_cpu_has_bf16_matmuls(monkeypatch):
         monkeypatch.setattr(text_index_module, "bf16_is_fast", lambda device, has=has_bf16: has)
         index = HumanWindowIndex(**inputs, window=3, backend="exact")
         assert index._texts.matrix.dtype == (torch.bfloat16 if has_bf16 else torch.float32)
+
+
+# ---------------------------------------------------------------------- stage 1's cache
+def task_batches(inputs: dict, tasks: int, batches: int, batch: int, window: int, seed: int):
+    """Robot batches whose instructions repeat, as a robot dataset's do: ``tasks`` texts, new windows each batch."""
+    instructions = random_queries(seed, tasks, window, inputs["text_embeddings"])[0]
+    g = torch.Generator().manual_seed(seed + 1)
+    for b in range(batches):
+        text = instructions[torch.randint(0, tasks, (batch,), generator=g)]
+        _, visual, valid = random_queries(seed + 2 + b, batch, window)
+        yield text, visual, valid
+
+
+@pytest.mark.parametrize("backend", ["exact", "bf16", "faiss"])
+@pytest.mark.parametrize("margin", [None, 0.05])
+def test_the_shortlist_cache_returns_what_an_uncached_search_returns(backend, margin, monkeypatch):
+    monkeypatch.setattr(text_index_module, "bf16_is_fast", lambda device: backend == "bf16")
+    inputs = random_corpus(seed=21, texts=160, episodes=300, clusters=4)
+    settings = dict(window=4, shortlist=25, backend="faiss" if backend == "faiss" else "exact", nlist=4, nprobe=1,
+                    language_margin=margin)  # fmt: skip
+    cached = HumanWindowIndex(**inputs, **settings)
+    uncached = HumanWindowIndex(**inputs, **settings, shortlist_cache=0)
+    for queries in task_batches(inputs, tasks=3, batches=4, batch=6, window=4, seed=22):
+        for got, want in zip(cached.search(*queries, k=3), uncached.search(*queries, k=3), strict=True):
+            assert torch.equal(got, want)
+    assert len(cached.shortlist_cache) == 3 and len(uncached.shortlist_cache) == 0
+
+
+def test_a_cached_instruction_is_not_searched_again_and_a_new_one_is(monkeypatch):
+    inputs = random_corpus(seed=23, texts=80, episodes=150)
+    index = HumanWindowIndex(**inputs, window=3, shortlist=20, backend="exact")
+    seen, unseen = (next(task_batches(inputs, tasks=2, batches=1, batch=5, window=3, seed=s)) for s in (24, 25))
+    index.search(*seen, k=2)
+    searched = []
+    original = index._texts.candidates
+    monkeypatch.setattr(index._texts, "candidates", lambda q, *a: searched.append(len(q)) or original(q, *a))
+    index.search(*seen, k=2)
+    assert searched == []  # every instruction of the batch was cached
+    index.search(*unseen, k=2)
+    assert searched and searched[0] == len(torch.unique(unseen[0], dim=0))  # each new instruction once
+
+
+def test_the_shortlist_cache_keeps_at_most_its_capacity_and_the_latest_texts():
+    inputs = random_corpus(seed=26, texts=80, episodes=150)
+    index = HumanWindowIndex(**inputs, window=3, shortlist=20, backend="exact", shortlist_cache=2)
+    text, visual, valid = random_queries(seed=27, batch=5, window=3, text_embeddings=inputs["text_embeddings"])
+    for i in range(5):
+        index.search(text[i : i + 1], visual[i : i + 1], valid[i : i + 1], k=2)
+    assert len(index.shortlist_cache) == 2
+    hits = index.shortlist_cache.hits
+    index.search(text[3:5], visual[3:5], valid[3:5], k=2)
+    assert index.shortlist_cache.hits == hits + 2
+
+
+@pytest.mark.parametrize("change", [{"nprobe": 4}, {"language_margin": 0.0}, {"shortlist": 200}])
+def test_a_changed_setting_is_not_answered_from_the_cache(change):
+    inputs = random_corpus(seed=28, texts=160, episodes=300)
+    settings = dict(window=4, shortlist=25, backend="faiss", nlist=4, nprobe=1)
+    index = HumanWindowIndex(**inputs, **settings)
+    queries = random_queries(seed=29, batch=6, window=4, text_embeddings=inputs["text_embeddings"])
+    before = index.search(*queries, k=3)
+    for name, value in change.items():
+        setattr(index, name, value)
+    fresh = HumanWindowIndex(**inputs, **{**settings, **change}, shortlist_cache=0)
+    after, want = index.search(*queries, k=3), fresh.search(*queries, k=3)
+    assert all(torch.equal(g, w) for g, w in zip(after, want, strict=True))
+    assert not all(torch.equal(g, w) for g, w in zip(before, want, strict=True))  # the change mattered here

@@ -22,6 +22,9 @@ Ego4D's scale (8M frames):
    ``shortlist`` units, then), and texts past it only as far as k windows need: the narration
    of the opposite action ("close the drawer" for "open a drawer") scores close to the right
    one, and without the margin the visual term alone decides between their windows.
+   Stage 1 depends on the query's text alone, and a robot dataset has few instructions, so each
+   index keeps the shortlists of the last ``SHORTLIST_CACHE_TEXTS`` distinct query texts
+   (:class:`ShortlistCache`): in training, stage 1 runs once per instruction, not per sample.
 2. Re-rank the shortlisted units by the full score, vectorised per query: the distinct frames of
    all its candidate windows are gathered once and scored against the T query steps with one
    matmul, then each window sums its valid pairs.
@@ -51,6 +54,7 @@ import math
 import os
 import shutil
 import warnings
+from collections import OrderedDict
 from functools import cached_property
 from pathlib import Path
 from typing import NamedTuple
@@ -84,6 +88,12 @@ VISUAL_SAMPLE_ROWS = 1024
 # buffers are reused from the heap; at 16 queries each batch paid fresh page faults and converting
 # the float16 rows took 4x longer.
 RERANK_QUERIES = 8
+# Distinct query texts whose stage-1 shortlist an index keeps (``ShortlistCache``). A robot
+# dataset has few instructions (Meta-World's MT10: 10, a LIBERO suite: 10), and the shortlist
+# depends on the instruction alone. An entry holds its m shortlisted texts' ids and scores (12
+# bytes each) under a 16-byte key: about 1.2 KB at Ego4D's ~100 texts per 1000-window shortlist, so
+# the cache stays near 20 MB, and a dataset with an instruction per episode still fits.
+SHORTLIST_CACHE_TEXTS = 16384
 
 
 class SearchResult(NamedTuple):
@@ -104,6 +114,49 @@ class SearchResult(NamedTuple):
     visual: Tensor
     paired_steps: Tensor
     phase: Tensor
+
+
+class ShortlistCache:
+    """Stage 1's answer per query text, least recently used first out, at most ``capacity`` texts.
+
+    Stage 1 (the language shortlist) depends only on the query's text embedding and the index's
+    settings, never on the robot window; training asks for the same few instructions millions of
+    times. The key is a 128-bit hash of the embedding's bytes (float32, L2-normalised as ``search``
+    normalises it) with every setting the shortlist depends on, so a changed ``nprobe`` or
+    ``language_margin`` misses.
+    """
+
+    def __init__(self, capacity: int = SHORTLIST_CACHE_TEXTS):
+        if not isinstance(capacity, int) or capacity < 0:
+            raise ValueError(f"shortlist_cache must be an int >= 0 (0: no cache), got {capacity!r}")
+        self.capacity = capacity
+        self._entries: OrderedDict[tuple, tuple[Tensor, Tensor]] = OrderedDict()
+        self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def get(self, key: tuple) -> tuple[Tensor, Tensor] | None:
+        entry = self._entries.get(key)
+        if entry is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        self._entries.move_to_end(key)
+        return entry
+
+    def put(self, key: tuple, entry: tuple[Tensor, Tensor]) -> None:
+        if not self.capacity:
+            return
+        # Clones: the entry's tensors are views of the whole batch's candidates, which they would keep alive.
+        self._entries[key] = tuple(t.clone() for t in entry)
+        self._entries.move_to_end(key)
+        while len(self._entries) > self.capacity:
+            self._entries.popitem(last=False)
+
+    def clear(self) -> None:
+        self._entries.clear()
+        self.hits = self.misses = 0
 
 
 class IndexMismatchError(ValueError):
@@ -137,6 +190,8 @@ class HumanWindowIndex:
             windows on the benchmark's corpus at 100k-500k texts (16: ~0.7, 128: 0.92-0.97);
             measure it on the real corpus with :func:`measure_recall` against an exact index.
         progress: show a progress bar while the faiss index is built.
+        shortlist_cache: distinct query texts whose stage-1 shortlist is kept (``ShortlistCache``;
+            0: none). The results are the same with or without it.
     """
 
     def __init__(
@@ -156,7 +211,9 @@ class HumanWindowIndex:
         language_margin: float | None = None,
         phase_weight: float = 0.0,
         progress: bool = True,
+        shortlist_cache: int = SHORTLIST_CACHE_TEXTS,
     ):
+        self.shortlist_cache = ShortlistCache(shortlist_cache)
         self._set_inputs(text_embeddings, frame_text, frame_visual, frame_episode, valid_units)
         self._set_query_settings(window=window, shortlist=shortlist, vis_sum_normalize=vis_sum_normalize, nprobe=nprobe,
                                  language_margin=language_margin, phase_weight=phase_weight)  # fmt: skip
@@ -319,6 +376,21 @@ class HumanWindowIndex:
         return SearchResult(*(torch.cat(column) for column in zip(*parts, strict=True)))
 
     def _shortlist(self, text: Tensor, need: int, k: int) -> list[tuple[Tensor, Tensor]]:
+        """Stage 1 (``_search_texts``) for the query texts (B, D_l) the cache does not hold, once per
+        distinct text: a batch of one task's samples searches its texts once."""
+        settings = (need, k, self.nprobe, self.language_margin)
+        keys = [(hashlib.blake2b(row.numpy().tobytes(), digest_size=16).digest(), *settings) for row in text]
+        found = {key: self.shortlist_cache.get(key) for key in dict.fromkeys(keys)}
+        missing = [key for key, entry in found.items() if entry is None]
+        if missing:
+            first_row = {key: row for row, key in reversed(list(enumerate(keys)))}
+            rows = torch.tensor([first_row[key] for key in missing])
+            for key, entry in zip(missing, self._search_texts(text[rows], need, k), strict=True):
+                found[key] = entry
+                self.shortlist_cache.put(key, entry)
+        return [found[key] for key in keys]
+
+    def _search_texts(self, text: Tensor, need: int, k: int) -> list[tuple[Tensor, Tensor]]:
         """Stage 1: per query, the texts (m,) in rank order whose units first add up to ``need``,
         with their language scores (m,); with ``language_margin``, only those within the margin
         of the best text, and the next ones if these hold fewer than ``k`` units.
@@ -502,6 +574,7 @@ class HumanWindowIndex:
         frame_episode,
         *,
         valid_units=None,
+        shortlist_cache: int = SHORTLIST_CACHE_TEXTS,
         **settings,
     ) -> HumanWindowIndex:
         """The index saved in ``directory`` for these inputs (the same arguments as the
@@ -525,6 +598,7 @@ class HumanWindowIndex:
             )
         meta = json.loads(meta_path.read_text())
         index = cls.__new__(cls)
+        index.shortlist_cache = ShortlistCache(shortlist_cache)
         index._set_inputs(text_embeddings, frame_text, frame_visual, frame_episode, valid_units)
         if index.fingerprint != meta["fingerprint"]:
             raise IndexMismatchError(
@@ -534,7 +608,10 @@ class HumanWindowIndex:
             )
         index._set_query_settings(**{**meta["settings"], **settings})
         for name in DERIVED_ARRAYS:
-            setattr(index, name, torch.from_numpy(np.load(directory / f"{name}.npy")))
+            # Memory-mapped, like the feature store: read on demand (64 MB each at Ego4D's 8M
+            # frames), and every process that loads this index (DataLoader workers, runs side by
+            # side) shares one copy in the page cache.
+            setattr(index, name, _tensor(np.load(directory / f"{name}.npy", mmap_mode="r"), name))
         index.backend = meta["build"]["backend"]
         if index.backend == "faiss":
             index._texts = FaissTexts.load(directory)
