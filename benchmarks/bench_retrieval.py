@@ -31,7 +31,6 @@ in memory).
 import argparse
 import json
 import os
-import platform
 import resource
 import shlex
 import sys
@@ -44,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from lerobot_arvrm.precision import cpu_has_bf16, cpu_name
 from lerobot_arvrm.retrieval import FAISS_MIN_TEXTS, HumanWindowIndex, measure_recall
 from lerobot_arvrm.retrieval.search import ShortlistCache
 from lerobot_arvrm.retrieval.text_index import ExactTexts, import_faiss
@@ -392,7 +392,7 @@ def main():
             tqdm.write(json.dumps(scales[-1]))
     report = {
         "command": shlex.join(["python", "benchmarks/bench_retrieval.py", *sys.argv[1:]]),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
+        "machine": f"{cpu_name()} ({'with' if cpu_has_bf16() else 'without'} bf16 matmuls), {os.cpu_count()} CPU cores, "
         f"torch {torch.__version__} ({torch.get_num_threads()} threads), faiss {import_faiss().__version__}",
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "faiss_min_texts": FAISS_MIN_TEXTS,

@@ -71,10 +71,12 @@ logger = logging.getLogger(__name__)
 
 # From benchmarks/results/retrieval.md (2 shared CPU cores; timings vary ~2x between runs there):
 # exact search (bf16 scan) cost 2.5-4.8 ms per robot sample at 100k-250k texts and 9-13 ms at
-# 500k, where faiss at the default nprobe 64 cost 9-14 ms and kept only 0.85 of the top-2
-# windows; faiss reached recall 0.95 only at nprobe 256, at 63 ms. So exact search up to the
-# largest measured corpus and past it up to 1M texts (its cost grows with U, about 2.5 ms per
-# 100k texts, faiss's with about sqrt(U)).
+# 500k, where faiss at nprobe 64 cost 9-14 ms and kept only 0.85 of the top-2 windows. At the
+# paper's 800k texts / 8M frames (benchmarks/results/retrieval_8m/) the ShortlistCache makes
+# stage 1 a cost per instruction: in robot batches a sample costs 0.4-1.4 ms at the policy's
+# language margin (2.9-5.2 with the paper's shortlist) whatever the backend, and exact search
+# keeps recall 1; a cold query costs 22-72 ms exact, and faiss needs nprobe 128 for 0.99. So
+# exact search up to 1M texts, and faiss past it, where a scan per new instruction grows with U.
 FAISS_MIN_TEXTS = 1_000_000
 FORMAT_VERSION = 1
 META_FILE = "index.json"
@@ -186,9 +188,11 @@ class HumanWindowIndex:
             frames outside it still serve as the earlier steps of other windows. Default: all.
         nlist: faiss inverted lists (default about sqrt(U), see ``text_index.default_nlist``).
         nprobe: faiss lists probed per query (widened automatically for queries whose probed
-            lists hold fewer than ``shortlist`` units). 64 kept 0.80-0.89 of the exact top-2
-            windows on the benchmark's corpus at 100k-500k texts (16: ~0.7, 128: 0.92-0.97);
-            measure it on the real corpus with :func:`measure_recall` against an exact index.
+            lists hold fewer than ``shortlist`` units). On the benchmark's corpus at 800k texts
+            (nlist 711) 128 kept 0.992 of the exact top-2 windows at the default language margin
+            and 0.93 with the paper's shortlist (64: 0.945 and 0.898; 256: 0.992 and 0.977), at
+            100k-500k texts 0.92-0.97; the shortlist cache pays for it once per instruction.
+            Measure it on the real corpus with :func:`measure_recall` against an exact index.
         progress: show a progress bar while the faiss index is built.
         shortlist_cache: distinct query texts whose stage-1 shortlist is kept (``ShortlistCache``;
             0: none). The results are the same with or without it.
@@ -207,7 +211,7 @@ class HumanWindowIndex:
         vis_sum_normalize: bool = False,
         valid_units=None,
         nlist: int | None = None,
-        nprobe: int = 64,
+        nprobe: int = 128,
         language_margin: float | None = None,
         phase_weight: float = 0.0,
         progress: bool = True,

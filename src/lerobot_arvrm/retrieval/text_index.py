@@ -20,7 +20,11 @@ not random: a query's best windows often come from texts that share its object b
 (their frames look alike), which lie away from the query in the index's structure; probing more
 IVF lists reaches them, a wider HNSW beam barely does. IVF-Flat also builds faster (k-means on a
 40-per-list sample, then one assignment pass), and ``nprobe = nlist`` makes it an exact scan, so
-a query that needs more texts can always be widened until it has them.
+a query that needs more texts can always be widened until it has them. At 800k texts with the
+policy's language margin (``benchmarks/results/retrieval_8m/``), where stage 1 needs only the few
+texts nearest the instruction, HNSW32 still kept 0.844 of the top-2 windows at efSearch 160 and
+640 alike, and IVF-Flat 0.992 at nprobe 128; more lists (4096 against about sqrt(U)) scan fewer
+texts per probe but stopped at 0.90-0.95.
 """
 
 from __future__ import annotations
