@@ -8,6 +8,7 @@ every other ``e(t)``, t != j.
 import json
 import logging
 import math
+import subprocess
 import sys
 
 import pytest
@@ -620,3 +621,45 @@ def test_a_changed_setting_is_not_answered_from_the_cache(change):
     after, want = index.search(*queries, k=3), fresh.search(*queries, k=3)
     assert all(torch.equal(g, w) for g, w in zip(after, want, strict=True))
     assert not all(torch.equal(g, w) for g, w in zip(before, want, strict=True))  # the change mattered here
+
+
+@pytest.mark.parametrize("backend", ["exact", "bf16", "faiss"])
+def test_a_shortlist_cached_from_a_batch_of_one_equals_an_uncached_batch_search(backend, monkeypatch):
+    # At a real text width (MiniLM's 384) a batched matmul rounds a row's scores with the batch's
+    # shape; the cache then kept the rounding of whichever batch first saw the instruction.
+    monkeypatch.setattr(text_index_module, "bf16_is_fast", lambda device: backend == "bf16")
+    g = torch.Generator().manual_seed(30)
+    texts, d_text, window = 500, 384, 4
+    frame_episode = torch.arange(1000).repeat_interleave(5)
+    inputs = {
+        "text_embeddings": F.normalize(torch.randn(texts, d_text, generator=g), dim=-1),
+        "frame_text": torch.randint(0, texts, (1000,), generator=g)[frame_episode],
+        "frame_visual": F.normalize(torch.randn(len(frame_episode), D_VISUAL, generator=g), dim=-1),
+        "frame_episode": frame_episode,
+    }
+    text = F.normalize(torch.randn(8, d_text, generator=g), dim=-1)
+    visual, valid = torch.randn(8, window, D_VISUAL, generator=g), torch.ones(8, window, dtype=torch.bool)
+    settings = dict(window=window, shortlist=100, backend="faiss" if backend == "faiss" else "exact", progress=False)
+    cached, uncached = HumanWindowIndex(**inputs, **settings), HumanWindowIndex(**inputs, **settings, shortlist_cache=0)
+    for i in range(8):  # each instruction seen alone first
+        cached.search(text[i : i + 1], visual[i : i + 1], valid[i : i + 1], k=2)
+    both = cached.search(text, visual, valid, k=2), uncached.search(text, visual, valid, k=2)
+    for got, want in zip(*both, strict=True):
+        assert torch.equal(got, want)
+
+
+def test_a_loaded_index_can_be_changed_in_memory_without_touching_its_files(tmp_path):
+    # Its arrays are memory-mapped: a write into a read-only map kills the process (so: a subprocess).
+    inputs = random_corpus(seed=31)
+    HumanWindowIndex(**inputs, window=3, backend="exact").save(tmp_path / "index")
+    torch.save(inputs, tmp_path / "inputs.pt")
+    script = f"""
+import numpy as np, torch
+from lerobot_arvrm.retrieval import HumanWindowIndex
+index = HumanWindowIndex.load({str(tmp_path / 'index')!r}, **torch.load({str(tmp_path / 'inputs.pt')!r}))
+before = np.load({str(tmp_path / 'index' / 'units_by_text.npy')!r}).copy()
+index.units_by_text[0] = index.units_by_text[0] + 1
+assert np.array_equal(np.load({str(tmp_path / 'index' / 'units_by_text.npy')!r}), before)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]

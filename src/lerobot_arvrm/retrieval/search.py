@@ -75,7 +75,7 @@ logger = logging.getLogger(__name__)
 # paper's 800k texts / 8M frames (benchmarks/results/retrieval_8m/) the ShortlistCache makes
 # stage 1 a cost per instruction: in robot batches a sample costs 0.4-1.4 ms at the policy's
 # language margin (2.9-5.2 with the paper's shortlist) whatever the backend, and exact search
-# keeps recall 1; a cold query costs 22-72 ms exact, and faiss needs nprobe 128 for 0.99. So
+# keeps recall 1; a cold query costs 13-72 ms exact, and faiss needs nprobe 128 for 0.99. So
 # exact search up to 1M texts, and faiss past it, where a scan per new instruction grows with U.
 FAISS_MIN_TEXTS = 1_000_000
 FORMAT_VERSION = 1
@@ -90,11 +90,12 @@ VISUAL_SAMPLE_ROWS = 1024
 # buffers are reused from the heap; at 16 queries each batch paid fresh page faults and converting
 # the float16 rows took 4x longer.
 RERANK_QUERIES = 8
-# Distinct query texts whose stage-1 shortlist an index keeps (``ShortlistCache``). A robot
-# dataset has few instructions (Meta-World's MT10: 10, a LIBERO suite: 10), and the shortlist
-# depends on the instruction alone. An entry holds its m shortlisted texts' ids and scores (12
-# bytes each) under a 16-byte key: about 1.2 KB at Ego4D's ~100 texts per 1000-window shortlist, so
-# the cache stays near 20 MB, and a dataset with an instruction per episode still fits.
+# Stage-1 shortlists an index keeps (``ShortlistCache``), one per query text and settings (k
+# included). A robot dataset has few instructions (Meta-World's MT10: 10, a LIBERO suite: 10), and
+# the shortlist depends on the instruction alone. An entry holds its m shortlisted texts' ids and
+# scores (12 bytes each) under a 16-byte key, with about 1.3 KB of Python and tensor overhead:
+# measured 2.5 KB at Ego4D's ~100 texts per 1000-window shortlist, so the full cache is about
+# 40 MB, and a dataset with an instruction per episode still fits.
 SHORTLIST_CACHE_TEXTS = 16384
 
 
@@ -129,7 +130,7 @@ class ShortlistCache:
     """
 
     def __init__(self, capacity: int = SHORTLIST_CACHE_TEXTS):
-        if not isinstance(capacity, int) or capacity < 0:
+        if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 0:
             raise ValueError(f"shortlist_cache must be an int >= 0 (0: no cache), got {capacity!r}")
         self.capacity = capacity
         self._entries: OrderedDict[tuple, tuple[Tensor, Tensor]] = OrderedDict()
@@ -189,13 +190,13 @@ class HumanWindowIndex:
         nlist: faiss inverted lists (default about sqrt(U), see ``text_index.default_nlist``).
         nprobe: faiss lists probed per query (widened automatically for queries whose probed
             lists hold fewer than ``shortlist`` units). On the benchmark's corpus at 800k texts
-            (nlist 711) 128 kept 0.992 of the exact top-2 windows at the default language margin
-            and 0.93 with the paper's shortlist (64: 0.945 and 0.898; 256: 0.992 and 0.977), at
+            (nlist 711) 128 kept 0.992 of the exact top-2 windows at the policy's language margin
+            (0.02) and 0.93 with the paper's shortlist (64: 0.945 and 0.898; 256: 0.992 and 0.977), at
             100k-500k texts 0.92-0.97; the shortlist cache pays for it once per instruction.
             Measure it on the real corpus with :func:`measure_recall` against an exact index.
         progress: show a progress bar while the faiss index is built.
-        shortlist_cache: distinct query texts whose stage-1 shortlist is kept (``ShortlistCache``;
-            0: none). The results are the same with or without it.
+        shortlist_cache: stage-1 shortlists kept, one per query text and settings
+            (``ShortlistCache``; 0: none). The results are bit for bit the same with or without it.
     """
 
     def __init__(
@@ -446,8 +447,12 @@ class HumanWindowIndex:
         """Candidate ids (B, k) -> (ids, language scores) sorted by score, then id; -1 ids last.
 
         Scores are recomputed here for both backends, so that rank, ties and the reported
-        language score never depend on which backend proposed the texts."""
-        language = torch.einsum("bkd,bd->bk", self.text_embeddings[ids.clamp(min=0)], text)
+        language score never depend on which backend proposed the texts. Each is a float64 sum
+        of exact products, rounded to float32: a batched matmul (einsum) rounds a row differently
+        with the batch's size and number of candidates, and the ShortlistCache keeps a text's
+        shortlist from whichever batch saw it first."""
+        candidates = self.text_embeddings[ids.clamp(min=0)].double()
+        language = (candidates * text.double()[:, None]).sum(-1).float()
         language = language.masked_fill(ids < 0, -math.inf)
         ids, by_id = ids.sort(dim=1)
         language, by_score = language.gather(1, by_id).sort(dim=1, descending=True, stable=True)
@@ -615,7 +620,8 @@ class HumanWindowIndex:
             # Memory-mapped, like the feature store: read on demand (64 MB each at Ego4D's 8M
             # frames), and every process that loads this index (DataLoader workers, runs side by
             # side) shares one copy in the page cache.
-            setattr(index, name, _tensor(np.load(directory / f"{name}.npy", mmap_mode="r"), name))
+            # Copy-on-write ("c"): a write into a read-only map would kill the process.
+            setattr(index, name, _tensor(np.load(directory / f"{name}.npy", mmap_mode="c"), name))
         index.backend = meta["build"]["backend"]
         if index.backend == "faiss":
             index._texts = FaissTexts.load(directory)
