@@ -23,7 +23,7 @@ Ego4D's scale (8M frames):
    of the opposite action ("close the drawer" for "open a drawer") scores close to the right
    one, and without the margin the visual term alone decides between their windows.
    Stage 1 depends on the query's text alone, and a robot dataset has few instructions, so each
-   index keeps the shortlists of the last ``SHORTLIST_CACHE_TEXTS`` distinct query texts
+   index keeps its last ``SHORTLIST_CACHE_TEXTS`` shortlists, one per query text and settings
    (:class:`ShortlistCache`): in training, stage 1 runs once per instruction, not per sample.
 2. Re-rank the shortlisted units by the full score, vectorised per query: the distinct frames of
    all its candidate windows are gathered once and scored against the T query steps with one
@@ -120,7 +120,7 @@ class SearchResult(NamedTuple):
 
 
 class ShortlistCache:
-    """Stage 1's answer per query text, least recently used first out, at most ``capacity`` texts.
+    """Stage 1's answer per query text and settings, least recently used first out, at most ``capacity`` entries.
 
     Stage 1 (the language shortlist) depends only on the query's text embedding and the index's
     settings, never on the robot window; training asks for the same few instructions millions of
@@ -151,15 +151,12 @@ class ShortlistCache:
     def put(self, key: tuple, entry: tuple[Tensor, Tensor]) -> None:
         if not self.capacity:
             return
-        # Clones: the entry's tensors are views of the whole batch's candidates, which they would keep alive.
+        # Clones: the entry's tensors are views of the whole batch's candidates, which they would
+        # keep alive.
         self._entries[key] = tuple(t.clone() for t in entry)
         self._entries.move_to_end(key)
         while len(self._entries) > self.capacity:
             self._entries.popitem(last=False)
-
-    def clear(self) -> None:
-        self._entries.clear()
-        self.hits = self.misses = 0
 
 
 class IndexMismatchError(ValueError):
