@@ -373,7 +373,8 @@ def main():
     parser.add_argument("--language-margin", type=float, default=None,
                         help="stage 1's language margin (None: the paper's shortlist; the policy's default is 0.02)")
     parser.add_argument("--nlist", type=int, default=None, help="faiss inverted lists (default: the index's)")
-    parser.add_argument("--nprobe", type=int, default=64, help="faiss lists probed (the index's default: 64)")
+    parser.add_argument("--nprobe", type=int, default=64,
+                        help="faiss lists probed (64, as in the committed runs; the index's default is 128)")
     parser.add_argument("--robot-tasks", type=int, default=40, help="instructions the robot batches are drawn from")
     parser.add_argument("--robot-batches", type=int, default=50, help="robot batches (of the smallest --batches)")
     parser.add_argument("--frames-on-disk", action=argparse.BooleanOptionalAction, default=True,

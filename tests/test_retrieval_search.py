@@ -596,16 +596,20 @@ def test_a_cached_instruction_is_not_searched_again_and_a_new_one_is(monkeypatch
     assert searched and searched[0] == len(torch.unique(unseen[0], dim=0))  # each new instruction once
 
 
-def test_the_shortlist_cache_keeps_at_most_its_capacity_and_the_latest_texts():
+def test_the_shortlist_cache_keeps_at_most_its_capacity_and_the_latest_texts(monkeypatch):
     inputs = random_corpus(seed=26, texts=80, episodes=150)
     index = HumanWindowIndex(**inputs, window=3, shortlist=20, backend="exact", shortlist_cache=2)
     text, visual, valid = random_queries(seed=27, batch=5, window=3, text_embeddings=inputs["text_embeddings"])
     for i in range(5):
         index.search(text[i : i + 1], visual[i : i + 1], valid[i : i + 1], k=2)
     assert len(index.shortlist_cache) == 2
-    hits = index.shortlist_cache.hits
+    searched = []
+    original = index._texts.candidates
+    monkeypatch.setattr(index._texts, "candidates", lambda q, *a: searched.append(len(q)) or original(q, *a))
     index.search(text[3:5], visual[3:5], valid[3:5], k=2)
-    assert index.shortlist_cache.hits == hits + 2
+    assert searched == []  # the last two texts are kept
+    index.search(text[:1], visual[:1], valid[:1], k=2)
+    assert searched == [1]  # the first was dropped
 
 
 @pytest.mark.parametrize("change", [{"nprobe": 4}, {"language_margin": 0.0}, {"shortlist": 200}])

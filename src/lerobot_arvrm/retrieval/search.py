@@ -134,18 +134,14 @@ class ShortlistCache:
             raise ValueError(f"shortlist_cache must be an int >= 0 (0: no cache), got {capacity!r}")
         self.capacity = capacity
         self._entries: OrderedDict[tuple, tuple[Tensor, Tensor]] = OrderedDict()
-        self.hits = self.misses = 0
 
     def __len__(self) -> int:
         return len(self._entries)
 
     def get(self, key: tuple) -> tuple[Tensor, Tensor] | None:
         entry = self._entries.get(key)
-        if entry is None:
-            self.misses += 1
-            return None
-        self.hits += 1
-        self._entries.move_to_end(key)
+        if entry is not None:
+            self._entries.move_to_end(key)
         return entry
 
     def put(self, key: tuple, entry: tuple[Tensor, Tensor]) -> None:
