@@ -45,22 +45,42 @@ def test_lerobot_eval_on_the_fast_metaworld_env(checkpoint, tmp_path):
     assert list((out / "videos").rglob("*.mp4"))
 
 
+# lerobot-eval as its console script runs it, with LeRobot's own Meta-World episodes cut from
+# their hard-coded 500 steps to 20: a 500-step episode at 480x480 with shadows took 543 s of the
+# suite on a loaded 2-core CPU, and what is tested (the env's frames reach the policy) holds at
+# the first step.
+SHORT_STOCK_EVAL = """
+import sys
+import lerobot.envs.metaworld as metaworld
+from lerobot.scripts.lerobot_eval import main
+
+original_init = metaworld.MetaworldEnv.__init__
+
+def short_episodes(self, *args, **kwargs):
+    original_init(self, *args, **kwargs)
+    self._max_episode_steps = 20
+
+metaworld.MetaworldEnv.__init__ = short_episodes
+sys.argv = ["lerobot-eval", *sys.argv[1:]]
+sys.exit(main())
+"""
+
+
 def test_lerobot_eval_on_lerobots_own_metaworld_env(checkpoint, tmp_path):
     """LeRobot's env renders 480x480: the 32x32 policy needs the explicit resize flag."""
-    out = tmp_path / "eval_stock"
+    stock_env = ["--env.type=metaworld", "--env.task=reach-v3", "--eval.n_episodes=1", "--eval.batch_size=1"]
     with pytest.raises(AssertionError, match="resize_mismatched_images"):
         run_cli(
-            "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=metaworld", "--env.task=reach-v3",
-            "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={tmp_path / 'refused'}",
-        )
-    # One 500-step episode at 480x480 with shadows: about 2 min on a quiet 2-core CPU, and past
-    # the default 600 s when the machine is shared (measured 685 s for this test).
+            "lerobot-eval", f"--policy.path={checkpoint}", *stock_env, "--policy.device=cpu",
+            f"--output_dir={tmp_path / 'refused'}",
+        )  # fmt: skip
+    out = tmp_path / "eval_stock"
     run_cli(
-        "lerobot-eval", f"--policy.path={checkpoint}", "--policy.resize_mismatched_images=true", "--env.type=metaworld",
-        "--env.task=reach-v3", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
-        timeout=1800,
-    )
-    eval_info(out)
+        "python", "-c", SHORT_STOCK_EVAL, f"--policy.path={checkpoint}", "--policy.resize_mismatched_images=true",
+        *stock_env, "--policy.device=cpu", f"--output_dir={out}",
+    )  # fmt: skip
+    info = eval_info(out)
+    assert info["per_task"][0]["task_group"] == "reach-v3"
 
 
 def test_lerobot_eval_records_the_episodes_as_a_dataset(checkpoint, tmp_path):

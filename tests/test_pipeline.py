@@ -312,13 +312,17 @@ def test_a_command_and_what_it_started_die_with_the_job_that_runs_it(tmp_path, l
         run([sys.executable, "-c", {child!r}], log=Path({str(tmp_path / 'log')!r}) if {logged} else None)
     """)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    proc = subprocess.Popen([sys.executable, "-c", job], env=env)
+    # A shell's background jobs (CI's) inherit SIGINT ignored, and a job that ignores the signal
+    # outlives the test's sleeps and then passes: restore Ctrl-C's default, as in a terminal.
+    proc = subprocess.Popen(
+        [sys.executable, "-c", job], env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)
+    )
     deadline = time.time() + 60
     while not (pids.is_file() and len(pids.read_text().split()) == 2) and time.time() < deadline:
         time.sleep(0.05)
     started = [int(p) for p in pids.read_text().split()]
     proc.send_signal(signum)
-    proc.wait()
+    proc.wait(timeout=60)  # the command sleeps 120 s: a job that waited for it has not ended it
     deadline = time.time() + 10
     while any(alive(p) for p in started) and time.time() < deadline:
         time.sleep(0.05)
