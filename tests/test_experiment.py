@@ -672,14 +672,15 @@ def test_evaluate_cell_sets_each_conditions_env_fields_on_the_training_look(tmp_
     assert results["train"]["heldout_mse"] == [0.5] and results["unseen_scene"]["heldout_mse"] == []
 
 
-def test_the_human_branch_screen_config_parses_and_its_rows_are_valid_policy_flags(tmp_path):
+@pytest.mark.parametrize("name", ["screen_human_branch", "changes_human_branch"])
+def test_the_human_branch_screen_configs_parse_and_their_rows_are_valid_policy_flags(tmp_path, name):
     """A typo in a row's flags would surface hours into the run: each row's flags parse as ARVRMConfig."""
     import draccus
 
     from lerobot_arvrm.config_files import config_path
     from lerobot_arvrm.configuration_arvrm import ARVRMConfig
 
-    screen = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('screen_human_branch')}"])
+    screen = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path(name)}"])
     screen.validate()
     assert len(screen.seeds) >= 3 and screen.eval_episodes >= 25 and screen.baseline == "pretraining only"
     assert set(screen.eval_task_list()) < set(screen.task_list())
