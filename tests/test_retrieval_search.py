@@ -440,6 +440,67 @@ def test_faiss_backend_without_faiss_names_the_extra(monkeypatch):
         HumanWindowIndex(**random_corpus(seed=8), window=3, backend="faiss")
 
 
+class KilledBuild(Exception):
+    pass
+
+
+def test_a_faiss_build_killed_in_its_k_means_resumes_it_and_builds_the_uninterrupted_index(tmp_path, monkeypatch):
+    inputs = random_corpus(seed=15, texts=400, episodes=700, clusters=10)
+    queries = random_queries(seed=16, batch=8, window=4, text_embeddings=inputs["text_embeddings"])
+    settings = dict(window=4, shortlist=40, backend="faiss", nlist=10, nprobe=3)
+    uninterrupted = HumanWindowIndex(**inputs, **settings)
+    expected = uninterrupted.search(*queries, k=3)
+
+    iteration = text_index_module._kmeans_iteration
+    calls, killed = [], []
+
+    def killed_at_the_fourth(*args):
+        calls.append(1)
+        if len(calls) == 4 and not killed:
+            killed.append(1)
+            raise KilledBuild
+        return iteration(*args)
+
+    monkeypatch.setattr(text_index_module, "_kmeans_iteration", killed_at_the_fourth)
+    with pytest.raises(KilledBuild):
+        HumanWindowIndex.load_or_build(tmp_path / "index", **inputs, **settings)
+    assert (tmp_path / ".index.build" / text_index_module.KMEANS_FILE).is_file()
+    calls.clear()
+    resumed = HumanWindowIndex.load_or_build(tmp_path / "index", **inputs, **settings)
+    assert len(calls) == text_index_module.KMEANS_ITERATIONS - 3  # the three saved iterations are not run again
+    assert not (tmp_path / ".index.build").exists()  # deleted once the index is saved
+    centroids = [t._texts.index.quantizer.reconstruct_n(0, 10) for t in (resumed, uninterrupted)]
+    assert (centroids[0] == centroids[1]).all()
+    for got, want in zip(resumed.search(*queries, k=3), expected, strict=True):
+        assert torch.equal(got, want)
+
+
+def test_k_means_one_iteration_at_a_time_gives_faiss_own_ivf_training():
+    """So an index built resumably is the IVF-Flat that faiss's ``train`` gives (and the committed
+    recall measurements stand)."""
+    import faiss
+
+    g = torch.Generator().manual_seed(18)
+    sample = F.normalize(torch.randn(2000, D_TEXT, generator=g), dim=-1).numpy()
+    reference = faiss.IndexIVFFlat(faiss.IndexFlatIP(D_TEXT), D_TEXT, 40, faiss.METRIC_INNER_PRODUCT)
+    reference.train(sample)
+    assert reference.cp.niter == text_index_module.KMEANS_ITERATIONS
+    got = text_index_module.train_centroids(sample, nlist=40, progress=False)
+    assert (got == reference.quantizer.reconstruct_n(0, 40)).all()
+
+
+def test_k_means_saved_for_another_sample_is_not_resumed(tmp_path, monkeypatch):
+    g = torch.Generator().manual_seed(17)
+    sample, other = (F.normalize(torch.randn(200, D_TEXT, generator=g), dim=-1).numpy() for _ in range(2))
+    text_index_module.train_centroids(other, nlist=5, work_dir=tmp_path, progress=False)
+    iteration = text_index_module._kmeans_iteration
+    calls = []
+    monkeypatch.setattr(text_index_module, "_kmeans_iteration", lambda *a: calls.append(1) or iteration(*a))
+    got = text_index_module.train_centroids(sample, nlist=5, work_dir=tmp_path, progress=False)
+    assert len(calls) == text_index_module.KMEANS_ITERATIONS
+    assert (got == text_index_module.train_centroids(sample, nlist=5, progress=False)).all()
+
+
 # ---------------------------------------------------------------------- save / load
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_saved_index_loads_and_searches_the_same(tmp_path, backend, monkeypatch):

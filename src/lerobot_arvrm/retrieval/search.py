@@ -187,7 +187,11 @@ class HumanWindowIndex:
             (0.02) and 0.93 with the paper's shortlist (64: 0.945 and 0.898; 256: 0.992 and 0.977), at
             100k-500k texts 0.92-0.97; the shortlist cache pays for it once per instruction.
             Measure it on the real corpus with :func:`measure_recall` against an exact index.
-        progress: show a progress bar while the faiss index is built.
+        progress: show progress bars while the faiss index is built (its k-means, then its
+            assignment pass).
+        build_dir: where a faiss build keeps its k-means iterations, so that a killed build
+            resumes them (``text_index.train_centroids``); ``load_or_build`` gives one beside the
+            index's directory and deletes it once the index is saved. None: nothing kept.
         shortlist_cache: stage-1 shortlists kept, one per query text and settings
             (``ShortlistCache``; 0: none). The results are bit for bit the same with or without it.
     """
@@ -210,6 +214,7 @@ class HumanWindowIndex:
         phase_weight: float = 0.0,
         progress: bool = True,
         shortlist_cache: int = SHORTLIST_CACHE_TEXTS,
+        build_dir: str | Path | None = None,
     ):
         self.shortlist_cache = ShortlistCache(shortlist_cache)
         self._set_inputs(text_embeddings, frame_text, frame_visual, frame_episode, valid_units)
@@ -219,7 +224,7 @@ class HumanWindowIndex:
         self.backend = resolve_backend(backend, self.num_texts)
         searchable = self.text_unit_offsets.diff() > 0
         if self.backend == "faiss":
-            self._texts = FaissTexts.build(self.text_embeddings, searchable, nlist, progress)
+            self._texts = FaissTexts.build(self.text_embeddings, searchable, nlist, progress, build_dir)
         else:
             self._texts = ExactTexts(self.text_embeddings, searchable)
         logger.info(
@@ -639,13 +644,17 @@ class HumanWindowIndex:
         **settings,
     ) -> HumanWindowIndex:
         """The index saved in ``directory`` when there is one (it must have been built from these
-        inputs, with this backend and nlist), else a new index, saved there for the next run."""
-        if not (Path(directory) / META_FILE).is_file():
+        inputs, with this backend and nlist), else a new index, saved there for the next run; a
+        build killed in its k-means resumes it (``build_dir``: ``.<directory name>.build``)."""
+        directory = Path(directory)
+        if not (directory / META_FILE).is_file():
+            build_dir = directory.with_name(f".{directory.name}.build")
             index = cls(
                 text_embeddings, frame_text, frame_visual, frame_episode, window=window, valid_units=valid_units,
-                backend=backend, nlist=nlist, progress=progress, **settings,
+                backend=backend, nlist=nlist, progress=progress, build_dir=build_dir, **settings,
             )  # fmt: skip
             index.save(directory)
+            shutil.rmtree(build_dir, ignore_errors=True)
             return index
         inputs = (text_embeddings, frame_text, frame_visual, frame_episode)
         index = cls.load(directory, *inputs, valid_units=valid_units, window=window, **settings)

@@ -29,6 +29,7 @@ texts per probe but stopped at 0.90-0.95.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 
@@ -37,6 +38,7 @@ import torch
 from torch import Tensor
 
 from ..precision import bf16_is_fast
+from ..resumable import atomic_write_npz
 
 RETRIEVAL_EXTRA = "pip install 'lerobot_policy_arvrm[retrieval]'"
 # The text search of retrieval's first stage: "auto" picks one by corpus size (``search.resolve_backend``).
@@ -45,6 +47,10 @@ FAISS_FILE = "texts.faiss"
 # faiss's k-means asks for at least 39 points per list; 40 keeps it quiet and training short.
 TRAIN_POINTS_PER_LIST = 40
 ADD_CHUNK = 65536
+# faiss IndexIVF's own k-means: 10 iterations (its ClusteringParameters.niter), spherical for
+# inner products, here run one iteration at a time so that a build can show and save its progress.
+KMEANS_ITERATIONS = 10
+KMEANS_FILE = "kmeans.npz"
 # Bound on |bf16 score - fp32 score| for unit vectors: rounding both inputs to bf16 moves an inner
 # product by at most 2u + u^2 (u = 2^-8, Cauchy-Schwarz), rounding the result by u|s| <= u, and
 # oneDNN accumulates in fp32; 2^-6 covers all three with room.
@@ -136,8 +142,10 @@ class FaissTexts:
 
     @classmethod
     def build(
-        cls, text_embeddings: Tensor, searchable: Tensor, nlist: int | None, progress: bool
+        cls, text_embeddings: Tensor, searchable: Tensor, nlist: int | None, progress: bool, work_dir: Path | None = None
     ) -> FaissTexts:
+        """IVF-Flat over the searchable texts; with ``work_dir``, k-means resumes there after a
+        kill (``train_centroids``), and the assignment pass that follows runs again."""
         from tqdm.auto import tqdm
 
         faiss = import_faiss()
@@ -147,17 +155,20 @@ class FaissTexts:
         nlist = default_nlist(len(ids)) if nlist is None else nlist
         if not 1 <= nlist <= len(ids):
             raise ValueError(f"nlist={nlist} must be in [1, {len(ids)}] (the number of texts with a retrieval unit)")
-        index = faiss.IndexIVFFlat(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT)
         # A fixed-seed sample keeps the build reproducible and bounds k-means' cost (it grows
         # with sample size x nlist, which dominates the build at hundreds of thousands of texts).
         rng = np.random.default_rng(0)
         sample = np.sort(rng.choice(ids, size=min(len(ids), TRAIN_POINTS_PER_LIST * nlist), replace=False))
-        index.train(np.ascontiguousarray(vectors[sample]))
+        shown = progress and len(ids) > ADD_CHUNK
+        centroids = train_centroids(np.ascontiguousarray(vectors[sample]), nlist, work_dir, shown)
+        quantizer = faiss.IndexFlatIP(dim)
+        quantizer.add(centroids)
+        index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_INNER_PRODUCT)
         for start in tqdm(
             range(0, len(ids), ADD_CHUNK),
             desc="faiss text index",
             unit="chunk",
-            disable=not progress or len(ids) <= ADD_CHUNK,
+            disable=not shown,
             leave=False,
         ):
             chunk = ids[start : start + ADD_CHUNK]
@@ -185,3 +196,47 @@ class FaissTexts:
 
     def is_exhaustive(self, nprobe: int) -> bool:
         return nprobe >= self.nlist
+
+
+def train_centroids(sample: np.ndarray, nlist: int, work_dir: Path | None = None, progress: bool = True) -> np.ndarray:
+    """(nlist, D) unit centroids: faiss's spherical k-means on ``sample`` (n, D) unit rows, one
+    iteration at a time for ``KMEANS_ITERATIONS``.
+
+    Its cost grows as sample x nlist = 40 nlist^2 x D, so it is the part of a build that grows
+    fastest with nlist. With ``work_dir`` each iteration's centroids are saved there
+    (``kmeans.npz``, atomically, keyed on a digest of the sample and nlist): a killed build
+    continues from its last saved iteration and ends with the centroids an uninterrupted build
+    gets, and a build from another sample starts over. The centroids are bit for bit those of
+    faiss's own ``IndexIVFFlat.train`` (tests/test_retrieval_search.py).
+    """
+    from tqdm.auto import tqdm
+
+    faiss = import_faiss()
+    key = f"{hashlib.blake2b(sample.tobytes(), digest_size=16).hexdigest()} nlist={nlist} iterations={KMEANS_ITERATIONS}"
+    state = Path(work_dir) / KMEANS_FILE if work_dir is not None else None
+    done, centroids = 0, None
+    if state is not None and state.is_file():
+        with np.load(state) as saved:
+            if str(saved["key"]) == key:
+                done, centroids = int(saved["iterations"]), saved["centroids"]
+    for iteration in tqdm(
+        range(done, KMEANS_ITERATIONS), initial=done, total=KMEANS_ITERATIONS, desc=f"faiss k-means, {nlist} lists",
+        unit="iteration", disable=not progress, leave=False,
+    ):  # fmt: skip
+        centroids = _kmeans_iteration(faiss, sample, nlist, centroids)
+        if state is not None:
+            arrays = {"key": np.array(key), "iterations": np.array(iteration + 1), "centroids": centroids}
+            atomic_write_npz(state, arrays, compressed=False)
+    return centroids
+
+
+def _kmeans_iteration(faiss, sample: np.ndarray, nlist: int, centroids: np.ndarray | None) -> np.ndarray:
+    """One k-means iteration from ``centroids`` (None: faiss's seeded pick of nlist sample rows)."""
+    parameters = faiss.ClusteringParameters()
+    parameters.niter = 1
+    parameters.spherical = True
+    clustering = faiss.Clustering(sample.shape[1], nlist, parameters)
+    if centroids is not None:
+        faiss.copy_array_to_vector(np.ascontiguousarray(centroids, dtype=np.float32).ravel(), clustering.centroids)
+    clustering.train(sample, faiss.IndexFlatIP(sample.shape[1]))
+    return faiss.vector_to_array(clustering.centroids).reshape(nlist, sample.shape[1])
