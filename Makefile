@@ -18,7 +18,7 @@ export MUJOCO_GL ?= egl
 # 0.05 ms per LayerNorm on a (208, 32) tensor).
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: setup libero-setup test test-fast demo bench clean
+.PHONY: setup libero-setup test test-libero test-fast demo bench clean
 
 setup: $(VENV)/.installed
 
@@ -50,6 +50,10 @@ $(VENV_LIBERO)/.installed: pyproject.toml
 	$(VENV_LIBERO)/bin/python -m pip install -q -e '.[libero,offline]'
 	$(VENV_LIBERO)/bin/arvrm-libero-setup
 	touch $@
+
+# The tests that need LIBERO (marked `libero`), in its venv; `make test` skips them.
+test-libero: libero-setup
+	HF_HUB_OFFLINE=1 MUJOCO_GL=egl $(VENV_LIBERO)/bin/python -m pytest -q -m libero
 
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow"
