@@ -114,3 +114,46 @@ def test_lerobot_eval_reports_the_subgoals_of_an_arvrm_checkpoint_on_libero(tiny
     (task,) = info["per_task"]
     assert task["task_group"] == "libero_10" and len(task["metrics"]["max_rewards"]) == 1
     assert task["metrics"]["max_rewards"][0] in (0.0, 1.0, 2.0)
+
+
+class FakeProblem:
+    def __init__(self, goal):
+        self.parsed_problem = {"goal_state": goal}
+
+
+def test_the_expert_takes_the_goals_pick_and_place_predicates_in_order_and_refuses_the_rest():
+    from lerobot_arvrm.envs.libero_expert import UnsupportedGoal, goal_steps
+
+    goal = [["In", "alphabet_soup_1", "basket_1_contain_region"], ["on", "butter_1", "plate_1"]]
+    assert goal_steps(FakeProblem(goal)) == [("alphabet_soup_1", "basket_1_contain_region"), ("butter_1", "plate_1")]
+    with pytest.raises(UnsupportedGoal, match="Open"):
+        goal_steps(FakeProblem([["Open", "wooden_cabinet_1_top_region"]]))
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_the_scripted_expert_puts_the_alphabet_soup_in_the_basket():
+    """libero_object task 0 from LIBERO's init states 0 and 1, every action inside the action space."""
+    pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
+    from lerobot_arvrm.envs.libero_expert import PickPlaceExpert
+
+    vec = ArvrmLiberoEnvConfig(task="libero_object", task_ids=[0], observation_height=32, observation_width=32).create_envs(
+        n_envs=1
+    )["libero_object"][0]
+    try:
+        env = vec.envs[0].unwrapped
+        for init_state in (0, 1):
+            env.init_state_id = init_state  # LeRobot's env takes its init states in turn; pin which
+            vec.reset(seed=[init_state])
+            problem = env._env.env
+            expert = PickPlaceExpert()
+            expert.reset(problem)
+            for _ in range(env._max_episode_steps):
+                action = expert.act(problem)
+                assert vec.single_action_space.contains(action)
+                _, _, terminated, _, info = vec.step(action[None])
+                if terminated[0]:
+                    break
+            assert info["is_success"][0], f"init state {init_state}: the expert ended at {expert.phase!r}"
+    finally:
+        vec.close()
