@@ -71,9 +71,21 @@ def pick_and_place_waypoints() -> list[Waypoint]:
 
 
 def goal_steps(problem) -> list[tuple[str, str]]:
-    """(object, target) of every goal predicate, in the goal's order; raises ``UnsupportedGoal``."""
+    """(object, target) of every goal predicate of a LIBERO problem env, in the goal's order;
+    raises ``UnsupportedGoal``."""
+    return _pick_and_place_steps(problem.parsed_problem["goal_state"])
+
+
+def goal_steps_of_bddl(path: str) -> list[tuple[str, str]]:
+    """``goal_steps`` of a task's BDDL file, read without building its scene."""
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    return _pick_and_place_steps(robosuite_parse_problem(path)["goal_state"])
+
+
+def _pick_and_place_steps(goal: list[list[str]]) -> list[tuple[str, str]]:
     steps = []
-    for predicate in problem.parsed_problem["goal_state"]:
+    for predicate in goal:
         if predicate[0].lower() not in PREDICATES or len(predicate) != 3:
             raise UnsupportedGoal(
                 f"goal predicate {predicate}: the scripted expert handles {PREDICATES} of an object and a target only"

@@ -426,7 +426,7 @@ class CollectJob(ResumableJob[CollectResult]):
         with self.dataset_build(work) as build:
             self._build_dataset(kept, stats, work, build)
         info = {
-            "tasks": {t: _stats_json(s) for t, s in stats.items()},
+            "tasks": {t: stats_json(s) for t, s in stats.items()},
             "episodes": [
                 {
                     "episode_index": i,
@@ -617,7 +617,7 @@ def collect(
     return CollectJob(cfg, on_event=on_event).run()
 
 
-def _stats_json(s: TaskStats) -> dict:
+def stats_json(s: TaskStats) -> dict:
     d = asdict(s)
     d["success_rate"] = s.success_rate
     return d
