@@ -30,21 +30,14 @@ def test_a_task_the_expert_cannot_do_is_refused_by_name_before_any_rollout(tmp_p
     assert not (tmp_path / "ds").exists() and not list(tmp_path.iterdir())
 
 
-@pytest.mark.libero
-@pytest.mark.slow
-def test_a_killed_collection_resumes_and_its_frames_are_what_lerobots_env_processor_gives(tmp_path):
-    """libero_object task 0, two episodes at 32 px: killed after its first attempt and resumed; then
-    each kept episode's actions are replayed from its init state in a fresh env, and every frame's
-    state and both cameras equal LeRobot's preprocess_observation + LiberoProcessorStep output for that
-    sim state (the images upright: the raw camera turned by 180 degrees)."""
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    """libero_object task 0, two episodes at 32 px, killed after its first attempt and resumed:
+    (dataset root, its meta/arvrm_collect.json, the resumed run's result)."""
     pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.envs.utils import preprocess_observation
-
-    from lerobot_arvrm.envs.libero_env import ArvrmLiberoEnvConfig
-
+    root = tmp_path_factory.mktemp("libero") / "ds"
     cfg = LiberoCollectConfig(suite="libero_object", task_ids=[0], episodes_per_task=2, max_attempts=3, resolution=32,
-                              video=False, root=tmp_path / "ds", repo_id="local/libero_test", progress=False)  # fmt: skip
+                              video=False, root=root, repo_id="local/libero_test", progress=False)  # fmt: skip
 
     class Killed(Exception):
         pass
@@ -55,10 +48,23 @@ def test_a_killed_collection_resumes_and_its_frames_are_what_lerobots_env_proces
     with pytest.raises(Killed):
         collect(cfg, on_event=kill_after_first)
     result = collect(cfg)
-    assert result.attempts_resumed == 1 and result.num_episodes == 2
+    return root, json.loads((root / "meta" / "arvrm_collect.json").read_text()), result
 
-    ds = LeRobotDataset("local/libero_test", root=tmp_path / "ds")
-    kept = json.loads((tmp_path / "ds" / "meta" / "arvrm_collect.json").read_text())["episodes"]
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_a_killed_collection_resumes_and_its_frames_are_what_lerobots_env_processor_gives(collected):
+    """Each kept episode's actions replayed from its init state in a fresh env: every frame's state
+    and both cameras equal LeRobot's preprocess_observation + LiberoProcessorStep output for that
+    sim state (the images upright: the raw camera turned by 180 degrees)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.envs.utils import preprocess_observation
+
+    from lerobot_arvrm.envs.libero_env import ArvrmLiberoEnvConfig
+
+    root, info, result = collected
+    assert result.attempts_resumed == 1 and result.num_episodes == 2
+    ds = LeRobotDataset("local/libero_test", root=root)
     assert ds.fps == 20 and ds.meta.robot_type == "panda" and ds.num_episodes == 2
     assert ds[0]["task"] == "pick up the alphabet soup and place it in the basket"
     env_cfg = ArvrmLiberoEnvConfig(task="libero_object", task_ids=[0], observation_height=32, observation_width=32)
@@ -68,17 +74,42 @@ def test_a_killed_collection_resumes_and_its_frames_are_what_lerobots_env_proces
     try:
         for episode in range(2):
             start, end = int(ds.meta.episodes["dataset_from_index"][episode]), int(ds.meta.episodes["dataset_to_index"][episode])
-            init_state = kept[episode]["init_state"]
+            init_state = info["episodes"][episode]["init_state"]
             env.init_state_id = init_state
             raw, _ = vec.reset(seed=[init_state])
             for index in range(start, end):
                 frame = ds[index]
                 expected = env_preprocessor({**preprocess_observation(raw), "task": [env.task_description]})
                 np.testing.assert_array_equal(frame["observation.state"].numpy(), expected["observation.state"][0].numpy())
-                for key, camera in (("image", "image"), ("image2", "image2")):
+                for key in ("image", "image2"):
                     stored = (frame[f"observation.images.{key}"].permute(1, 2, 0) * 255).round().byte().numpy()
-                    np.testing.assert_array_equal(stored, raw["pixels"][camera][0][::-1, ::-1])
-                raw, _, terminated, _, info = vec.step(frame["action"].numpy()[None])
-            assert terminated[0] and info["is_success"][0], f"episode {episode}: the replayed actions did not end in success"
+                    np.testing.assert_array_equal(stored, raw["pixels"][key][0][::-1, ::-1])
+                raw, _, terminated, _, info_step = vec.step(frame["action"].numpy()[None])
+            assert terminated[0] and info_step["is_success"][0], f"episode {episode}: the replayed actions did not end in success"
     finally:
         vec.close()
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_lerobot_train_on_collected_libero_data_and_lerobot_eval_on_lerobots_libero_env(collected, tiny_vit_dir, tmp_path):
+    """lerobot-train --policy.type=arvrm on the collected dataset (two cameras, 8-D state with a 2-D
+    gripper, 7-D action), then lerobot-eval --env.type=libero on the task it was collected from."""
+    from cli import run_cli, tiny_policy_args
+
+    root, _, _ = collected
+    train = tmp_path / "train"
+    run_cli("lerobot-train", *tiny_policy_args(tiny_vit_dir), "--policy.gripper_state_dims=2", "--dataset.repo_id=local/libero_test",
+            f"--dataset.root={root}", "--steps=4", "--batch_size=2", "--num_workers=0", "--save_freq=4", "--log_freq=2",
+            f"--output_dir={train}", "--wandb.enable=false", timeout=900)  # fmt: skip
+    checkpoint = train / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert {k: v["shape"] for k, v in config["input_features"].items()} == {
+        "observation.images.image": [3, 32, 32], "observation.images.image2": [3, 32, 32], "observation.state": [8]}
+    assert config["output_features"]["action"]["shape"] == [7]
+    out = tmp_path / "eval"
+    run_cli("lerobot-eval", f"--policy.path={checkpoint}", "--env.type=libero", "--env.task=libero_object", "--env.task_ids=[0]",
+            "--env.observation_height=32", "--env.observation_width=32", "--env.episode_length=8", "--eval.n_episodes=1",
+            "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}", timeout=900)  # fmt: skip
+    (task,) = json.loads((out / "eval_info.json").read_text())["per_task"]
+    assert task["task_group"] == "libero_object" and len(task["metrics"]["successes"]) == 1
