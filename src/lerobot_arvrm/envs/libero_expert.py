@@ -8,18 +8,19 @@ controller's 0.05 m per unit, and the gripper: -1 open, +1 closed) through: hove
 object, descend, close, lift, carry over the target, lower, open, rise. The hand keeps its reset
 orientation (a top-down grasp) and grasps an object at its centre, or ``GRASP_DEPTH`` below its
 top where it is taller (the palm would land on a bottle's top before the fingers reach its
-middle); it lowers the object until its bottom is ``RELEASE_ABOVE`` over the target's base. A predicate it cannot handle (``Open``, ``TurnOn``, ...) is refused
-by name (``UnsupportedGoal``), so an uncovered task is never collected silently.
+middle). Four choices make tall and tightly placed objects work:
+- the grasp point is fixed once the hand hovers over the object, so a nudged object is not chased;
+- the descent is slow (``DESCEND_SPEED``), so the hand does not overshoot into a bottle's cap;
+- a descent that stalls (the palm resting on a top) closes where the hand stopped;
+- the carry height keeps the held object's bottom ``CLEARANCE`` above the target's top (a
+  basket's rim).
+It lowers the object until its bottom is ``RELEASE_ABOVE`` over the target's base. A predicate it
+cannot handle (``Open``, ``TurnOn``, ...) is refused by name (``UnsupportedGoal``), so an uncovered
+task is never collected silently.
 
-It is a privileged expert: it sees object poses no policy sees, to make demonstrations.
-
-Coverage so far (issue 22, deliverable 2, in progress), from LIBERO's first init states on a loaded
-2-core CPU: libero_object 0 (alphabet soup into the basket) succeeded in all 3 episodes run, in
-112-115 steps. libero_object 1 (cream cheese) failed twice: the hand's long side, along the
-fingers' closing axis, lands on the tomato sauce can beside the box; a grasp point chosen along the
-box's length away from its neighbours is the next step. libero_object 2 (salad dressing) failed
-twice, the palm meeting the bottle's top (``GRASP_DEPTH`` is set from that contact and not yet run
-again). The other tasks have not been run.
+It is a privileged expert: it sees object poses no policy sees, to make demonstrations. How often
+it succeeds, per task over LIBERO's init states, and which tasks it does not cover:
+``benchmarks/results/libero_expert/`` (``benchmarks/libero_expert_table.py``).
 """
 
 from __future__ import annotations
@@ -32,12 +33,17 @@ import numpy as np
 HOVER = 0.10  # above the object's top before descending
 CARRY_Z = 0.25  # lift to this height before carrying (the hand's, not the object's)
 RELEASE_ABOVE = 0.03  # the held object's bottom above the target's base when the hand opens
+CLEARANCE = 0.05  # the held object's bottom above the target's top while carried
 # How far below an object's top a tall object is grasped: less than the 3.3 cm the fingers reach
 # below the palm (measured: in the salad dressing's run at 3.5 cm the palm's collision geometry
 # met the bottle's top with the grip site 3.3 cm below it).
 GRASP_DEPTH = 0.025
 GRASP_MIN_Z = 0.015  # the fingers stop at the table: never command the grasp lower than this
 REACHED = 0.01  # a waypoint is reached within this distance
+DESCEND_SPEED = 0.4  # the largest downward action while descending to the grasp (of 1)
+# Descending, the hand has stopped (on an object's top) when it fell less than STALL_TRAVEL in
+# STALL_STEPS steps: it closes there.
+STALL_STEPS, STALL_TRAVEL = 5, 0.002
 GRIPPER_STEPS = 12  # steps to close or open the gripper
 GAIN = 1.0  # proportional gain: action = GAIN * error / the controller's 0.05 m per unit
 MOTION_STEP = 0.05
@@ -103,11 +109,13 @@ class PickPlaceExpert:
     waypoint: int = 0
     held: int = 0
     plan: list[Waypoint] = field(default_factory=pick_and_place_waypoints)
-    grasp: np.ndarray | None = None  # where the hand closed, fixed from then on
+    grasp: np.ndarray | None = None  # the grasp point, fixed once the hand hovers over the object
     hang: float = 0.0  # the grasped object's bottom below the hand
+    descent: list[float] = field(default_factory=list)  # the hand's heights while descending
 
     def reset(self, problem) -> None:
         self.steps, self.stage, self.waypoint, self.held, self.grasp = goal_steps(problem), 0, 0, 0, None
+        self.descent = []
 
     @property
     def done(self) -> bool:
@@ -131,26 +139,38 @@ class PickPlaceExpert:
             goal = self.grasp.copy()
         else:
             goal = _position(problem, obj)
-        goal[2] = self._height(problem, point.height, obj, goal[2])
+        goal[2] = self._height(problem, point.height, obj, goal[2], place)
         error = goal - hand
         action[:3] = np.clip(GAIN * error / MOTION_STEP, -1.0, 1.0)
+        descending = point.name == "descend"
+        if descending:
+            # Slowly, so the hand does not overshoot into a tall object's top.
+            action[2] = max(action[2], -DESCEND_SPEED)
+            self.descent.append(float(hand[2]))
         action[6] = point.gripper
-        if np.linalg.norm(error) < REACHED or (point.hold_steps and self.held):
+        stalled = descending and len(self.descent) > STALL_STEPS and self.descent[-STALL_STEPS - 1] - hand[2] < STALL_TRAVEL
+        if np.linalg.norm(error) < REACHED or stalled or (point.hold_steps and self.held):
             self.held += 1
             if self.held > point.hold_steps:
-                if point.name == "descend":
-                    self.grasp = goal.copy()
-                    self.hang = goal[2] - _extent(problem, obj)[0]
+                if point.name == "hover over the object":
+                    # The grasp point is fixed from here on: the hand does not chase an object it nudges.
+                    grasp_z = self._height(problem, "grasp", obj, goal[2])
+                    self.grasp = np.array([goal[0], goal[1], grasp_z])
+                elif descending:
+                    # Where the hand stopped: on a tall object the palm may rest on its top above the goal.
+                    self.grasp = hand.copy()
+                    self.hang = hand[2] - _extent(problem, obj)[0]
                 self._advance()
         return action
 
-    def _height(self, problem, kind: str, obj: str, base_z: float) -> float:
+    def _height(self, problem, kind: str, obj: str, base_z: float, place: str | None = None) -> float:
         """The hand's height at a waypoint of kind ``kind`` (``base_z``: the followed position's)."""
         if kind == "carry":
-            return CARRY_Z
+            # High enough that the held object's bottom clears the target's top (a basket's rim).
+            return max(CARRY_Z, _extent(problem, _body_of(problem, place))[1] + CLEARANCE + self.hang)
         if kind == "release":
             return base_z + RELEASE_ABOVE + self.hang
-        if self.grasp is not None:
+        if self.grasp is not None and kind != "hover":
             return self.grasp[2]
         bottom, top = _extent(problem, obj)
         if kind == "hover":
@@ -158,20 +178,25 @@ class PickPlaceExpert:
         return max(min((bottom + top) / 2, top - GRASP_DEPTH), GRASP_MIN_Z)
 
     def _advance(self) -> None:
-        self.held = 0
+        self.held, self.descent = 0, []
         self.waypoint += 1
         if self.waypoint == len(self.plan):
             self.waypoint, self.stage, self.grasp = 0, self.stage + 1, None
 
 
-def _position(problem, name: str) -> np.ndarray:
-    """World position of an object's body, or of a region's site (``basket_1_contain_region``)."""
+def _body_of(problem, name: str) -> str:
+    """The object body of ``name``: itself, or the object a region (``basket_1_contain_region``) belongs to."""
     if name in problem.obj_body_id:
-        return problem.sim.data.body_xpos[problem.obj_body_id[name]].copy()
+        return name
     state = problem.object_states_dict[name]
     if hasattr(state, "parent_name") and state.parent_name in problem.obj_body_id:
-        return problem.sim.data.body_xpos[problem.obj_body_id[state.parent_name]].copy()
+        return state.parent_name
     raise UnsupportedGoal(f"no position for {name!r}: neither an object body nor a region of one")
+
+
+def _position(problem, name: str) -> np.ndarray:
+    """World position of an object's body, or of the body a region belongs to."""
+    return problem.sim.data.body_xpos[problem.obj_body_id[_body_of(problem, name)]].copy()
 
 
 def _extent(problem, name: str) -> tuple[float, float]:
