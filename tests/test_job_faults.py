@@ -378,3 +378,44 @@ def test_a_long_clip_is_streamed_not_held(tmp_path):
         tracemalloc.stop()
     assert entry["status"] == "converted" and entry["frames"] == 180
     assert peak < 30 * 2**20, f"{peak / 2**20:.0f} MB held for the clip"
+
+
+def test_overwrite_never_replaces_another_tools_output_that_shares_its_info_file(tmp_path):
+    """Two tools that write the same info file (meta/arvrm_collect.json): one's --overwrite must not
+    take the other's finished output for its own."""
+    from lerobot_arvrm.job import JobConfig, JobError, ResumableJob
+    from lerobot_arvrm.resumable import atomic_write_json
+
+    class Tool(ResumableJob):
+        what, error, config_class, info_path, work_suffix, format_version = "output", JobError, JobConfig, "meta/info.json", "work", 1
+
+        def prepare(self):
+            return tmp_path / "out"
+
+        def settings(self):
+            return {}
+
+        def unit_key(self, entry):
+            return entry["unit"]
+
+        def execute(self, work, journal):
+            build = work / "build"
+            atomic_write_json(build / "data.json", {"made by": self.tool})
+            return build, {}, None
+
+        def result_from_info(self, info):
+            return None
+
+        def print_summary(self, result, elapsed):
+            pass
+
+    class First(Tool):
+        tool = "tool-a"
+
+    class Second(Tool):
+        tool = "tool-b"
+
+    First(JobConfig(progress=False)).run()
+    with pytest.raises(JobError, match=r"is an output of tool-a, not of tool-b.*even with --overwrite"):
+        Second(JobConfig(overwrite=True, progress=False)).run()
+    assert json.loads((tmp_path / "out" / "data.json").read_text()) == {"made by": "tool-a"}

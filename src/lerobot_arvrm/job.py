@@ -1,7 +1,7 @@
 """One framework for the project's dataset-writing tools: :class:`ResumableJob`.
 
-``arvrm-collect-metaworld``, ``arvrm-convert-human`` and ``arvrm-make-human-corpus`` are
-subclasses. A tool supplies its arguments (a :class:`JobConfig` dataclass, parsed by draccus, the
+``arvrm-collect-metaworld``, ``arvrm-collect-libero``, ``arvrm-convert-human`` and
+``arvrm-make-human-corpus`` are subclasses. A tool supplies its arguments (a :class:`JobConfig` dataclass, parsed by draccus, the
 parser LeRobot uses), the checks and index reading done before any work (:meth:`prepare`), the
 work itself (:meth:`execute`: journaled units, then a build directory) and its summary. The base
 owns the rest, the same for every tool:
@@ -256,6 +256,11 @@ class ResumableJob(abc.ABC, Generic[Result]):
                 f"output {root} already exists and is not an {self.tool} output (no "
                 f"{self.info_path}); {self.tool} replaces only its own output, even with "
                 "--overwrite: delete it yourself or choose another output directory"
+            )
+        if isinstance(info, dict) and info.get("tool", self.tool) != self.tool:
+            raise self.error(
+                f"output {root} is an output of {info['tool']}, not of {self.tool} ({self.info_path} says so); "
+                f"{self.tool} replaces only its own output, even with --overwrite: choose another output directory"
             )
         if self.cfg.overwrite:
             return None
