@@ -5,19 +5,19 @@ primitive for is listed as uncovered, with the predicate. Each covered task runs
 LIBERO's init states ``0 .. N-1`` in LeRobot's LIBERO env (``arvrm_libero``), exactly as
 ``arvrm-collect-libero`` rolls it out (``libero_collect.rollout``). Each episode becomes one JSON
 cell under ``--out``/cells, written as soon as it ends: a rerun, in this session or a later one
-from the committed cells, runs only the missing episodes. Cells made by other expert code are
-refused: the table compares one expert.
+from the committed cells, runs only the missing episodes. Cells of another ``EXPERT_VERSION``
+(``libero_expert``, raised whenever the expert's actions change) are refused: the table compares
+one expert.
 
     .venv-libero/bin/python benchmarks/libero_expert_table.py --suite libero_object --init-states 20 \
         --out benchmarks/results/libero_expert
 
-Writes ``table.md`` and ``table.json`` (successes with Wilson 95% CIs, mean episode length, and the
+Writes ``<suite>_table.md`` and ``<suite>_table.json`` (successes with Wilson 95% CIs, mean episode length, and the
 uncovered tasks with their reasons) beside the cells. Cameras render at ``--resolution`` (32 px by
 default): the expert reads the simulator's state, and rendering does not touch the physics.
 """
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -28,17 +28,6 @@ from provenance import cpu_name
 
 from lerobot_arvrm.resumable import atomic_write_json
 from lerobot_arvrm.stats import wilson
-
-EXPERT_FILES = ("libero_expert.py", "libero_collect.py", "libero_env.py")
-
-
-def expert_digest() -> str:
-    """A digest of the code that decides an episode: the expert, the rollout and the env."""
-    import lerobot_arvrm.envs as envs
-
-    folder = Path(envs.__file__).parent
-    return hashlib.sha1(b"".join((folder / name).read_bytes() for name in EXPERT_FILES)).hexdigest()
-
 
 def suite_tasks(suite_name: str, task_ids: list[int] | None) -> tuple[object, dict[int, str], dict[int, str]]:
     """(the LIBERO suite, {covered task id: instruction}, {uncovered task id: instruction and reason})."""
@@ -58,7 +47,7 @@ def suite_tasks(suite_name: str, task_ids: list[int] | None) -> tuple[object, di
     return suite, covered, uncovered
 
 
-def run_cells(args, covered: dict[int, str], digest: str) -> None:
+def run_cells(args, covered: dict[int, str], version: int) -> None:
     from lerobot_arvrm.envs.libero_collect import rollout
     from lerobot_arvrm.envs.libero_env import ArvrmLiberoEnvConfig
 
@@ -74,7 +63,7 @@ def run_cells(args, covered: dict[int, str], digest: str) -> None:
                 start = time.monotonic()
                 success, episode = rollout(vec, env_cfg.get_env_processors()[0], init_state)
                 cell = {"suite": args.suite, "task_id": task_id, "init_state": init_state, "success": success,
-                        "steps": len(episode["action"]), "expert": digest, "machine": cpu_name(),
+                        "steps": len(episode["action"]), "expert_version": version, "machine": cpu_name(),
                         "seconds": round(time.monotonic() - start, 1), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
                 atomic_write_json(cell_path(args.out, args.suite, task_id, init_state), cell)
                 print(f"{args.suite} task {task_id} init state {init_state}: {'success' if success else 'failure'} in "
@@ -87,13 +76,13 @@ def cell_path(out: Path, suite: str, task_id: int, init_state: int) -> Path:
     return out / "cells" / suite / f"task_{task_id:02d}" / f"init_{init_state:02d}.json"
 
 
-def read_cells(out: Path, suite: str, covered: dict[int, str], init_states: int, digest: str) -> dict[int, list[dict]]:
+def read_cells(out: Path, suite: str, covered: dict[int, str], init_states: int, version: int) -> dict[int, list[dict]]:
     cells = {t: [json.loads(p.read_text()) for s in range(init_states) if (p := cell_path(out, suite, t, s)).is_file()]
              for t in covered}  # fmt: skip
-    others = sorted({c["expert"] for cs in cells.values() for c in cs} - {digest})
+    others = sorted({c["expert_version"] for cs in cells.values() for c in cs} - {version})
     if others:
-        raise SystemExit(f"cells under {out / 'cells' / suite} were made by other expert code ({', '.join(o[:12] for o in others)}; "
-                         f"this code is {digest[:12]}): delete them to run them again with this expert")  # fmt: skip
+        raise SystemExit(f"cells under {out / 'cells' / suite} were made by expert versions {others}, this code's is {version}: "
+                         "delete them to run them again with this expert")  # fmt: skip
     return cells
 
 
@@ -108,12 +97,14 @@ def summarize(args, covered, uncovered, cells) -> dict:
                      "ci95": [low, high], "failed_init_states": [c["init_state"] for c in done if not c["success"]],
                      "mean_length": sum(lengths) / len(lengths) if lengths else None,
                      "seconds_per_episode": sum(c["seconds"] for c in done) / len(done) if done else None})  # fmt: skip
-    return {"suite": args.suite, "init_states": args.init_states, "rows": rows, "uncovered": {str(k): v for k, v in uncovered.items()},
+    from lerobot_arvrm.envs.libero_expert import EXPERT_VERSION
+
+    return {"suite": args.suite, "init_states": args.init_states, "expert_version": EXPERT_VERSION, "rows": rows, "uncovered": {str(k): v for k, v in uncovered.items()},
             "machines": sorted({c["machine"] for cs in cells.values() for c in cs})}  # fmt: skip
 
 
 def markdown(table: dict, command: str) -> str:
-    lines = [f"# The scripted expert on {table['suite']}: LIBERO's init states 0-{table['init_states'] - 1}", "",
+    lines = [f"# The scripted expert (version {table['expert_version']}) on {table['suite']}: LIBERO's init states 0-{table['init_states'] - 1}", "",
              f"Command: `{command}`. Machines: {', '.join(table['machines']) or '-'}.", "",
              "| task | instruction | successes | 95% CI (Wilson) | failed init states | mean length of a success | s per episode |",
              "|---:|---|---:|---:|---|---:|---:|"]  # fmt: skip
@@ -139,12 +130,13 @@ def main() -> int:
     parser.add_argument("--summarize-only", action="store_true", help="write the table from the cells there, run nothing")
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
-    digest = expert_digest()
+    from lerobot_arvrm.envs.libero_expert import EXPERT_VERSION
+
     _, covered, uncovered = suite_tasks(args.suite, args.task_ids)
-    read_cells(args.out, args.suite, covered, args.init_states, digest)  # refuse other experts' cells before any rollout
+    read_cells(args.out, args.suite, covered, args.init_states, EXPERT_VERSION)  # other experts' cells: refused before any rollout
     if not args.summarize_only:
-        run_cells(args, covered, digest)
-    table = summarize(args, covered, uncovered, read_cells(args.out, args.suite, covered, args.init_states, digest))
+        run_cells(args, covered, EXPERT_VERSION)
+    table = summarize(args, covered, uncovered, read_cells(args.out, args.suite, covered, args.init_states, EXPERT_VERSION))
     name = f"{args.suite}_table"
     atomic_write_json(args.out / f"{name}.json", table)
     command = "python benchmarks/libero_expert_table.py " + " ".join(sys.argv[1:])

@@ -11,11 +11,21 @@ import pytest
 from lerobot_arvrm.envs.libero_collect import LiberoCollectConfig, LiberoCollectError, collect, dataset_features
 
 
-def test_the_layout_is_lerobots_libero_layout():
+def test_the_layout_is_the_one_lerobots_libero_env_and_processor_give_a_policy():
+    """The camera keys LeRobot's LIBERO config maps its cameras to, the state LiberoProcessorStep
+    builds, and the action LeRobot's env takes."""
+    from lerobot.configs.types import FeatureType, PipelineFeatureType
+    from lerobot.envs.configs import LiberoEnv
+    from lerobot.processor import LiberoProcessorStep
+
+    env = LiberoEnv(observation_height=256, observation_width=256)
+    processed = LiberoProcessorStep().transform_features({PipelineFeatureType.OBSERVATION: {}, FeatureType.STATE: {}})
     features = dataset_features(256, video=True)
-    assert set(features) == {"observation.images.image", "observation.images.image2", "observation.state", "action"}
-    assert features["observation.images.image"]["shape"] == (256, 256, 3) == features["observation.images.image2"]["shape"]
-    assert features["observation.state"]["shape"] == (8,) and features["action"]["shape"] == (7,)
+    cameras = {env.features_map[key] for key in env.features if env.features[key].type is FeatureType.VISUAL}
+    assert {k for k in features if k.startswith("observation.images.")} == cameras == {"observation.images.image", "observation.images.image2"}
+    assert all(features[k]["shape"] == env.features[key].shape for key in env.features for k in [env.features_map[key]] if k in cameras)
+    assert features["observation.state"]["shape"] == processed[FeatureType.STATE]["observation.state"].shape
+    assert features["action"]["shape"] == env.features["action"].shape
 
 
 @pytest.mark.libero
@@ -33,28 +43,37 @@ def test_a_task_the_expert_cannot_do_is_refused_by_name_before_any_rollout(tmp_p
 @pytest.fixture(scope="module")
 def collected(tmp_path_factory):
     """libero_object task 0, two episodes at 32 px, killed after its first attempt and resumed:
-    (dataset root, its meta/arvrm_collect.json, the resumed run's result)."""
+    (dataset root, its meta/arvrm_collect_libero.json, the resumed run's result). The kill comes
+    after the second attempt, and the first attempt's episode file is then torn: the resumed run
+    must run that attempt again and keep the second from its journal."""
     pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
     root = tmp_path_factory.mktemp("libero") / "ds"
-    cfg = LiberoCollectConfig(suite="libero_object", task_ids=[0], episodes_per_task=2, max_attempts=3, resolution=32,
+    cfg = LiberoCollectConfig(suite="libero_object", task_ids=[0], episodes_per_task=2, max_attempts=3, first_init_state=0, resolution=32,
                               video=False, root=root, repo_id="local/libero_test", progress=False)  # fmt: skip
 
     class Killed(Exception):
         pass
 
-    def kill_after_first(kind, info):
-        raise Killed
+    attempts = []
+
+    def kill_after_second(kind, info):
+        attempts.append(info)
+        if len(attempts) == 2:
+            raise Killed
 
     with pytest.raises(Killed):
-        collect(cfg, on_event=kill_after_first)
+        collect(cfg, on_event=kill_after_second)
+    assert [a["success"] for a in attempts] == [True, True], "the expert failed one of the two init states"
+    (first_episode,) = root.parent.glob(f".ds.libero-collect-work/episodes/task_000/init_{cfg.first_init_state:03d}.npz")
+    first_episode.write_bytes(first_episode.read_bytes()[:100])
     result = collect(cfg)
-    return root, json.loads((root / "meta" / "arvrm_collect.json").read_text()), result
+    return root, json.loads((root / "meta" / "arvrm_collect_libero.json").read_text()), result
 
 
 @pytest.mark.libero
 @pytest.mark.slow
 def test_a_killed_collection_resumes_and_its_frames_are_what_lerobots_env_processor_gives(collected):
-    """Each kept episode's actions replayed from its init state in a fresh env: every frame's state
+    """Each kept episode's actions replayed from its init state in an env of its own: every frame's state
     and both cameras equal LeRobot's preprocess_observation + LiberoProcessorStep output for that
     sim state (the images upright: the raw camera turned by 180 degrees)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -63,7 +82,7 @@ def test_a_killed_collection_resumes_and_its_frames_are_what_lerobots_env_proces
     from lerobot_arvrm.envs.libero_env import ArvrmLiberoEnvConfig
 
     root, info, result = collected
-    assert result.attempts_resumed == 1 and result.num_episodes == 2
+    assert (result.attempts_run, result.attempts_resumed, result.num_episodes) == (1, 1, 2)
     ds = LeRobotDataset("local/libero_test", root=root)
     assert ds.fps == 20 and ds.meta.robot_type == "panda" and ds.num_episodes == 2
     assert ds[0]["task"] == "pick up the alphabet soup and place it in the basket"

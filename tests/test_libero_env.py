@@ -132,28 +132,50 @@ def test_the_expert_takes_the_goals_pick_and_place_predicates_in_order_and_refus
 
 @pytest.mark.libero
 @pytest.mark.slow
-def test_the_scripted_expert_puts_the_alphabet_soup_in_the_basket():
-    """libero_object task 0 from LIBERO's init states 0 and 1, every action inside the action space."""
+@pytest.mark.parametrize(
+    "suite, task_id, init_states",
+    [("libero_object", 0, (0, 1)), ("libero_object", 7, (0,)), ("libero_10", 0, (0,))],
+    ids=["alphabet soup into the basket", "milk, a tall carton, into the basket", "two objects into the basket, in turn"],
+)
+def test_the_scripted_expert_solves_pick_and_place_tasks_from_fixed_init_states(suite, task_id, init_states):
+    """From LIBERO's init states, every action inside the action space; libero_10 task 0 is a
+    two-step task (the alphabet soup, then the tomato sauce), so its two subgoals are counted too."""
     pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
     from lerobot_arvrm.envs.libero_expert import PickPlaceExpert
 
-    vec = ArvrmLiberoEnvConfig(task="libero_object", task_ids=[0], observation_height=32, observation_width=32).create_envs(
+    vec = ArvrmLiberoEnvConfig(task=suite, task_ids=[task_id], observation_height=32, observation_width=32).create_envs(
         n_envs=1
-    )["libero_object"][0]
+    )[suite][task_id]
     try:
         env = vec.envs[0].unwrapped
-        for init_state in (0, 1):
+        for init_state in init_states:
             env.init_state_id = init_state  # LeRobot's env takes its init states in turn; pin which
             vec.reset(seed=[init_state])
             problem = env._env.env
             expert = PickPlaceExpert()
             expert.reset(problem)
+            subgoals = []
             for _ in range(env._max_episode_steps):
                 action = expert.act(problem)
                 assert vec.single_action_space.contains(action)
                 _, _, terminated, _, info = vec.step(action[None])
+                if not subgoals or subgoals[-1] != info["subgoals"][0]:
+                    subgoals.append(int(info["subgoals"][0]))
                 if terminated[0]:
                     break
             assert info["is_success"][0], f"init state {init_state}: the expert ended at {expert.phase!r}"
+            assert subgoals == list(range(len(expert.steps) + 1)), f"the subgoals were reached one at a time: {subgoals}"
     finally:
         vec.close()
+
+
+@pytest.mark.libero
+@pytest.mark.parametrize("use_async_envs", [False, True])
+def test_the_vector_envs_are_the_kind_lerobots_libero_config_builds(use_async_envs):
+    """Async ones lazy, in forkserver workers, frozen at episode end, as LeRobot's own libero env's."""
+    pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
+    from lerobot.envs.configs import LiberoEnv
+
+    ours = ArvrmLiberoEnvConfig(task="libero_object", task_ids=[0]).create_envs(n_envs=2, use_async_envs=use_async_envs)
+    lerobots = LiberoEnv(task="libero_object", task_ids=[0]).create_envs(n_envs=2, use_async_envs=use_async_envs)
+    assert type(ours["libero_object"][0]) is type(lerobots["libero_object"][0])

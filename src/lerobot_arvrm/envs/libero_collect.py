@@ -23,13 +23,16 @@ fps 20 (LIBERO's control frequency, LeRobot's ``LiberoEnv.fps``), ``robot_type``
 
 Attempts and episodes
 ---------------------
-* Attempt ``a`` of a task starts from LIBERO's init state ``a`` of that task (LeRobot's env, its
-  ``init_state_id`` pinned) with reset seed ``a``. It succeeds when the env reports
-  ``is_success`` (LeRobot's env terminates there) within the suite's episode limit. Only
-  successful attempts are kept, each up to and including its successful step.
+* Attempt ``a`` of a task starts from LIBERO's init state ``--first_init_state + a`` of that task
+  (LeRobot's env, its ``init_state_id`` pinned), with that number as the reset seed. It succeeds
+  when the env reports ``is_success`` (LeRobot's env terminates there) within the suite's
+  episode limit. Only successful attempts are kept, each up to and including its successful step.
 * Attempts run in order until ``--episodes_per_task`` successes or ``--max_attempts`` attempts
-  (at most the task's number of init states). The per-task success rates and every kept
-  episode's init state are in ``meta/arvrm_collect.json``.
+  (within the task's init states). The per-task success rates and every kept episode's init
+  state are in ``meta/arvrm_collect_libero.json``.
+* ``lerobot-eval``'s LIBERO env starts episode ``e`` from init state ``e``, so the default
+  ``--first_init_state=25`` keeps an evaluation of up to 25 episodes on init states the data never
+  saw; a collection that overlaps the first ones says so.
 * A task whose goal the expert has no primitive for is refused before any rollout, naming the
   predicate (``libero_expert.UnsupportedGoal``): an uncovered task is never collected silently.
 
@@ -38,7 +41,7 @@ framework's (``lerobot_arvrm.job.ResumableJob``), as for ``arvrm-collect-metawor
 is journaled, a killed collection resumes after its last journaled attempt, and ``<root>`` is
 either absent or a complete dataset.
 
-Evaluating on the frames it trained on: ``meta/arvrm_collect.json`` records the render settings
+Evaluating on the frames it trained on: ``meta/arvrm_collect_libero.json`` records the render settings
 (``rendered_look``); the summary prints them as ``lerobot-eval --env.type=arvrm_libero`` flags.
 
 LIBERO runs in its own venv (``make libero-setup``); this module imports LIBERO only in the job.
@@ -50,7 +53,7 @@ import json
 import os
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -67,7 +70,7 @@ CAMERAS = {"image": "agentview_image", "image2": "robot0_eye_in_hand_image"}  # 
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y", "eef_axis_angle_z",
                "gripper_qpos_left", "gripper_qpos_right"]  # fmt: skip
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "delta_roll", "delta_pitch", "delta_yaw", "gripper"]
-INFO_FILE = "arvrm_collect.json"  # written to <root>/meta/
+INFO_FILE = "arvrm_collect_libero.json"  # written to <root>/meta/
 _EP_KEYS = ("image", "image2", "state", "action")
 
 __all__ = ["LiberoCollectConfig", "LiberoCollectJob", "collect", "dataset_features", "main", "rendered_look"]
@@ -87,8 +90,10 @@ class LiberoCollectConfig(JobConfig):
     """Tasks of the suite, by LIBERO's index (``--task_ids=[0,3]``); default: every task."""
     episodes_per_task: int = 20
     """Successful episodes to keep per task."""
-    max_attempts: int = 30
+    max_attempts: int = 25
     """Init states tried per task, at most (LIBERO has 50 per task)."""
+    first_init_state: int = 25
+    """The first of LIBERO's init states tried; lerobot-eval evaluates from init state 0 on."""
     resolution: int = 256
     """Square camera image size, both cameras (LeRobot's published LIBERO datasets: 256)."""
     video: bool = True
@@ -108,7 +113,6 @@ class CollectResult:
     attempts_run: int = 0  # attempts simulated by this run
     attempts_resumed: int = 0  # attempts taken from the journal of an interrupted run
     already_complete: bool = False
-    look: dict[str, Any] = field(default_factory=dict)
 
 
 def dataset_features(resolution: int, video: bool) -> dict[str, dict]:
@@ -125,13 +129,11 @@ def dataset_features(resolution: int, video: bool) -> dict[str, dict]:
 def rendered_look(root: str | Path) -> dict[str, Any] | None:
     """The ``arvrm_libero`` env fields that render frames as the dataset at ``root`` was rendered
     (``observation_height``, ``observation_width``, ``camera_name``), or ``None`` when it has no
-    ``meta/arvrm_collect.json`` of this collector."""
+    ``meta/arvrm_collect_libero.json``."""
     path = Path(root) / "meta" / INFO_FILE
     if not path.is_file():
         return None
-    made = json.loads(path.read_text()).get("fingerprint") or {}
-    if made.get("suite") is None:
-        return None  # another collector's info file (arvrm-collect-metaworld writes the same name)
+    made = json.loads(path.read_text())["fingerprint"]
     return {"observation_height": int(made["resolution"]), "observation_width": int(made["resolution"]),
             "camera_name": ",".join(CAMERAS.values())}  # fmt: skip
 
@@ -142,8 +144,8 @@ def env_flags(look: dict[str, Any], suite: str) -> list[str]:
 
 def policy_frame(observation: dict, env_preprocessor, task: str) -> dict[str, np.ndarray]:
     """One vector-env observation (batch of 1) as ``lerobot-eval`` hands it to a policy, through
-    LeRobot's ``preprocess_observation`` and the env's processor: the upright uint8 camera frames
-    (H, W, 3) and the 8-D state."""
+    LeRobot's ``preprocess_observation`` and the env's processor: ``{"image", "image2"}``, the
+    upright uint8 camera frames (H, W, 3), and ``"state"``, the 8-D state."""
     import torch
     from lerobot.envs.utils import preprocess_observation
 
@@ -157,8 +159,8 @@ def policy_frame(observation: dict, env_preprocessor, task: str) -> dict[str, np
 
 def rollout(vec, env_preprocessor, init_state: int) -> tuple[bool, dict[str, np.ndarray]]:
     """One expert episode from LIBERO's init state ``init_state`` in ``vec`` (an ``arvrm_libero``
-    vector env of one task, one sub-env): (success, the frames ``policy_frame`` gives, the
-    action taken at each)."""
+    vector env of one task, one sub-env): (success, {the ``policy_frame`` keys and ``"action"``,
+    the action taken at each frame, stacked over the episode})."""
     from .libero_expert import PickPlaceExpert
 
     env = vec.envs[0].unwrapped  # LeRobot's LiberoEnv
@@ -190,7 +192,7 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
     error = LiberoCollectError
     config_class = LiberoCollectConfig
     info_path = f"meta/{INFO_FILE}"
-    work_suffix = "collect-work"
+    work_suffix = "libero-collect-work"
     format_version = FORMAT_VERSION
 
     @classmethod
@@ -207,7 +209,9 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
         for ok, message in (
             (cfg.episodes_per_task >= 1, "--episodes_per_task must be >= 1"),
             (cfg.max_attempts >= cfg.episodes_per_task, "--max_attempts must be >= --episodes_per_task"),
+            (cfg.first_init_state >= 0, "--first_init_state must be >= 0"),
             (cfg.resolution >= 8, "--resolution must be >= 8"),
+            (cfg.task_ids is None or len(cfg.task_ids) > 0, "--task_ids=[] names no task; leave it out for every task"),
         ):
             if not ok:
                 raise LiberoCollectError(message)
@@ -221,8 +225,8 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
         return self.root
 
     def _covered_tasks(self) -> dict[int, dict]:
-        """``{task id: {"name", "language", "init_states", "steps"}}`` of the requested tasks, every one
-        checked before any rollout: a known suite and id, a goal the expert covers, enough init states."""
+        """``{task id: {"name", "language"}}`` of the requested tasks, in id order, every one checked
+        before any rollout: a known suite and id, a goal the expert covers, enough init states."""
         from libero.libero import benchmark
 
         from .libero_expert import UnsupportedGoal, goal_steps_of_bddl
@@ -232,21 +236,22 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
         if cfg.suite not in suites:
             raise LiberoCollectError(f"--suite={cfg.suite}: not a LIBERO suite; one of {sorted(suites)}")
         suite = suites[cfg.suite]()
-        ids = list(range(suite.n_tasks)) if cfg.task_ids is None else list(cfg.task_ids)
+        ids = list(range(suite.n_tasks)) if cfg.task_ids is None else sorted(set(cfg.task_ids))
         if bad := [i for i in ids if not 0 <= i < suite.n_tasks]:
             raise LiberoCollectError(f"--task_ids: {bad} not in {cfg.suite}'s 0..{suite.n_tasks - 1}")
         tasks, uncovered = {}, []
         for i in ids:
             task = suite.get_task(i)
             try:
-                steps = goal_steps_of_bddl(suite.get_task_bddl_file_path(i))
+                goal_steps_of_bddl(suite.get_task_bddl_file_path(i))
             except UnsupportedGoal as e:
                 uncovered.append(f"{i} ({task.language!r}: {e})")
                 continue
             init_states = len(suite.get_task_init_states(i))
-            if cfg.max_attempts > init_states:
-                raise LiberoCollectError(f"--max_attempts={cfg.max_attempts}: task {i} of {cfg.suite} has {init_states} init states")
-            tasks[i] = {"name": task.name, "language": task.language, "steps": [list(s) for s in steps]}
+            if cfg.first_init_state + cfg.max_attempts > init_states:
+                raise LiberoCollectError(f"--first_init_state={cfg.first_init_state} --max_attempts={cfg.max_attempts}: task {i} "
+                                         f"of {cfg.suite} has init states 0..{init_states - 1}")  # fmt: skip
+            tasks[i] = {"name": task.name, "language": task.language}
         if uncovered:
             covered = sorted(tasks)
             raise LiberoCollectError(
@@ -256,10 +261,12 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
         return tasks
 
     def settings(self) -> dict:
+        from .libero_expert import EXPERT_VERSION
+
         cfg = self.cfg
         return {"repo_id": cfg.repo_id, "suite": cfg.suite, "task_ids": sorted(self.tasks), "episodes_per_task": cfg.episodes_per_task,
-                "max_attempts": cfg.max_attempts, "resolution": cfg.resolution, "video": cfg.video,
-                "cameras": dict(CAMERAS), "fps": FPS}  # fmt: skip
+                "max_attempts": cfg.max_attempts, "first_init_state": cfg.first_init_state, "resolution": cfg.resolution,
+                "video": cfg.video, "cameras": dict(CAMERAS), "fps": FPS, "expert_version": EXPERT_VERSION}  # fmt: skip
 
     def packages(self) -> tuple[str, ...]:
         return ("lerobot", "hf-libero", "mujoco", "robosuite")
@@ -299,13 +306,14 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
     def _collect_task(self, task_id: int, st: TaskStats, kept: list, journal: Journal, work: Path, bar) -> None:
         """Init states of one task in order until enough successes: journaled ones replayed, others run."""
         from .libero_env import ArvrmLiberoEnvConfig
+        from .libero_expert import UnsupportedGoal
 
         cfg, vec = self.cfg, None
         env_cfg = ArvrmLiberoEnvConfig(task=cfg.suite, task_ids=[task_id], observation_height=cfg.resolution,
                                        observation_width=cfg.resolution)  # fmt: skip
         env_preprocessor = env_cfg.get_env_processors()[0]
         try:
-            for init_state in range(cfg.max_attempts):
+            for init_state in range(cfg.first_init_state, cfg.first_init_state + cfg.max_attempts):
                 if st.episodes >= cfg.episodes_per_task:
                     break
                 entry = journal.entries.get((task_id, init_state))
@@ -316,7 +324,10 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
                 if entry is None:
                     if vec is None:  # one env per task: LIBERO rebuilds the scene at every (hard) reset
                         vec = env_cfg.create_envs(n_envs=1)[cfg.suite][task_id]
-                    success, episode = rollout(vec, env_preprocessor, init_state)
+                    try:
+                        success, episode = rollout(vec, env_preprocessor, init_state)
+                    except UnsupportedGoal as e:  # a target the scene turned out not to have
+                        raise LiberoCollectError(f"{cfg.suite} task {task_id}: {e}; leave it out of --task_ids") from None
                     if success:
                         atomic_write_npz(path, episode)
                     entry = {"task_id": task_id, "init_state": init_state, "success": success,
@@ -376,6 +387,11 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
             print(f"{task_id:>4s} {s.successes:4d}/{s.attempts:<4d} {s.episodes:8d} {s.frames:7d}  {s.description}")
         look = rendered_look(res.root)
         print("evaluate a policy trained on it on frames rendered as these: lerobot-eval " + " ".join(env_flags(look, self.cfg.suite)))
+        first = self.cfg.first_init_state
+        print(f"its episodes start from LIBERO's init states {first}..{first + self.cfg.max_attempts - 1}; lerobot-eval's "
+              f"episode e starts from init state e, so --eval.n_episodes={first} or fewer evaluates on init states it never saw"
+              if first else "its episodes start from LIBERO's init states 0..: lerobot-eval's episode e starts from init state e, "
+              "so an evaluation of this task repeats the training's start states (--first_init_state moves them)")  # fmt: skip
         if not res.already_complete:
             print(f"attempts simulated: {res.attempts_run} (+{res.attempts_resumed} from the journal); total {elapsed:.1f} s")
 

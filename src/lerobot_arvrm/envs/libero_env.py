@@ -77,15 +77,19 @@ class ArvrmLiberoEnvConfig(LiberoEnv):
         """``{suite: {task_id: VectorEnv}}`` as LeRobot's ``create_libero_envs`` builds them, each
         sub-env wrapped (``ChainedSubgoalReward``), in LeRobot's vector env of each kind."""
         from lerobot.envs.libero import create_libero_envs
+        from lerobot.envs.utils import _LazyAsyncVectorEnv
 
         if self.task is None:
             raise ValueError("arvrm_libero requires a task (--env.task=libero_10, libero_object, ...)")
         asynchronous = use_async_envs and n_envs > 1
 
         def vector_env(factories):
+            # The vector envs LeRobot's create_libero_envs builds itself: async ones lazily, in
+            # forkserver workers, each sub-env frozen once its episode ends (so a finished sub-env is
+            # not reset onto the next init state while the others run).
             wrapped = [_wrapped(make_env) for make_env in factories]
             if asynchronous:
-                return gym.vector.AsyncVectorEnv(wrapped, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+                return _LazyAsyncVectorEnv(wrapped)
             return gym.vector.SyncVectorEnv(wrapped, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
 
         return create_libero_envs(

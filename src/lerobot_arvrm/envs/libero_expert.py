@@ -29,25 +29,31 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Heights in metres, in the frame of LIBERO's scene (the table top near z = 0).
+# Heights in metres, relative to the objects (LIBERO's scenes put the table top at z = 0 on the
+# floor scenes and at 0.41-0.90 on the table scenes).
 HOVER = 0.10  # above the object's top before descending
-CARRY_Z = 0.25  # lift to this height before carrying (the hand's, not the object's)
-RELEASE_ABOVE = 0.03  # the held object's bottom above the target's base when the hand opens
+LIFT = 0.15  # the least the hand rises from the grasp before carrying
 CLEARANCE = 0.05  # the held object's bottom above the target's top while carried
-# How far below an object's top a tall object is grasped: less than the 3.3 cm the fingers reach
-# below the palm (measured: in the salad dressing's run at 3.5 cm the palm's collision geometry
+RELEASE_ABOVE = 0.03  # the held object's bottom above the target's base when the hand opens
+# How far below an object's top a tall object is grasped: less than PALM_REACH, how far the fingers
+# reach below the palm (measured: in the salad dressing's run at 3.5 cm the palm's collision geometry
 # met the bottle's top with the grip site 3.3 cm below it).
 GRASP_DEPTH = 0.025
-GRASP_MIN_Z = 0.015  # the fingers stop at the table: never command the grasp lower than this
+PALM_REACH = 0.033
+FINGER_FLOOR = 0.015  # the fingers stop at the table: never grasp lower than this above the object's bottom
 REACHED = 0.01  # a waypoint is reached within this distance
 DESCEND_SPEED = 0.4  # the largest downward action while descending to the grasp (of 1)
-# Descending, the hand has stopped (on an object's top) when it fell less than STALL_TRAVEL in
-# STALL_STEPS steps: it closes there.
-STALL_STEPS, STALL_TRAVEL = 5, 0.002
+# Descending onto an object, or lowering one onto its target, the hand has stopped (the palm on a
+# bottle's top, the object on the target) when it fell less than STALL_TRAVEL in STALL_STEPS steps
+# near where it was going: it closes, or opens, there.
+STALL_STEPS, STALL_TRAVEL, STALL_NEAR = 5, 0.002, 0.02
 GRIPPER_STEPS = 12  # steps to close or open the gripper
 GAIN = 1.0  # proportional gain: action = GAIN * error / the controller's 0.05 m per unit
 MOTION_STEP = 0.05
 PREDICATES = ("in", "on")
+# Raised whenever the expert's actions change: collections and the expert's success table record it,
+# so a resumed collection never mixes two experts' episodes and old table cells are refused.
+EXPERT_VERSION = 2
 
 
 class UnsupportedGoal(ValueError):
@@ -59,7 +65,7 @@ class Waypoint:
     name: str
     height: str  # "hover", "grasp", "carry" or "release": which height (``PickPlaceExpert._height``)
     gripper: float  # -1 open, +1 closed
-    over_place: bool = False  # over the target, else over the object (its grasp point once grasped)
+    over_place: bool = False  # over the target, else over the object (its grasp point once fixed)
     hold_steps: int = 0  # steps to stay once reached (gripper closing or opening)
 
 
@@ -111,11 +117,12 @@ class PickPlaceExpert:
     plan: list[Waypoint] = field(default_factory=pick_and_place_waypoints)
     grasp: np.ndarray | None = None  # the grasp point, fixed once the hand hovers over the object
     hang: float = 0.0  # the grasped object's bottom below the hand
-    descent: list[float] = field(default_factory=list)  # the hand's heights while descending
+    descent: list[float] = field(default_factory=list)  # the hand's heights while descending or lowering
+    hold_at: np.ndarray | None = None  # where the next close or open happens
 
     def reset(self, problem) -> None:
         self.steps, self.stage, self.waypoint, self.held, self.grasp = goal_steps(problem), 0, 0, 0, None
-        self.descent = []
+        self.descent, self.hold_at = [], None
 
     @property
     def done(self) -> bool:
@@ -133,49 +140,63 @@ class PickPlaceExpert:
         obj, place = self.steps[self.stage]
         point = self.plan[self.waypoint]
         hand = problem.sim.data.site_xpos[problem.robots[0].eef_site_id].copy()
-        if point.over_place:
-            goal = _position(problem, place)
-        elif self.grasp is not None:
-            goal = self.grasp.copy()
+        if point.hold_steps and self.hold_at is not None:
+            goal = self.hold_at.copy()  # closing or opening where the descent or the lowering stopped
         else:
-            goal = _position(problem, obj)
-        goal[2] = self._height(problem, point.height, obj, goal[2], place)
+            if point.over_place:
+                goal = _target(problem, place)[0]
+            elif self.grasp is not None:
+                goal = self.grasp.copy()
+            else:
+                goal = _position(problem, obj)
+            goal[2] = self._height(problem, point.height, obj, place)
         error = goal - hand
         action[:3] = np.clip(GAIN * error / MOTION_STEP, -1.0, 1.0)
-        descending = point.name == "descend"
-        if descending:
+        if point.name == "descend":
             # Slowly, so the hand does not overshoot into a tall object's top.
             action[2] = max(action[2], -DESCEND_SPEED)
-            self.descent.append(float(hand[2]))
         action[6] = point.gripper
-        stalled = descending and len(self.descent) > STALL_STEPS and self.descent[-STALL_STEPS - 1] - hand[2] < STALL_TRAVEL
-        if np.linalg.norm(error) < REACHED or stalled or (point.hold_steps and self.held):
+        if np.linalg.norm(error) < REACHED or self._stalled(problem, point, obj, place, hand) or (point.hold_steps and self.held):
             self.held += 1
             if self.held > point.hold_steps:
                 if point.name == "hover over the object":
                     # The grasp point is fixed from here on: the hand does not chase an object it nudges.
-                    grasp_z = self._height(problem, "grasp", obj, goal[2])
-                    self.grasp = np.array([goal[0], goal[1], grasp_z])
-                elif descending:
+                    self.grasp = np.array([goal[0], goal[1], self._height(problem, "grasp", obj, place)])
+                elif point.name == "descend":
                     # Where the hand stopped: on a tall object the palm may rest on its top above the goal.
-                    self.grasp = hand.copy()
+                    self.grasp, self.hold_at = hand.copy(), hand.copy()
                     self.hang = hand[2] - _extent(problem, obj)[0]
+                elif point.name == "lower":
+                    self.hold_at = hand.copy()  # the object may have come to rest above the release height
+                elif point.hold_steps:
+                    self.hold_at = None
                 self._advance()
         return action
 
-    def _height(self, problem, kind: str, obj: str, base_z: float, place: str | None = None) -> float:
-        """The hand's height at a waypoint of kind ``kind`` (``base_z``: the followed position's)."""
+    def _stalled(self, problem, point: Waypoint, obj: str, place: str, hand: np.ndarray) -> bool:
+        """Descending or lowering, the hand has stopped near where it was going (``STALL_STEPS``)."""
+        if point.name == "descend":
+            near = hand[2] <= _extent(problem, obj)[1] + PALM_REACH + STALL_NEAR  # the palm can be on the top
+        elif point.name == "lower":
+            near = hand[2] - self.hang < _target(problem, place)[2] - STALL_NEAR / 2  # the object is past the rim
+        else:
+            return False
+        self.descent.append(float(hand[2]))
+        return near and len(self.descent) > STALL_STEPS and self.descent[-STALL_STEPS - 1] - hand[2] < STALL_TRAVEL
+
+    def _height(self, problem, kind: str, obj: str, place: str) -> float:
+        """The hand's height at a waypoint of kind ``kind``, for ``obj`` and its target ``place``."""
         if kind == "carry":
-            # High enough that the held object's bottom clears the target's top (a basket's rim).
-            return max(CARRY_Z, _extent(problem, _body_of(problem, place))[1] + CLEARANCE + self.hang)
+            # A lift off the grasp, and high enough that the held object's bottom clears the target's top.
+            return max(self.grasp[2] + LIFT, _target(problem, place)[2] + CLEARANCE + self.hang)
         if kind == "release":
-            return base_z + RELEASE_ABOVE + self.hang
-        if self.grasp is not None and kind != "hover":
+            return _target(problem, place)[1] + RELEASE_ABOVE + self.hang
+        if self.grasp is not None:
             return self.grasp[2]
         bottom, top = _extent(problem, obj)
         if kind == "hover":
             return top + HOVER
-        return max(min((bottom + top) / 2, top - GRASP_DEPTH), GRASP_MIN_Z)
+        return max((bottom + top) / 2, top - GRASP_DEPTH, bottom + FINGER_FLOOR)
 
     def _advance(self) -> None:
         self.held, self.descent = 0, []
@@ -184,19 +205,32 @@ class PickPlaceExpert:
             self.waypoint, self.stage, self.grasp = 0, self.stage + 1, None
 
 
-def _body_of(problem, name: str) -> str:
-    """The object body of ``name``: itself, or the object a region (``basket_1_contain_region``) belongs to."""
-    if name in problem.obj_body_id:
-        return name
-    state = problem.object_states_dict[name]
-    if hasattr(state, "parent_name") and state.parent_name in problem.obj_body_id:
-        return state.parent_name
-    raise UnsupportedGoal(f"no position for {name!r}: neither an object body nor a region of one")
-
-
 def _position(problem, name: str) -> np.ndarray:
-    """World position of an object's body, or of the body a region belongs to."""
-    return problem.sim.data.body_xpos[problem.obj_body_id[_body_of(problem, name)]].copy()
+    """World position of an object's body."""
+    if name not in problem.obj_body_id:
+        raise UnsupportedGoal(f"{name!r} is not an object of the scene")
+    return problem.sim.data.body_xpos[problem.obj_body_id[name]].copy()
+
+
+def _target(problem, name: str) -> tuple[np.ndarray, float, float]:
+    """(position, base height, top height) of a goal's target: a region, by the site LIBERO checks
+    it with (``basket_1_contain_region``: its box's centre, bottom and top), or an object, by its
+    body's origin and its collision geometry's top (``On X plate_1``)."""
+    model = problem.sim.model._model
+    site = mujoco_id(model, "site", name)
+    if site is not None:
+        position = problem.sim.data.site_xpos[site].copy()
+        half = float(model.site_size[site][2])
+        return position, position[2] - half, position[2] + half
+    position = _position(problem, name)
+    return position, float(position[2]), _extent(problem, name)[1]
+
+
+def mujoco_id(model, kind: str, name: str) -> int | None:
+    import mujoco
+
+    index = mujoco.mj_name2id(model, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name)
+    return None if index < 0 else index
 
 
 def _extent(problem, name: str) -> tuple[float, float]:
