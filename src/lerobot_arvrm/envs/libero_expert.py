@@ -8,13 +8,16 @@ controller's 0.05 m per unit, and the gripper: -1 open, +1 closed) through: hove
 object, descend, close, lift, carry over the target, lower, open, rise. The hand keeps its reset
 orientation (a top-down grasp) and grasps an object at its centre, or ``GRASP_DEPTH`` below its
 top where it is taller (the palm would land on a bottle's top before the fingers reach its
-middle). Four choices make tall and tightly placed objects work:
+middle). Every height is relative to the objects, since LIBERO's scenes put the table at z = 0
+(floor scenes) or at 0.41-0.90 m. These choices make tall and tightly placed objects work:
 - the grasp point is fixed once the hand hovers over the object, so a nudged object is not chased;
 - the descent is slow (``DESCEND_SPEED``), so the hand does not overshoot into a bottle's cap;
-- a descent that stalls (the palm resting on a top) closes where the hand stopped;
+- a descent that stalls near the object (the palm resting on a top) closes where the hand stopped;
 - the carry height keeps the held object's bottom ``CLEARANCE`` above the target's top (a
-  basket's rim).
-It lowers the object until its bottom is ``RELEASE_ABOVE`` over the target's base. A predicate it
+  basket's rim), and at least ``LIFT`` above the grasp;
+- a region is targeted by the site LIBERO checks it with.
+It lowers the object until its bottom is ``RELEASE_ABOVE`` over the target's base, or until the
+lowering stalls past the target's top, and opens where the hand is. A predicate it
 cannot handle (``Open``, ``TurnOn``, ...) is refused by name (``UnsupportedGoal``), so an uncovered
 task is never collected silently.
 
