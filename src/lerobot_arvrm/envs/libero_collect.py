@@ -61,7 +61,7 @@ import numpy as np
 
 from ..job import JobConfig, JobError, ResumableJob
 from ..resumable import Journal, atomic_write_npz
-from .metaworld_collect import TaskStats, stats_json
+from .metaworld_collect import CollectResult, TaskStats, stats_json
 
 FORMAT_VERSION = 1
 FPS = 20  # LIBERO's control frequency (lerobot.envs.configs.LiberoEnv.fps)
@@ -101,18 +101,6 @@ class LiberoCollectConfig(JobConfig):
     root: str | Path | None = None
     """Output directory; default ``$HF_LEROBOT_HOME/<repo_id>`` as for LeRobotDataset."""
     repo_id: str = "local/libero"
-
-
-@dataclass
-class CollectResult:
-    root: Path
-    repo_id: str
-    tasks: dict[str, TaskStats]
-    num_episodes: int
-    num_frames: int
-    attempts_run: int = 0  # attempts simulated by this run
-    attempts_resumed: int = 0  # attempts taken from the journal of an interrupted run
-    already_complete: bool = False
 
 
 def dataset_features(resolution: int, video: bool) -> dict[str, dict]:
@@ -336,12 +324,8 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
                     self.attempts_run += 1
                 else:
                     self.attempts_resumed += 1
-                st.attempts += 1
+                st.count(entry["success"], entry["n_frames"], init_state)
                 if entry["success"]:
-                    st.successes += 1
-                    st.episodes += 1
-                    st.frames += entry["n_frames"]
-                    st.seeds.append(init_state)
                     kept.append(entry)
                     bar.update(1)
                 bar.set_postfix(task=task_id, init_state=init_state, ok=f"{st.successes}/{st.attempts}")
@@ -376,9 +360,7 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
         ds.finalize()
 
     def result_from_info(self, info: dict, already_complete: bool = True) -> CollectResult:
-        tasks = {t: TaskStats(**{k: v for k, v in d.items() if k != "success_rate"}) for t, d in info["tasks"].items()}
-        return CollectResult(root=self.root, repo_id=self.cfg.repo_id, tasks=tasks, num_episodes=sum(s.episodes for s in tasks.values()),
-                             num_frames=sum(s.frames for s in tasks.values()), already_complete=already_complete)  # fmt: skip
+        return CollectResult.from_info(self.root, self.cfg.repo_id, info, already_complete)
 
     def print_summary(self, res: CollectResult, elapsed: float) -> None:
         print(f"\nLIBERO expert collection ({self.cfg.suite}) -> {res.root} (repo_id {res.repo_id})")

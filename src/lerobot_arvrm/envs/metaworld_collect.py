@@ -166,6 +166,15 @@ class TaskStats:
     def success_rate(self) -> float:
         return self.successes / self.attempts if self.attempts else float("nan")
 
+    def count(self, success: bool, frames: int, seed: int) -> None:
+        """One attempt; a successful one is a kept episode of ``frames`` frames from ``seed``."""
+        self.attempts += 1
+        if success:
+            self.successes += 1
+            self.episodes += 1
+            self.frames += frames
+            self.seeds.append(seed)
+
 
 @dataclass
 class CollectResult:
@@ -179,6 +188,13 @@ class CollectResult:
     attempts_run: int = 0  # attempts simulated by this run
     attempts_resumed: int = 0  # attempts taken from the journal of an interrupted run
     already_complete: bool = False
+
+    @classmethod
+    def from_info(cls, root: Path, repo_id: str, info: dict, already_complete: bool) -> CollectResult:
+        """The result a collection's info file (its ``"tasks"``: ``TaskStats`` fields) records."""
+        tasks = {t: TaskStats(**{k: v for k, v in d.items() if k != "success_rate"}) for t, d in info["tasks"].items()}
+        return cls(root=root, repo_id=repo_id, tasks=tasks, num_episodes=sum(s.episodes for s in tasks.values()),
+                   num_frames=sum(s.frames for s in tasks.values()), already_complete=already_complete)  # fmt: skip
 
 
 def dataset_features(resolution: int, video: bool) -> dict[str, dict]:
@@ -500,12 +516,8 @@ class CollectJob(ResumableJob[CollectResult]):
                 self.attempts_run += 1
             else:
                 self.attempts_resumed += 1
-            st.attempts += 1
+            st.count(entry["success"], entry["n_frames"], entry["seed"])
             if entry["success"]:
-                st.successes += 1
-                st.episodes += 1
-                st.frames += entry["n_frames"]
-                st.seeds.append(entry["seed"])
                 kept.append(entry)
                 bar.update(1)
             bar.set_postfix(task=task, attempt=attempt, ok=f"{st.successes}/{st.attempts}")
@@ -558,17 +570,7 @@ class CollectJob(ResumableJob[CollectResult]):
         ds.finalize()
 
     def result_from_info(self, info: dict, already_complete: bool = True) -> CollectResult:
-        tasks = {}
-        for t, d in info["tasks"].items():
-            tasks[t] = TaskStats(**{k: v for k, v in d.items() if k != "success_rate"})
-        return CollectResult(
-            root=self.root,
-            repo_id=self.cfg.repo_id,
-            tasks=tasks,
-            num_episodes=sum(s.episodes for s in tasks.values()),
-            num_frames=sum(s.frames for s in tasks.values()),
-            already_complete=already_complete,
-        )
+        return CollectResult.from_info(self.root, self.cfg.repo_id, info, already_complete)
 
     def print_summary(self, res: CollectResult, elapsed: float) -> None:
         print(f"\nMeta-World expert collection -> {res.root} (repo_id {res.repo_id})")
