@@ -79,10 +79,46 @@ def human_side(human_root: Path, corpus: Path, repo_id: str, cfg, text_encoder, 
     return store, task, truth.performs.astype(str), truth.progress
 
 
+def episode_labels(robot_root: Path) -> dict[int, tuple[str, str, str]]:
+    """Per robot episode: (its task as the report names it, the corpus task whose videos show it,
+    the corpus action that does it), from the collector's info file.
+
+    ``arvrm-collect-metaworld``'s Meta-World tasks are the corpus's names for both. A LIBERO task
+    (``arvrm-collect-libero``; needs LIBERO, so run this in ``.venv-libero``) is read from its BDDL
+    goal: ``human.corpus.libero_corpus_task`` names the videos, ``libero_motion`` the action.
+    """
+    meta = robot_root / "meta"
+    if (meta / "arvrm_collect.json").is_file():
+        episodes = json.loads((meta / "arvrm_collect.json").read_text())["episodes"]
+        return {int(e["episode_index"]): (e["task"].removesuffix("-v3"),) * 3 for e in episodes}
+    info_path = meta / "arvrm_collect_libero.json"
+    if not info_path.is_file():
+        raise SystemExit(f"{robot_root}: neither {meta / 'arvrm_collect.json'} nor {info_path}; make the robot dataset "
+                         "with arvrm-collect-metaworld or arvrm-collect-libero, which record each episode's task")  # fmt: skip
+    from libero.libero import benchmark
+
+    from lerobot_arvrm.envs.libero_expert import goal_steps_of_bddl
+    from lerobot_arvrm.human.corpus.scenes import libero_corpus_task, libero_motion
+
+    info = json.loads(info_path.read_text())
+    suite_name = info["fingerprint"]["suite"]
+    suite = benchmark.get_benchmark_dict()[suite_name]()
+    labels = {}
+    for task_id in {int(e["task_id"]) for e in info["episodes"]}:
+        steps = goal_steps_of_bddl(suite.get_task_bddl_file_path(task_id))
+        scene, motions = libero_corpus_task(steps), {libero_motion(target) for _, target in steps}
+        if scene is None or len(motions) != 1:
+            raise SystemExit(f"{info_path}: {suite_name} task {task_id} ({suite.get_task(task_id).language!r}) has no corpus "
+                             "task of its motions (human.corpus.libero_corpus_task); collect the tasks the corpus shows")  # fmt: skip
+        labels[task_id] = (f"{suite_name} {task_id}", scene, motions.pop())
+    return {int(e["episode_index"]): labels[int(e["task_id"])] for e in info["episodes"]}
+
+
 def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
-    """Per robot frame: camera-0 CLS (N, D), episode index, task name, instruction embedding, and its
-    progress through its episode (frame / the first success the sidecar records, at most 1: what
-    the policy's phase-weighted and oracle retrieval use)."""
+    """Per robot frame: camera-0 CLS (N, D), episode index, the labels of ``episode_labels`` (task,
+    corpus task, corpus action: three arrays), instruction embedding, and its progress through its
+    episode (frame / the first success the sidecar records, at most 1: what the policy's
+    phase-weighted and oracle retrieval use)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -97,9 +133,7 @@ def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
         episode += [int(it["episode_index"]) for it in items]
         index += [int(it["index"]) for it in items]
         task_text += [it["task"] for it in items]
-    # arvrm-collect-metaworld names each episode's Meta-World task in its sidecar.
-    sidecar = json.loads((robot_root / "meta" / "arvrm_collect.json").read_text())
-    env_task = {int(e["episode_index"]): e["task"].removesuffix("-v3") for e in sidecar["episodes"]}
+    labels = episode_labels(robot_root)
     spans = _episode_spans(dataset.meta)  # what the policy places its samples by
     progress = np.array([min(1.0, (i - spans[e][0]) / max(spans[e][1], 1)) for i, e in zip(index, episode, strict=True)])
     texts = sorted(set(task_text))
@@ -108,20 +142,25 @@ def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):
     return (
         F.normalize(torch.cat(cls), dim=-1),
         np.array(episode),
-        np.array([env_task[e] for e in episode]),
+        tuple(np.array([labels[e][i] for e in episode]) for i in range(3)),
         torch.stack([lang_of[t] for t in task_text]),
         progress,
     )
 
 
-def precision_of(top: np.ndarray, robot_task, human_task, human_action, scene_actions: dict, phase) -> dict:
+def precision_of(top: np.ndarray, robot, human_task, human_action, scene_actions: dict, phase) -> dict:
     """Scene and action precision of the retrieved human frames ``top`` (R, J) (each window's last
     frame), and the phase error: over the windows that end on the robot task's own action, the
-    mean |robot progress - the window's progress through that action| (``phase`` = the robot
-    frames' progress, the human frames' progress through their action)."""
-    hit = human_task[top] == robot_task[:, None]
-    same_action = human_action[top] == robot_task[:, None]
-    undoing = np.array([[a in scene_actions.get(task, ()) for a in row] for task, row in zip(robot_task, human_action[top])])
+    mean |robot progress - the window's progress through that action| (``robot`` = per robot
+    frame its (task, corpus task, corpus action) of ``episode_labels``; ``scene_actions`` = the
+    actions of each corpus task's videos; ``phase`` = the robot frames' progress, the human
+    frames' progress through their action)."""
+    robot_task, robot_scene, robot_action = robot
+    hit = human_task[top] == robot_scene[:, None]
+    same_action = human_action[top] == robot_action[:, None]
+    # another action of the robot task's scene (a door video's "door-close" for door-open)
+    undoing = np.array([[a != action and a in scene_actions.get(scene, ()) for a in row]
+                        for scene, action, row in zip(robot_scene, robot_action, human_action[top], strict=True)])  # fmt: skip
     tasks = sorted(set(robot_task))
     robot_progress, human_progress = phase
     error = np.abs(robot_progress[:, None] - np.minimum(human_progress[top], 1.0))[same_action]
@@ -174,7 +213,8 @@ def measure(args: argparse.Namespace) -> dict:
     cfg, text_encoder, image_encoder = encoders()
     t = cfg.history_length
     store, human_task, human_action, human_progress = human_side(args.human_root, args.corpus, args.human_repo_id, cfg, text_encoder, image_encoder)
-    robot_cls, robot_episode, robot_task, robot_lang, robot_progress = robot_side(args.robot_root, args.robot_repo_id, text_encoder, image_encoder)
+    robot_cls, robot_episode, robot, robot_lang, robot_progress = robot_side(args.robot_root, args.robot_repo_id, text_encoder, image_encoder)
+    robot_task, robot_scene, robot_action = robot
     phase = (robot_progress, human_progress)
 
     human_cls = F.normalize(torch.from_numpy(np.asarray(store.cls, dtype=np.float32)), dim=-1)
@@ -184,15 +224,15 @@ def measure(args: argparse.Namespace) -> dict:
     h_lang = torch.from_numpy(store.text_embeddings[store.text_id[units]]).float()
     unit_task, unit_action = human_task[units], human_action[units]
     # The other actions of a robot task's scene (a door video's "door-close" for door-open).
-    scene_actions = {task: set(human_action[human_task == task]) - {task, ""} for task in set(human_task)}
+    scene_actions = {task: set(human_action[human_task == task]) - {""} for task in set(human_task)}
     shortlists = {"whole corpus": len(units), "a tenth": max(args.top, len(units) // 10)}
 
     results = {"human_windows": len(units), "robot_windows": len(robot_cls), "top": args.top, "history_length": t,
                "tasks": sorted(set(robot_task)), "rows": []}  # fmt: skip
-    chance = float(np.mean([np.mean(unit_task == task) for task in robot_task]))
-    action_chance = float(np.mean([np.mean(unit_action == task) for task in robot_task]))
+    chance = float(np.mean([np.mean(unit_task == scene) for scene in robot_scene]))
+    action_chance = float(np.mean([np.mean(unit_action == action) for action in robot_action]))
     results.update(chance=chance, action_chance=action_chance,
-                   windows_showing=({task: int((unit_action == task).sum()) for task in sorted(set(robot_task))}))  # fmt: skip
+                   windows_showing=({action: int((unit_action == action).sum()) for action in sorted(set(robot_action))}))  # fmt: skip
     for stride in [int(s) for s in args.strides.split(",")]:
         r_steps, r_valid = window_steps(robot_episode, np.arange(len(robot_cls)), t, stride)
         language = robot_lang @ h_lang.T  # (R, U)
@@ -216,7 +256,7 @@ def measure(args: argparse.Namespace) -> dict:
                     continue  # a language shortlist is not vision alone
                 top = units[score.masked_fill(~allowed, -torch.inf).topk(args.top, dim=1).indices.numpy()]
                 row = {"stride": stride, "score": name, "shortlist": f"{shortlist_name} ({shortlist})",
-                       **precision_of(top, robot_task, human_task, human_action, scene_actions, phase)}  # fmt: skip
+                       **precision_of(top, robot, human_task, human_action, scene_actions, phase)}  # fmt: skip
                 results["rows"].append(row)
                 print(row, flush=True)
         # The policy's own retrieval: HumanWindowIndex with ARVRMConfig's settings and the demo's
@@ -233,7 +273,7 @@ def measure(args: argparse.Namespace) -> dict:
                                  query_progress=torch.from_numpy(robot_progress))  # fmt: skip
             row = {"stride": stride, "score": f"policy's retrieval, language margin {margin}, phase weight {phase_weight}",
                    "shortlist": f"whole texts, a tenth ({shortlists['a tenth']})",
-                   **precision_of(found.frame_indices.numpy(), robot_task, human_task, human_action, scene_actions, phase)}  # fmt: skip
+                   **precision_of(found.frame_indices.numpy(), robot, human_task, human_action, scene_actions, phase)}  # fmt: skip
             results["rows"].append(row)
             print(row, flush=True)
 

@@ -281,3 +281,58 @@ def test_a_corpus_without_action_ground_truth_is_named(tmp_path):
     (tmp_path / "ego4d.json").write_text(json.dumps({"videos": [{"video_uid": "a", "arvrm_corpus": {"task": "push"}}]}))
     with pytest.raises(CorpusError, match=r"ego4d.json: no action ground truth .*make the corpus again"):
         corpus_actions(tmp_path)
+
+
+@pytest.mark.parametrize("task", ["basket-place", "basket-place-two"])
+def test_basket_videos_put_each_grocery_in_the_basket_under_the_hand_and_take_it_out(task):
+    """LIBERO's motions, over both hands and the groceries the seed draws: the hand holds each
+    grocery while it moves, each ends on the basket's floor inside its walls, one put in first
+    stays there while the next goes in, and taking out returns a grocery to where it started."""
+    from lerobot_arvrm.human.corpus.scenes import BASKET_FLOOR, BASKET_INNER, GRIP_POINTS
+
+    count = 2 if task == "basket-place-two" else 1
+    for variant, acting in ((0, "right"), (1, "left"), (2, "right"), (3, "left")):
+        spec = draw_video_spec(task, variant, SEED, num_actions=2 * count + 1, acting=acting, idle_hand="away")
+        assert [a.performs for a in spec.actions] == ["basket-place"] * count + ["basket-take-out"] * count + ["basket-place"]
+        assert all("basket" in t for a in spec.actions if a.performs == "basket-place" for t in a.texts)
+        renderer = VideoRenderer(spec, 64, 64)
+        basket = renderer.model.body("basket").pos
+        sites = renderer._sites[RIGHT if acting == "right" else LEFT]
+        starts, inside = {}, {}
+        for index, (action, (_, t_contact, t_release, _)) in enumerate(zip(spec.actions, spec.timeline, strict=True)):
+            renderer.pose(t_contact - 1e-3)
+            starts.setdefault(action.part, renderer.data.body(action.part).xpos.copy())
+            tips = list(GRIP_POINTS[action.grip][0])
+            for t in np.linspace(t_contact, t_release, 5):
+                renderer.pose(t)
+                part = renderer.data.body(action.part).xpos
+                grip = renderer.data.site_xpos[sites[tips]].mean(0)
+                assert np.linalg.norm(grip - (part + action.contact)) < 0.02, (variant, index, t)
+            inside[action.part] = action.performs == "basket-place"  # where the releases so far left them
+            for item, is_in in inside.items():
+                pos = renderer.data.body(item).xpos
+                in_walls = all(abs(pos[:2] - basket[:2]) < BASKET_INNER) and pos[2] > BASKET_FLOOR
+                assert in_walls == is_in, (variant, index, item, pos, basket)
+                if not is_in and item in starts:
+                    np.testing.assert_allclose(pos, starts[item], atol=1e-6)
+        if count == 2:  # side by side in the basket, and apart on the table
+            renderer.pose(spec.timeline[1][2])
+            a, b = renderer.data.body("item0").xpos, renderer.data.body("item1").xpos
+            assert abs(a[0] - b[0]) > 0.08
+            assert np.linalg.norm(starts["item0"][:2] - starts["item1"][:2]) > 0.1
+        renderer.close()
+
+
+def test_libero_goals_map_onto_the_corpus_tasks_that_show_them():
+    from lerobot_arvrm.human.corpus import libero_corpus_task
+    from lerobot_arvrm.human.corpus.scenes import resolve_tasks
+
+    basket = "basket_1_contain_region"
+    assert libero_corpus_task([("ketchup_1", basket)]) == "basket-place"
+    assert libero_corpus_task([("alphabet_soup_1", basket), ("tomato_sauce_1", basket)]) == "basket-place-two"
+    assert libero_corpus_task([("white_mug_1", "plate_1")]) == "pick-place"
+    assert libero_corpus_task([("book_1", "desk_caddy_1_back_contain_region")]) is None
+    assert libero_corpus_task([("a_1", basket), ("b_1", "plate_1")]) is None  # no video does both
+    # The default corpus is Meta-World's twelve tasks, as before the LIBERO motions came.
+    assert resolve_tasks(CorpusConfig.tasks) == resolve_tasks("mt10,dial-turn,plate-slide")
+    assert resolve_tasks("all") == resolve_tasks("metaworld,libero")

@@ -179,3 +179,56 @@ def test_the_vector_envs_are_the_kind_lerobots_libero_config_builds(use_async_en
     ours = ArvrmLiberoEnvConfig(task="libero_object", task_ids=[0]).create_envs(n_envs=2, use_async_envs=use_async_envs)
     lerobots = LiberoEnv(task="libero_object", task_ids=[0]).create_envs(n_envs=2, use_async_envs=use_async_envs)
     assert type(ours["libero_object"][0]) is type(lerobots["libero_object"][0])
+
+
+@pytest.mark.libero
+def test_the_corpus_shows_the_basket_tasks_and_their_instructions_find_their_own_motion():
+    """Every libero_object task and libero_10's "put both ... in the basket" tasks map onto a corpus
+    task of their motion (read from LIBERO's own BDDL goals). Within the policy's default language
+    margin, each task's LIBERO instruction finds narrations of putting in, not of taking out, and
+    the best of them names the task's (first) grocery as LIBERO words it."""
+    pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
+    import json
+
+    import torch
+    import torch.nn.functional as F
+    from libero.libero import benchmark
+
+    from lerobot_arvrm.configuration_arvrm import ARVRMConfig
+    from lerobot_arvrm.envs.libero_expert import UnsupportedGoal, goal_steps_of_bddl
+    from lerobot_arvrm.human.corpus import LIBERO_TASKS, draw_video_spec, libero_corpus_task
+    from lerobot_arvrm.human.narration import clean_narration
+    from lerobot_arvrm.model.encoders import FrozenTextEncoder
+    from lerobot_arvrm.pipeline import SMALL_CPU_CONFIG
+
+    performs = {}
+    for task in LIBERO_TASKS:
+        for variant in range(10):
+            spec = draw_video_spec(task, variant, seed=0)
+            for entries in spec.narrations.values():
+                for action, (_, raw) in zip(spec.actions, entries, strict=True):
+                    if (text := clean_narration(raw).text) is not None:
+                        performs.setdefault(text, set()).add(action.performs)
+    texts = sorted(performs)
+    encoder = FrozenTextEncoder(json.loads(SMALL_CPU_CONFIG.read_text())["policy"]["text_encoder"])
+    margin = ARVRMConfig().retrieval_language_margin
+    shown = {}
+    with torch.no_grad():
+        narrations = F.normalize(encoder(texts).float(), dim=-1)
+        for suite_name in ("libero_object", "libero_10"):
+            suite = benchmark.get_benchmark_dict()[suite_name]()
+            for task_id in range(suite.n_tasks):
+                try:
+                    steps = goal_steps_of_bddl(suite.get_task_bddl_file_path(task_id))
+                except UnsupportedGoal:
+                    continue
+                shown[suite_name, task_id] = corpus_task = libero_corpus_task(steps)
+                if corpus_task not in LIBERO_TASKS:
+                    continue
+                language = narrations @ F.normalize(encoder([suite.get_task(task_id).language]).float(), dim=-1)[0]
+                within = [texts[i] for i in (language >= language.max() - margin).nonzero().squeeze(1).tolist()]
+                assert all(performs[t] == {"basket-place"} for t in within), (suite_name, task_id, within)
+                grocery = steps[0][0].rsplit("_", 1)[0].replace("_", " ")
+                assert grocery in texts[int(language.argmax())], (suite_name, task_id, texts[int(language.argmax())])
+    assert {k: v for k, v in shown.items() if k[0] == "libero_object"} == {("libero_object", i): "basket-place" for i in range(10)}
+    assert [i for (suite, i), v in shown.items() if suite == "libero_10" and v == "basket-place-two"] == [0, 1, 7]

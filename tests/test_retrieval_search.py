@@ -259,13 +259,13 @@ def test_the_default_margin_keeps_each_ladder_instruction_to_its_own_actions_nar
     narration, leaving a gap of 0.032 (benchmarks/results/corpus_dose.md measures them)."""
     from lerobot_arvrm.configuration_arvrm import ARVRMConfig
     from lerobot_arvrm.envs.paraphrases import training_instruction
-    from lerobot_arvrm.human.corpus.scenes import TASKS, draw_video_spec
+    from lerobot_arvrm.human.corpus.scenes import METAWORLD_TASKS, draw_video_spec
     from lerobot_arvrm.human.narration import clean_narration
     from lerobot_arvrm.model.encoders import FrozenTextEncoder
     from lerobot_arvrm.pipeline import SMALL_CPU_CONFIG
 
     performs = {}
-    for task in TASKS:
+    for task in METAWORLD_TASKS:  # the demo's corpus
         for variant in range(videos_per_task):
             spec = draw_video_spec(task, variant, seed=0)
             for entries in spec.narrations.values():

@@ -10,9 +10,20 @@ Importing this package imports NumPy only; MuJoCo and PyAV are imported when ren
 
 from .generate import CorpusConfig, CorpusError, CorpusResult, action_at, corpus_actions, make_corpus
 from .render import FrameTruth, VideoRenderer
-from .scenes import MT10_TASKS, TASKS, VideoSpec, draw_video_spec, is_dropped_narration
+from .scenes import (
+    LIBERO_TASKS,
+    METAWORLD_TASKS,
+    MT10_TASKS,
+    TASKS,
+    VideoSpec,
+    draw_video_spec,
+    is_dropped_narration,
+    libero_corpus_task,
+)
 
 __all__ = [
+    "LIBERO_TASKS",
+    "METAWORLD_TASKS",
     "MT10_TASKS",
     "TASKS",
     "CorpusConfig",
@@ -25,5 +36,6 @@ __all__ = [
     "corpus_actions",
     "draw_video_spec",
     "is_dropped_narration",
+    "libero_corpus_task",
     "make_corpus",
 ]

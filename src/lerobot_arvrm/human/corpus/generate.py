@@ -68,8 +68,7 @@ from ...job import JobConfig, JobError, ResumableJob, die_with
 from ...resumable import Journal, atomic_write_bytes, atomic_write_json, atomic_write_npz
 from .scenes import (
     ACTIONS_PER_VIDEO,
-    MT10_TASKS,
-    TASKS,
+    TASK_GROUPS,
     VideoSpec,
     draw_video_spec,
     resolve_tasks,
@@ -113,8 +112,9 @@ class CorpusConfig(JobConfig):
 
     root: str | Path = "human_corpus"
     """Output directory."""
-    tasks: str = "all"
-    """``all``, ``mt10`` or a comma list of task names (see ``--list-tasks``)."""
+    tasks: str = "metaworld"
+    """A comma list of task names and groups (``--list-tasks``): ``metaworld`` (the twelve
+    Meta-World tasks, the default), ``mt10``, ``libero`` (LIBERO's basket motions) or ``all``."""
     variants_per_task: int = 3
     """Videos per task."""
     actions_per_video: int = ACTIONS_PER_VIDEO
@@ -497,8 +497,8 @@ def _render_all(todo, width, height, fps, root, workers, make_bar):
 
 
 def _print_tasks() -> None:
-    print("mt10: " + ",".join(MT10_TASKS))
-    print("all: " + ",".join(TASKS))
+    for group, names in TASK_GROUPS.items():
+        print(f"{group}: " + ",".join(names))
 
 
 # ---------------------------------------------------------------------------------------------

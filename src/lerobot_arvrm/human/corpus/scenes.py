@@ -19,7 +19,9 @@ object stay exactly in contact and every frame is a pure function of time.
 
 Tasks follow Meta-World MT10 (``reach``, ``push``, ``pick-place``, ``door-open``,
 ``drawer-open``, ``drawer-close``, ``button-press-topdown``, ``peg-insert-side``,
-``window-open``, ``window-close``) plus ``dial-turn`` and ``plate-slide``. A task's video
+``window-open``, ``window-close``) plus ``dial-turn`` and ``plate-slide``, and LIBERO's
+``basket-place`` (a grocery into a basket) and ``basket-place-two`` (two, one after the other,
+as libero_10 asks; :func:`libero_corpus_task` maps a LIBERO goal onto them). A task's video
 alternates its action with the action that undoes it (open, close, open, ...), each narrated with
 its own words; each action records the Meta-World task its motion performs (``Action.performs``:
 a drawer video's closing performs ``drawer-close``), which the corpus's metadata keeps as ground
@@ -31,6 +33,7 @@ sleeves, camera height and field of view, head motion, timing and the narration'
 
 from __future__ import annotations
 
+import functools
 import math
 import uuid
 from dataclasses import dataclass
@@ -42,14 +45,19 @@ from .hand import SKIN_TONES, hand_xml
 __all__ = [
     "ACTIONS_PER_VIDEO",
     "GRIP_POINTS",
+    "LIBERO_TASKS",
+    "METAWORLD_TASKS",
     "MT10_TASKS",
     "TASKS",
+    "TASK_GROUPS",
     "Action",
     "Appearance",
     "VideoSpec",
     "draw_video_spec",
     "hand_rotation",
     "is_dropped_narration",
+    "libero_corpus_task",
+    "libero_motion",
     "resolve_tasks",
     "scene_xml",
 ]
@@ -67,9 +75,15 @@ MT10_TASKS = (
     "window-open",
     "window-close",
 )
-#: Every task the generator knows: MT10 plus dial-turn and plate-slide (Meta-World MT50). New
-#: tasks go at the end: a video's seed stream and its dropped narrations depend on the index.
-TASKS = (*MT10_TASKS, "dial-turn", "plate-slide")
+#: The Meta-World tasks: MT10 plus dial-turn and plate-slide (MT50), the ``metaworld`` group.
+METAWORLD_TASKS = (*MT10_TASKS, "dial-turn", "plate-slide")
+#: LIBERO's motions, the ``libero`` group: a grocery put into a basket (libero_object), and two
+#: put in one after the other (libero_10's "put both ... in the basket"); :func:`libero_corpus_task`.
+LIBERO_TASKS = ("basket-place", "basket-place-two")
+#: Every task the generator knows. New tasks go at the end: a video's seed stream and its dropped
+#: narrations depend on the index.
+TASKS = (*METAWORLD_TASKS, *LIBERO_TASKS)
+TASK_GROUPS = {"all": TASKS, "metaworld": METAWORLD_TASKS, "mt10": MT10_TASKS, "libero": LIBERO_TASKS}
 ACTIONS_PER_VIDEO = 3
 
 # Object colours narrations name ("the red cube"). Nothing orange/brown: those hues are skin's.
@@ -128,22 +142,43 @@ APPROACH_S, REACH_IN_S, RELEASE_S, RETREAT_S = 0.75, 0.35, 0.30, 0.65
 
 
 def resolve_tasks(tasks: str) -> list[str]:
-    """``"all"``, ``"mt10"`` or a comma list (``-v3`` suffixes allowed) -> task names."""
+    """A comma list of groups (:data:`TASK_GROUPS`) and task names (``-v3`` suffixes allowed) ->
+    task names."""
     names: list[str] = []
+    choices = f"choose from {', '.join(TASK_GROUPS)} or {', '.join(TASKS)}"
     for item in (t.strip() for t in tasks.split(",")):
         if not item:
             continue
-        group = {"all": TASKS, "mt10": MT10_TASKS}.get(item.lower())
-        for name in group or (item.lower().removesuffix("-v3"),):
+        for name in TASK_GROUPS.get(item.lower()) or (item.lower().removesuffix("-v3"),):
             if name not in TASKS:
-                raise ValueError(
-                    f"unknown task {item!r}; choose from all, mt10 or {', '.join(TASKS)}"
-                )
+                raise ValueError(f"unknown task {item!r}; {choices}")
             if name not in names:
                 names.append(name)
     if not names:
-        raise ValueError(f"no tasks in {tasks!r}; choose from all, mt10 or {', '.join(TASKS)}")
+        raise ValueError(f"no tasks in {tasks!r}; {choices}")
     return names
+
+
+def libero_motion(target: str) -> str | None:
+    """The corpus motion (:attr:`Action.performs`) of putting an object at the LIBERO goal target
+    ``target`` (a BDDL region or object name: ``basket_1_contain_region``, ``plate_1``), or None
+    where the corpus has no such motion."""
+    if target.startswith("basket"):
+        return "basket-place"
+    if target.startswith("plate"):
+        return "pick-place"  # a block onto a plate, tray or mat: the same reach, lift and set down
+    return None
+
+
+def libero_corpus_task(steps: list[tuple[str, str]]) -> str | None:
+    """The corpus task whose videos do a LIBERO task's goal steps in their order, or None.
+
+    ``steps``: ``(object, target)`` per goal predicate, as ``envs.libero_expert.goal_steps_of_bddl``
+    reads them. One grocery into the basket is ``basket-place``, two are ``basket-place-two``.
+    """
+    motions = tuple(libero_motion(target) for _, target in steps)
+    return {("basket-place",): "basket-place", ("basket-place", "basket-place"): "basket-place-two",
+            ("pick-place",): "pick-place"}.get(motions)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,7 +254,8 @@ class Action:
         name: what happens ("open", "place", ...), for logs and tests.
         performs: the Meta-World task (MT50 name, no ``-v3``) whose motion this is: a drawer video's
             "close" performs ``drawer-close`` whichever task the video is of; a motion no task
-            performs has a name of its own (``dial-turn-back``). The corpus records it per action,
+            performs has a name of its own (``dial-turn-back``); LIBERO's motions are named by
+            :func:`libero_motion` (``basket-place``, undone by ``basket-take-out``). The corpus records it per action,
             so retrieval can be scored at the level of the action, not only the scene.
         part: the body the hand holds; its frame carries the hand while the joint moves.
         joint: the joint the action moves, or None (the hand only touches the part).
@@ -959,6 +995,116 @@ def _build_plate_slide(rng, s, n, start_open):
     return assets, bodies, {"plate": plate}, _cycle(slide_in, take_out, n)
 
 
+# LIBERO's groceries (libero_object, libero_10), by what LIBERO's language calls them, with a shape
+# near theirs: ("cylinder", radius, half height) or ("box", half sizes x, y, z).
+GROCERIES = (
+    ("alphabet soup", ("cylinder", 0.030, 0.036)),
+    ("tomato sauce", ("cylinder", 0.030, 0.036)),
+    ("cream cheese", ("box", 0.040, 0.028, 0.018)),
+    ("butter", ("box", 0.040, 0.025, 0.016)),
+    ("chocolate pudding", ("box", 0.034, 0.024, 0.018)),
+    ("ketchup", ("cylinder", 0.022, 0.055)),
+    ("bbq sauce", ("cylinder", 0.022, 0.055)),
+    ("salad dressing", ("cylinder", 0.022, 0.055)),
+    ("milk", ("box", 0.028, 0.028, 0.055)),
+    ("orange juice", ("box", 0.028, 0.028, 0.055)),
+)
+BASKET_INNER = (0.09, 0.07)  # half sizes of the basket's floor (x, y)
+BASKET_WALL = 0.07  # the walls' height above the table
+BASKET_FLOOR = 0.006  # the floor's thickness
+
+
+def _grocery_geom(shape: tuple, material: str) -> str:
+    if shape[0] == "cylinder":
+        return f'<geom type="cylinder" size="{_f(shape[1], shape[2])}" material="{material}"/>'
+    return f'<geom type="box" size="{_f(shape[1:])}" material="{material}"/>'
+
+
+def _half_height(shape: tuple) -> float:
+    return shape[2] if shape[0] == "cylinder" else shape[3]
+
+
+def _build_basket(rng, s, n, start_open, *, count: int):
+    """``count`` groceries put into a basket one after the other, then taken out in reverse order
+    (LIBERO's "pick up the ketchup and place it in the basket"; libero_10's "put both the alphabet
+    soup and the tomato sauce in the basket" for two); a third grocery stands by, unmoved."""
+    chosen = [GROCERIES[int(i)] for i in rng.choice(len(GROCERIES), size=count + 1, replace=False)]
+    colours = _colours(rng, count + 1)
+    # The basket stands back on the other side, behind where the idle hand rests; the groceries
+    # start on the acting hand's side, clear of the basket and of each other.
+    basket = np.array([-s * 0.10 + _jitter(rng, 0.01), 0.20 + _jitter(rng, 0.01), 0.0])
+    starts = [np.array([s * 0.12, 0.0, 0.0]), np.array([s * 0.02, 0.07, 0.0])][:count]
+    standby = np.array([s * 0.10 + _jitter(rng, 0.02), 0.24 + _jitter(rng, 0.02), 0.0])
+    slots = [0.0] if count == 1 else [-0.045, 0.045]  # x offsets of the groceries in the basket
+    wx, wy = BASKET_INNER
+    t = 0.006
+    walls = "".join(
+        f'<geom type="box" size="{_f(size)}" pos="{_f(pos)}" material="basket"/>'
+        for size, pos in [
+            ((wx + t, wy + t, BASKET_FLOOR / 2), (0, 0, BASKET_FLOOR / 2)),
+            ((t, wy + t, BASKET_WALL / 2), (-wx - t, 0, BASKET_WALL / 2)),
+            ((t, wy + t, BASKET_WALL / 2), (wx + t, 0, BASKET_WALL / 2)),
+            ((wx, t, BASKET_WALL / 2), (0, -wy - t, BASKET_WALL / 2)),
+            ((wx, t, BASKET_WALL / 2), (0, wy + t, BASKET_WALL / 2)),
+        ]
+    )
+    assets = [_material("basket", _pick(rng, FURNITURE_COLOURS), specular=0.1)]
+    assets += [_material(f"grocery{i}", NAMED_COLOURS[c], specular=0.35) for i, c in enumerate(colours)]
+    bodies = [f'<body name="basket" pos="{_f(basket)}">{walls}</body>']
+    *moved, (_, standby_shape) = chosen
+    bodies.append(
+        f'<body name="standby" pos="{_f(standby[:2], _half_height(standby_shape))}">'
+        f'{_grocery_geom(standby_shape, f"grocery{count}")}</body>'
+    )
+    initial, puts, takes = {}, [], []
+    for i, ((name, shape), start, slot) in enumerate(zip(moved, starts, slots, strict=True)):
+        half = _half_height(shape)
+        start = start + [_jitter(rng, 0.015), _jitter(rng, 0.015), half]
+        inside = basket + [slot, 0.0, BASKET_FLOOR + half]
+        carry = BASKET_WALL + half + 0.03  # the grocery's centre while carried over the wall
+        up, over = np.array([*start[:2], carry]), np.array([*inside[:2], carry])
+        bodies.append(
+            f'<body name="item{i}" pos="{_f(start)}"><freejoint name="item{i}"/>{_grocery_geom(shape, f"grocery{i}")}</body>'
+        )
+        initial[f"item{i}"] = start
+        common = {
+            "part": f"item{i}",
+            "joint": f"item{i}",
+            "grip": "grasp",
+            # tall ones are held near the top, as a person holds a bottle
+            "contact": (0.0, 0.0, max(0.0, half - 0.025)),
+            "approach": (0.0, -0.03, 0.07),
+            "pitch": 0.15,
+            "roll": 0.25,
+            "heading_gain": 0.8,
+            "duration_s": 1.6,
+        }
+        puts.append(Action(
+            name=f"put_in{i}",
+            performs="basket-place",
+            path=((0.0, start), (0.3, up), (0.75, over), (1.0, inside)),
+            texts=(
+                f"puts the {name} in the basket",
+                f"places the {name} in the basket",
+                f"picks up the {name} and puts it in the basket",
+                f"drops the {name} into the basket",
+            ),
+            **common,
+        ))  # fmt: skip
+        takes.append(Action(
+            name=f"take_out{i}",
+            performs="basket-take-out",
+            path=((0.0, inside), (0.25, over), (0.7, up), (1.0, start)),
+            texts=(
+                f"takes the {name} out of the basket",
+                f"removes the {name} from the basket",
+                f"puts the {name} back on the table",
+            ),
+            **common,
+        ))  # fmt: skip
+    order = puts + takes[::-1]  # in one after the other, out in reverse order, again
+    return assets, bodies, initial, [order[i % len(order)] for i in range(n)]
+
 # task -> (builder, starts open)
 _TASK_BUILDERS = {
     "reach": (_build_reach, False),
@@ -973,6 +1119,8 @@ _TASK_BUILDERS = {
     "window-close": (_build_window, True),
     "dial-turn": (_build_dial, False),
     "plate-slide": (_build_plate_slide, False),
+    "basket-place": (functools.partial(_build_basket, count=1), False),
+    "basket-place-two": (functools.partial(_build_basket, count=2), False),
 }
 
 
