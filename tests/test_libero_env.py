@@ -134,8 +134,9 @@ def test_the_expert_takes_the_goals_pick_and_place_predicates_in_order_and_refus
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "suite, task_id, init_states",
-    [("libero_object", 0, (0, 1)), ("libero_object", 7, (0,)), ("libero_10", 0, (0,))],
-    ids=["alphabet soup into the basket", "milk, a tall carton, into the basket", "two objects into the basket, in turn"],
+    [("libero_object", 0, (0, 1)), ("libero_object", 7, (0,)), ("libero_object", 1, (1,)), ("libero_10", 0, (0,))],
+    ids=["alphabet soup into the basket", "milk, a tall carton, into the basket",
+         "cream cheese, a flat box beside a tall can: across its width, off its centre", "two objects into the basket, in turn"],
 )
 def test_the_scripted_expert_solves_pick_and_place_tasks_from_fixed_init_states(suite, task_id, init_states):
     """From LIBERO's init states, every action inside the action space; libero_10 task 0 is a

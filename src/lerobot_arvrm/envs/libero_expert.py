@@ -16,6 +16,8 @@ middle). Every height is relative to the objects, since LIBERO's scenes put the 
 - the carry height keeps the held object's bottom ``CLEARANCE`` above the target's top (a
   basket's rim), and at least ``LIFT`` above the grasp;
 - a region is targeted by the site LIBERO checks it with.
+An elongated object (a flat box) is grasped across its width: the hand turns about the vertical
+while it moves to hover, until its fingers close along the object's short axis (``ELONGATED``).
 It lowers the object until its bottom is ``RELEASE_ABOVE`` over the target's base, or until the
 lowering stalls past the target's top, and opens where the hand is. A predicate it
 cannot handle (``Open``, ``TurnOn``, ...) is refused by name (``UnsupportedGoal``), so an uncovered
@@ -45,18 +47,33 @@ GRASP_DEPTH = 0.025
 PALM_REACH = 0.033
 FINGER_FLOOR = 0.015  # the fingers stop at the table: never grasp lower than this above the object's bottom
 REACHED = 0.01  # a waypoint is reached within this distance
+# The descent to the grasp ends closer: a flat box (the butter, 1.7 cm) slips out of fingers that
+# close 6 mm above their mark.
+GRASP_REACHED = 0.004
 DESCEND_SPEED = 0.4  # the largest downward action while descending to the grasp (of 1)
 # Descending onto an object, or lowering one onto its target, the hand has stopped (the palm on a
 # bottle's top, the object on the target) when it fell less than STALL_TRAVEL in STALL_STEPS steps
 # near where it was going: it closes, or opens, there.
 STALL_STEPS, STALL_TRAVEL, STALL_NEAR = 5, 0.002, 0.02
 GRIPPER_STEPS = 12  # steps to close or open the gripper
+# An object whose footprint is ELONGATED times longer than wide (the cream cheese box: 8.2 x 4.2 cm)
+# is grasped across its width: the hand turns about the vertical while it moves to hover, until its
+# fingers' closing axis is within TURN_REACHED of the object's short axis. The reset hand's fingers
+# open to 7.8 cm, so along the box's length they land on its top and close on air.
+ELONGATED = 1.3
+TURN_REACHED = np.radians(4.0)
+TURN_STEP = 0.5  # the controller's radians per unit of rotation action
+# Along an elongated object's length the grasp may move off its centre, away from neighbours the
+# hand would touch, keeping FINGER_MARGIN of the object beyond the grip point. HAND_GEOM: the Panda
+# hand's collision box (the wide part above the fingers).
+FINGER_MARGIN = 0.02
+HAND_GEOM = "gripper0_hand_collision"
 GAIN = 1.0  # proportional gain: action = GAIN * error / the controller's 0.05 m per unit
 MOTION_STEP = 0.05
 PREDICATES = ("in", "on")
 # Raised whenever the expert's actions change: collections and the expert's success table record it,
 # so a resumed collection never mixes two experts' episodes and old table cells are refused.
-EXPERT_VERSION = 2
+EXPERT_VERSION = 3
 
 
 class UnsupportedGoal(ValueError):
@@ -122,10 +139,11 @@ class PickPlaceExpert:
     hang: float = 0.0  # the grasped object's bottom below the hand
     descent: list[float] = field(default_factory=list)  # the hand's heights while descending or lowering
     hold_at: np.ndarray | None = None  # where the next close or open happens
+    across: np.ndarray | None = None  # the horizontal axis the fingers close along, fixed with the grasp point
 
     def reset(self, problem) -> None:
         self.steps, self.stage, self.waypoint, self.held, self.grasp = goal_steps(problem), 0, 0, 0, None
-        self.descent, self.hold_at = [], None
+        self.descent, self.hold_at, self.across = [], None, None
 
     @property
     def done(self) -> bool:
@@ -152,19 +170,28 @@ class PickPlaceExpert:
                 goal = self.grasp.copy()
             else:
                 goal = _position(problem, obj)
+                goal[:2] = _grasp_xy(problem, obj, self._height(problem, "grasp", obj, place))
             goal[2] = self._height(problem, point.height, obj, place)
         error = goal - hand
         action[:3] = np.clip(GAIN * error / MOTION_STEP, -1.0, 1.0)
         if point.name == "descend":
             # Slowly, so the hand does not overshoot into a tall object's top.
             action[2] = max(action[2], -DESCEND_SPEED)
+        turn = 0.0
+        if point.name in ("hover over the object", "descend", "close"):
+            across = self.across if self.grasp is not None else _short_axis(problem, obj)
+            if across is not None:
+                turn = _turn_to(_closing_axis(problem), across)
+                action[5] = np.clip(GAIN * turn / TURN_STEP, -1.0, 1.0)
         action[6] = point.gripper
-        if np.linalg.norm(error) < REACHED or self._stalled(problem, point, obj, place, hand) or (point.hold_steps and self.held):
+        reached = np.linalg.norm(error) < (GRASP_REACHED if point.name == "descend" else REACHED) and abs(turn) < TURN_REACHED
+        if reached or self._stalled(problem, point, obj, place, hand) or (point.hold_steps and self.held):
             self.held += 1
             if self.held > point.hold_steps:
                 if point.name == "hover over the object":
                     # The grasp point is fixed from here on: the hand does not chase an object it nudges.
                     self.grasp = np.array([goal[0], goal[1], self._height(problem, "grasp", obj, place)])
+                    self.across = _short_axis(problem, obj)
                 elif point.name == "descend":
                     # Where the hand stopped: on a tall object the palm may rest on its top above the goal.
                     self.grasp, self.hold_at = hand.copy(), hand.copy()
@@ -227,6 +254,97 @@ def _target(problem, name: str) -> tuple[np.ndarray, float, float]:
         return position, position[2] - half, position[2] + half
     position = _position(problem, name)
     return position, float(position[2]), _extent(problem, name)[1]
+
+
+def _closing_axis(problem) -> np.ndarray:
+    """The horizontal direction the gripper's fingers close along: the grip site's x axis
+    (measured on the Panda of LIBERO's scenes: its fingers sit apart along it)."""
+    axis = problem.sim.data.site_xmat[problem.robots[0].eef_site_id].reshape(3, 3)[:, 0].copy()
+    axis[2] = 0.0
+    return axis / max(np.linalg.norm(axis), 1e-9)
+
+
+def _collision_geoms(model, body: int) -> list[int]:
+    return [g for g in range(model.ngeom) if model.geom_bodyid[g] == body and (model.geom_contype[g] or model.geom_conaffinity[g])]
+
+
+def _footprint(problem, name: str) -> tuple[np.ndarray, float, np.ndarray, float] | None:
+    """(short axis, its half reach, long axis, its half reach) of an elongated object's footprint
+    (its largest collision geom's bounding box, horizontal unit axes), or None where the footprint
+    is about as wide as long (a can, a carton)."""
+    model, data = problem.sim.model._model, problem.sim.data._data
+    geoms = _collision_geoms(model, problem.obj_body_id[name])
+    if not geoms:
+        return None
+    geom = max(geoms, key=lambda g: float(np.prod(model.geom_aabb[g, 3:])))
+    rotation, half = data.geom_xmat[geom].reshape(3, 3), model.geom_aabb[geom, 3:]
+    # the two box axes nearest the horizontal, with their horizontal reach
+    flat = sorted(range(3), key=lambda i: abs(rotation[2, i]))[:2]
+    short, long_ = sorted(flat, key=lambda i: half[i] * np.linalg.norm(rotation[:2, i]))
+    (a, ra), (b, rb) = ((np.array([*rotation[:2, i], 0.0]), half[i] * np.linalg.norm(rotation[:2, i])) for i in (short, long_))
+    if rb < ELONGATED * ra:
+        return None
+    return a / np.linalg.norm(a), float(ra), b / np.linalg.norm(b), float(rb)
+
+
+def _short_axis(problem, name: str) -> np.ndarray | None:
+    """The horizontal axis across an elongated object's footprint, or None (``_footprint``)."""
+    footprint = _footprint(problem, name)
+    return None if footprint is None else footprint[0]
+
+
+def _grasp_xy(problem, name: str, grasp_height: float) -> np.ndarray:
+    """Where over an object the hand grasps it: its centre, or, for an elongated object, the point
+    along its length (keeping FINGER_MARGIN of it either side of the fingers) where the hand,
+    turned to close across it, stays furthest from the other objects that reach above the hand's
+    underside at the grasp (the cream cheese box beside the tomato sauce can)."""
+    centre = _position(problem, name)[:2]
+    footprint = _footprint(problem, name)
+    if footprint is None:
+        return centre
+    across, _, along, length = footprint
+    model, data = problem.sim.model._model, problem.sim.data._data
+    hand_geom = mujoco_id(model, "geom", HAND_GEOM)
+    if hand_geom is None:
+        raise RuntimeError(f"the scene has no {HAND_GEOM!r} geom: the expert knows the Panda's hand only")
+    site = problem.robots[0].eef_site_id
+    # The hand's box in its own frame (closing axis, across it) and its underside above the grip site.
+    hand_rot, hand_half = data.geom_xmat[hand_geom].reshape(3, 3), model.geom_aabb[hand_geom, 3:]
+    site_rot = data.site_xmat[site].reshape(3, 3)
+    half_closing = float(np.abs(site_rot[:, 0] @ hand_rot) @ hand_half)
+    half_across = float(np.abs(site_rot[:, 1] @ hand_rot) @ hand_half)
+    underside = data.geom_xpos[hand_geom][2] + hand_rot[2] @ model.geom_aabb[hand_geom, :3] - np.abs(hand_rot[2]) @ hand_half
+    underside += grasp_height - data.site_xpos[site][2]
+    corners = []  # of the other objects' collision boxes that reach above the hand's underside
+    for other, body in problem.obj_body_id.items():
+        if other == name:
+            continue
+        for g in _collision_geoms(model, body):
+            rot, half = data.geom_xmat[g].reshape(3, 3), model.geom_aabb[g, 3:]
+            centre_g = data.geom_xpos[g] + rot @ model.geom_aabb[g, :3]
+            if centre_g[2] + np.abs(rot[2]) @ half < underside:
+                continue
+            signs = np.array([[x, y, 0.0] for x in (-1, 0, 1) for y in (-1, 0, 1)])
+            corners += list(centre_g[:2] + (signs * (np.abs(rot) @ half))[:, :2])
+    if not corners:
+        return centre
+    corners = np.array(corners)
+
+    def clearance(offset: float) -> float:
+        rel = corners - (centre + offset * along[:2])
+        return float(np.min(np.maximum(np.abs(rel @ across[:2]) - half_closing, np.abs(rel @ along[:2]) - half_across)))
+
+    reach = max(length - FINGER_MARGIN, 0.0)
+    offsets = sorted(np.linspace(-reach, reach, 9), key=abs)
+    best = max(offsets, key=lambda o: round(clearance(o), 3))  # ties: the offset nearest the centre
+    return centre + best * along[:2]
+
+
+def _turn_to(current: np.ndarray, wanted: np.ndarray) -> float:
+    """The turn about the vertical (radians, counter-clockwise > 0) that brings the horizontal axis
+    ``current`` onto ``wanted`` or its opposite, whichever is nearer (the fingers close alike)."""
+    angle = np.arctan2(current[0] * wanted[1] - current[1] * wanted[0], current @ wanted)
+    return float((angle + np.pi / 2) % np.pi - np.pi / 2)
 
 
 def mujoco_id(model, kind: str, name: str) -> int | None:
