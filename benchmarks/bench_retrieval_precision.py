@@ -294,7 +294,7 @@ def write_report(results: dict, name: str) -> None:
     tasks, top, t = results["tasks"], results["top"], results["history_length"]
     chance, action_chance = results["chance"], results["action_chance"]
     lines = [
-        "# Retrieval precision on the demo data",
+        f"# Retrieval precision: {results['robot_windows']} robot windows of {', '.join(tasks)}",
         "",
         f"Command: `{results['command']}`",
         "",
