@@ -255,8 +255,9 @@ class Action:
         performs: the Meta-World task (MT50 name, no ``-v3``) whose motion this is: a drawer video's
             "close" performs ``drawer-close`` whichever task the video is of; a motion no task
             performs has a name of its own (``dial-turn-back``); LIBERO's motions are named by
-            :func:`libero_motion` (``basket-place``, undone by ``basket-take-out``). The corpus records it per action,
-            so retrieval can be scored at the level of the action, not only the scene.
+            :func:`libero_motion` (``basket-place``, undone by ``basket-take-out``). The corpus
+            records it per action, so retrieval can be scored at the level of the action, not
+            only the scene.
         part: the body the hand holds; its frame carries the hand while the joint moves.
         joint: the joint the action moves, or None (the hand only touches the part).
         path: keyframes ``((s, value), ...)`` of the joint over the manipulation, ``s`` from 0
