@@ -101,17 +101,18 @@ def episode_labels(robot_root: Path) -> dict[int, tuple[str, str, str]]:
     from lerobot_arvrm.human.corpus.scenes import libero_corpus_task, libero_motion
 
     info = json.loads(info_path.read_text())
-    suite_name = info["fingerprint"]["suite"]
-    suite = benchmark.get_benchmark_dict()[suite_name]()
+    # (a collection of one suite before format 2 names it only in its fingerprint)
+    episodes = [{"suite": info["fingerprint"]["suite"], **e} for e in info["episodes"]]
     labels = {}
-    for task_id in {int(e["task_id"]) for e in info["episodes"]}:
+    for suite_name, task_id in {(e["suite"], int(e["task_id"])) for e in episodes}:
+        suite = benchmark.get_benchmark_dict()[suite_name]()
         steps = goal_steps_of_bddl(suite.get_task_bddl_file_path(task_id))
         scene, motions = libero_corpus_task(steps), {libero_motion(target) for _, target in steps}
         if scene is None or len(motions) != 1:
             raise SystemExit(f"{info_path}: {suite_name} task {task_id} ({suite.get_task(task_id).language!r}) has no corpus "
                              "task of its motions (human.corpus.libero_corpus_task); collect the tasks the corpus shows")  # fmt: skip
-        labels[task_id] = (f"{suite_name} {task_id}", scene, motions.pop())
-    return {int(e["episode_index"]): labels[int(e["task_id"])] for e in info["episodes"]}
+        labels[suite_name, task_id] = (f"{suite_name} {task_id}", scene, motions.pop())
+    return {int(e["episode_index"]): labels[e["suite"], int(e["task_id"])] for e in episodes}
 
 
 def robot_side(robot_root: Path, repo_id: str, text_encoder, image_encoder):

@@ -64,7 +64,7 @@ def collected(tmp_path_factory):
     with pytest.raises(Killed):
         collect(cfg, on_event=kill_after_second)
     assert [a["success"] for a in attempts] == [True, True], "the expert failed one of the two init states"
-    (first_episode,) = root.parent.glob(f".ds.libero-collect-work/episodes/task_000/init_{cfg.first_init_state:03d}.npz")
+    (first_episode,) = root.parent.glob(f".ds.libero-collect-work/episodes/libero_object/task_000/init_{cfg.first_init_state:03d}.npz")
     first_episode.write_bytes(first_episode.read_bytes()[:100])
     result = collect(cfg)
     return root, json.loads((root / "meta" / "arvrm_collect_libero.json").read_text()), result
@@ -132,3 +132,26 @@ def test_lerobot_train_on_collected_libero_data_and_lerobot_eval_on_lerobots_lib
             "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}", timeout=900)  # fmt: skip
     (task,) = json.loads((out / "eval_info.json").read_text())["per_task"]
     assert task["task_group"] == "libero_object" and len(task["metrics"]["successes"]) == 1
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_two_suites_go_into_one_dataset_as_lerobots_env_task_names_them(tmp_path, capsys):
+    """--suite=libero_object,libero_10 --task_ids=[0]: task 0 of each suite, in that order, in one
+    dataset (LeRobot's --env.task semantics), each episode recorded with its suite; the summary's
+    lerobot-eval flags name both suites."""
+    pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "ds"
+    cfg = LiberoCollectConfig(suite="libero_object,libero_10", task_ids=[0], episodes_per_task=1, max_attempts=2, first_init_state=0,
+                              resolution=32, video=False, root=root, repo_id="local/libero_two", progress=False)  # fmt: skip
+    result = collect(cfg)
+    assert list(result.tasks) == ["libero_object/0", "libero_10/0"]
+    ds = LeRobotDataset("local/libero_two", root=root)
+    starts = [int(i) for i in ds.meta.episodes["dataset_from_index"]]
+    assert [ds[i]["task"] for i in starts] == ["pick up the alphabet soup and place it in the basket",
+                                               "put both the alphabet soup and the tomato sauce in the basket"]
+    info = json.loads((root / "meta" / "arvrm_collect_libero.json").read_text())
+    assert [(e["suite"], e["task_id"]) for e in info["episodes"]] == [("libero_object", 0), ("libero_10", 0)]
+    assert "--env.task=libero_object,libero_10" in capsys.readouterr().out

@@ -19,7 +19,10 @@ dataset key                    dtype / shape         content
 task                           string                LIBERO's instruction (``task.language``)
 ============================== ===================== ===========================================
 
-fps 20 (LIBERO's control frequency, LeRobot's ``LiberoEnv.fps``), ``robot_type`` ``panda``.
+fps 20 (LIBERO's control frequency, LeRobot's ``LiberoEnv.fps``), ``robot_type`` ``panda``. Several
+suites go into one dataset as LeRobot's ``--env.task`` names them (``--suite=libero_object,libero_10
+--task_ids=[0]``: task 0 of each), so one policy trains on all of them and ``lerobot-eval`` with the
+same two flags evaluates every task it saw.
 
 Attempts and episodes
 ---------------------
@@ -63,7 +66,7 @@ from ..job import JobConfig, JobError, ResumableJob
 from ..resumable import Journal, atomic_write_npz
 from .metaworld_collect import CollectResult, TaskStats, stats_json
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: several suites in one dataset, each attempt journaled with its suite
 FPS = 20  # LIBERO's control frequency (lerobot.envs.configs.LiberoEnv.fps)
 ROBOT_TYPE = "panda"
 CAMERAS = {"image": "agentview_image", "image2": "robot0_eye_in_hand_image"}  # dataset key -> LIBERO camera
@@ -85,9 +88,11 @@ class LiberoCollectConfig(JobConfig):
     """Arguments of ``arvrm-collect-libero`` (draccus flags, ``-`` or ``_``)."""
 
     suite: str = "libero_object"
-    """LIBERO suite: libero_object, libero_10, libero_spatial, libero_goal or libero_90."""
+    """LIBERO suite (libero_object, libero_10, libero_spatial, libero_goal, libero_90), or several,
+    comma-separated, into one dataset, as LeRobot's ``--env.task`` takes them (``libero_object,libero_10``)."""
     task_ids: list[int] | None = None
-    """Tasks of the suite, by LIBERO's index (``--task_ids=[0,3]``); default: every task."""
+    """Tasks of each suite, by LIBERO's index (``--task_ids=[0,3]``), as LeRobot's ``--env.task_ids``;
+    default: every task."""
     episodes_per_task: int = 20
     """Successful episodes to keep per task."""
     max_attempts: int = 25
@@ -200,6 +205,7 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
             (cfg.first_init_state >= 0, "--first_init_state must be >= 0"),
             (cfg.resolution >= 8, "--resolution must be >= 8"),
             (cfg.task_ids is None or len(cfg.task_ids) > 0, "--task_ids=[] names no task; leave it out for every task"),
+            (bool(self.suites), f"--suite={cfg.suite!r} names no suite; pass one, or several comma-separated"),
         ):
             if not ok:
                 raise LiberoCollectError(message)
@@ -212,113 +218,120 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
         self.root = root.expanduser().absolute()
         return self.root
 
-    def _covered_tasks(self) -> dict[int, dict]:
-        """``{task id: {"name", "language"}}`` of the requested tasks, in id order, every one checked
-        before any rollout: a known suite and id, a goal the expert covers, enough init states."""
+    def _covered_tasks(self) -> dict[tuple[str, int], dict]:
+        """``{(suite, task id): {"name", "language"}}`` of the requested tasks, suite by suite in the
+        given order and by id, every one checked before any rollout: a known suite and id, a goal the
+        expert covers, enough init states."""
         from libero.libero import benchmark
 
         from .libero_expert import UnsupportedGoal, goal_steps_of_bddl
 
         cfg = self.cfg
         suites = benchmark.get_benchmark_dict()
-        if cfg.suite not in suites:
-            raise LiberoCollectError(f"--suite={cfg.suite}: not a LIBERO suite; one of {sorted(suites)}")
-        suite = suites[cfg.suite]()
-        ids = list(range(suite.n_tasks)) if cfg.task_ids is None else sorted(set(cfg.task_ids))
-        if bad := [i for i in ids if not 0 <= i < suite.n_tasks]:
-            raise LiberoCollectError(f"--task_ids: {bad} not in {cfg.suite}'s 0..{suite.n_tasks - 1}")
         tasks, uncovered = {}, []
-        for i in ids:
-            task = suite.get_task(i)
-            try:
-                goal_steps_of_bddl(suite.get_task_bddl_file_path(i))
-            except UnsupportedGoal as e:
-                uncovered.append(f"{i} ({task.language!r}: {e})")
-                continue
-            init_states = len(suite.get_task_init_states(i))
-            if cfg.first_init_state + cfg.max_attempts > init_states:
-                raise LiberoCollectError(f"--first_init_state={cfg.first_init_state} --max_attempts={cfg.max_attempts}: task {i} "
-                                         f"of {cfg.suite} has init states 0..{init_states - 1}")  # fmt: skip
-            tasks[i] = {"name": task.name, "language": task.language}
+        for name in self.suites:
+            if name not in suites:
+                raise LiberoCollectError(f"--suite={cfg.suite}: {name!r} is not a LIBERO suite; one of {sorted(suites)}")
+            suite = suites[name]()
+            ids = list(range(suite.n_tasks)) if cfg.task_ids is None else sorted(set(cfg.task_ids))
+            if bad := [i for i in ids if not 0 <= i < suite.n_tasks]:
+                raise LiberoCollectError(f"--task_ids: {bad} not in {name}'s 0..{suite.n_tasks - 1}")
+            for i in ids:
+                task = suite.get_task(i)
+                try:
+                    goal_steps_of_bddl(suite.get_task_bddl_file_path(i))
+                except UnsupportedGoal as e:
+                    uncovered.append(f"{name} {i} ({task.language!r}: {e})")
+                    continue
+                init_states = len(suite.get_task_init_states(i))
+                if cfg.first_init_state + cfg.max_attempts > init_states:
+                    raise LiberoCollectError(f"--first_init_state={cfg.first_init_state} --max_attempts={cfg.max_attempts}: task {i} "
+                                             f"of {name} has init states 0..{init_states - 1}")  # fmt: skip
+                tasks[name, i] = {"name": task.name, "language": task.language}
         if uncovered:
-            covered = sorted(tasks)
+            covered = sorted({i for _, i in tasks})
             raise LiberoCollectError(
                 f"the scripted expert cannot do these tasks of {cfg.suite}: " + "; ".join(uncovered)
                 + f". Pass --task_ids={covered} for the ones it covers." * bool(covered)
             )
         return tasks
 
+    @property
+    def suites(self) -> list[str]:
+        """``--suite``'s suites, in order, each once."""
+        return list(dict.fromkeys(s.strip() for s in self.cfg.suite.split(",") if s.strip()))
+
     def settings(self) -> dict:
         from .libero_expert import EXPERT_VERSION
 
         cfg = self.cfg
-        return {"repo_id": cfg.repo_id, "suite": cfg.suite, "task_ids": sorted(self.tasks), "episodes_per_task": cfg.episodes_per_task,
+        return {"repo_id": cfg.repo_id, "suite": ",".join(self.suites), "task_ids": sorted({i for _, i in self.tasks}), "episodes_per_task": cfg.episodes_per_task,
                 "max_attempts": cfg.max_attempts, "first_init_state": cfg.first_init_state, "resolution": cfg.resolution,
                 "video": cfg.video, "cameras": dict(CAMERAS), "fps": FPS, "expert_version": EXPERT_VERSION}  # fmt: skip
 
     def packages(self) -> tuple[str, ...]:
         return ("lerobot", "hf-libero", "mujoco", "robosuite")
 
-    def unit_key(self, entry: dict) -> tuple[int, int]:
+    def unit_key(self, entry: dict) -> tuple[str, int, int]:
         bool(entry["success"]), int(entry["n_frames"])
-        return int(entry["task_id"]), int(entry["init_state"])
+        return str(entry["suite"]), int(entry["task_id"]), int(entry["init_state"])
 
     def execute(self, work: Path, journal: Journal) -> tuple[Path, dict, CollectResult]:
         cfg = self.cfg
-        stats = {i: TaskStats(task=t["name"], description=t["language"]) for i, t in self.tasks.items()}
-        kept: dict[int, list[dict]] = {i: [] for i in self.tasks}
+        stats = {key: TaskStats(task=t["name"], description=t["language"]) for key, t in self.tasks.items()}
+        kept: dict[tuple[str, int], list[dict]] = {key: [] for key in self.tasks}
         self.attempts_run = self.attempts_resumed = 0
         bar = self.bar(total=len(self.tasks) * cfg.episodes_per_task, desc="episodes", unit="ep")
         try:
-            for task_id in self.tasks:
-                self._collect_task(task_id, stats[task_id], kept[task_id], journal, work, bar)
+            for suite, task_id in self.tasks:
+                self._collect_task(suite, task_id, stats[suite, task_id], kept[suite, task_id], journal, work, bar)
         finally:
             bar.close()
-        for task_id, st in stats.items():
+        for (suite, task_id), st in stats.items():
             if st.episodes < cfg.episodes_per_task:
-                print(f"warning: {cfg.suite} task {task_id} ({st.description!r}): only {st.episodes}/"
+                print(f"warning: {suite} task {task_id} ({st.description!r}): only {st.episodes}/"
                       f"{cfg.episodes_per_task} successful episodes in {st.attempts} init states")  # fmt: skip
         if not any(kept.values()):
             raise LiberoCollectError("No successful episode was collected; nothing to write.")
         with self.dataset_build(work) as build:
             self._build_dataset(kept, stats, work, build)
         info = {
-            "tasks": {str(i): stats_json(s) for i, s in stats.items()},
-            "episodes": [{"episode_index": n, "task_id": e["task_id"], "init_state": e["init_state"], "length": e["n_frames"]}
-                         for n, e in enumerate(e for i in self.tasks for e in kept[i])],  # fmt: skip
+            "tasks": {f"{suite}/{i}": stats_json(s) for (suite, i), s in stats.items()},
+            "episodes": [{"episode_index": n, "suite": e["suite"], "task_id": e["task_id"], "init_state": e["init_state"],
+                          "length": e["n_frames"]} for n, e in enumerate(e for key in self.tasks for e in kept[key])],  # fmt: skip
         }
         result = self.result_from_info(info, already_complete=False)
         result.attempts_run, result.attempts_resumed = self.attempts_run, self.attempts_resumed
         return build, info, result
 
-    def _collect_task(self, task_id: int, st: TaskStats, kept: list, journal: Journal, work: Path, bar) -> None:
+    def _collect_task(self, suite: str, task_id: int, st: TaskStats, kept: list, journal: Journal, work: Path, bar) -> None:
         """Init states of one task in order until enough successes: journaled ones replayed, others run."""
         from .libero_env import ArvrmLiberoEnvConfig
         from .libero_expert import UnsupportedGoal
 
         cfg, vec = self.cfg, None
-        env_cfg = ArvrmLiberoEnvConfig(task=cfg.suite, task_ids=[task_id], observation_height=cfg.resolution,
+        env_cfg = ArvrmLiberoEnvConfig(task=suite, task_ids=[task_id], observation_height=cfg.resolution,
                                        observation_width=cfg.resolution)  # fmt: skip
         env_preprocessor = env_cfg.get_env_processors()[0]
         try:
             for init_state in range(cfg.first_init_state, cfg.first_init_state + cfg.max_attempts):
                 if st.episodes >= cfg.episodes_per_task:
                     break
-                entry = journal.entries.get((task_id, init_state))
-                path = work / "episodes" / f"task_{task_id:03d}" / f"init_{init_state:03d}.npz"
+                entry = journal.entries.get((suite, task_id, init_state))
+                path = _episode_path(work, suite, task_id, init_state)
                 if entry is not None and entry["success"] and not _readable(path, entry["n_frames"]):
-                    journal.drop((task_id, init_state))  # a journaled success must have its file
+                    journal.drop((suite, task_id, init_state))  # a journaled success must have its file
                     entry = None
                 if entry is None:
                     if vec is None:  # one env per task: LIBERO rebuilds the scene at every (hard) reset
-                        vec = env_cfg.create_envs(n_envs=1)[cfg.suite][task_id]
+                        vec = env_cfg.create_envs(n_envs=1)[suite][task_id]
                     try:
                         success, episode = rollout(vec, env_preprocessor, init_state)
                     except UnsupportedGoal as e:  # a target the scene turned out not to have
-                        raise LiberoCollectError(f"{cfg.suite} task {task_id}: {e}; leave it out of --task_ids") from None
+                        raise LiberoCollectError(f"{suite} task {task_id}: {e}; leave it out of --task_ids") from None
                     if success:
                         atomic_write_npz(path, episode)
-                    entry = {"task_id": task_id, "init_state": init_state, "success": success,
+                    entry = {"suite": suite, "task_id": task_id, "init_state": init_state, "success": success,
                              "n_frames": len(episode["action"]) if success else 0}  # fmt: skip
                     journal.append(entry)
                     self.attempts_run += 1
@@ -328,14 +341,15 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
                 if entry["success"]:
                     kept.append(entry)
                     bar.update(1)
-                bar.set_postfix(task=task_id, init_state=init_state, ok=f"{st.successes}/{st.attempts}")
+                bar.set_postfix(task=f"{suite}/{task_id}", init_state=init_state, ok=f"{st.successes}/{st.attempts}")
                 self.event("attempt", entry)
             bar.update(cfg.episodes_per_task - st.episodes)
         finally:
             if vec is not None:
                 vec.close()
 
-    def _build_dataset(self, kept: dict[int, list[dict]], stats: dict[int, TaskStats], work: Path, build: Path) -> None:
+    def _build_dataset(self, kept: dict[tuple[str, int], list[dict]], stats: dict[tuple[str, int], TaskStats], work: Path,
+                       build: Path) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         cfg = self.cfg
@@ -344,15 +358,14 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
                                    image_writer_threads=0 if cfg.video else 2)  # fmt: skip
         bar = self.bar(total=sum(len(v) for v in kept.values()), desc="writing", unit="ep")
         try:
-            for task_id, entries in kept.items():
+            for key, entries in kept.items():
                 for entry in entries:
-                    path = work / "episodes" / f"task_{task_id:03d}" / f"init_{entry['init_state']:03d}.npz"
-                    with np.load(path) as episode:
+                    with np.load(_episode_path(work, *key, entry["init_state"])) as episode:
                         episode = {key: episode[key] for key in _EP_KEYS}
                     for t in range(entry["n_frames"]):
                         ds.add_frame({"observation.images.image": episode["image"][t], "observation.images.image2": episode["image2"][t],
                                       "observation.state": episode["state"][t], "action": episode["action"][t],
-                                      "task": stats[task_id].description})  # fmt: skip
+                                      "task": stats[key].description})  # fmt: skip
                     ds.save_episode()
                     bar.update(1)
         finally:
@@ -363,12 +376,13 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
         return CollectResult.from_info(self.root, self.cfg.repo_id, info, already_complete)
 
     def print_summary(self, res: CollectResult, elapsed: float) -> None:
-        print(f"\nLIBERO expert collection ({self.cfg.suite}) -> {res.root} (repo_id {res.repo_id})")
-        print(f"{'task':>4s} {'success':>9s} {'episodes':>8s} {'frames':>7s}  instruction")
-        for task_id, s in res.tasks.items():
-            print(f"{task_id:>4s} {s.successes:4d}/{s.attempts:<4d} {s.episodes:8d} {s.frames:7d}  {s.description}")
+        print(f"\nLIBERO expert collection ({','.join(self.suites)}) -> {res.root} (repo_id {res.repo_id})")
+        width = max(len(key) for key in res.tasks)
+        print(f"{'task':>{width}s} {'success':>9s} {'episodes':>8s} {'frames':>7s}  instruction")
+        for key, s in res.tasks.items():
+            print(f"{key:>{width}s} {s.successes:4d}/{s.attempts:<4d} {s.episodes:8d} {s.frames:7d}  {s.description}")
         look = rendered_look(res.root)
-        print("evaluate a policy trained on it on frames rendered as these: lerobot-eval " + " ".join(env_flags(look, self.cfg.suite)))
+        print("evaluate a policy trained on it on frames rendered as these: lerobot-eval " + " ".join(env_flags(look, ",".join(self.suites))))
         first = self.cfg.first_init_state
         print(f"its episodes start from LIBERO's init states {first}..{first + self.cfg.max_attempts - 1}; lerobot-eval's "
               f"episode e starts from init state e, so --eval.n_episodes={first} or fewer evaluates on init states it never saw"
@@ -376,6 +390,10 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
               "so an evaluation of this task repeats the training's start states (--first_init_state moves them)")  # fmt: skip
         if not res.already_complete:
             print(f"attempts simulated: {res.attempts_run} (+{res.attempts_resumed} from the journal); total {elapsed:.1f} s")
+
+
+def _episode_path(work: Path, suite: str, task_id: int, init_state: int) -> Path:
+    return work / "episodes" / suite / f"task_{task_id:03d}" / f"init_{init_state:03d}.npz"
 
 
 def _readable(path: Path, n_frames: int) -> bool:
