@@ -36,3 +36,21 @@ def test_a_run_of_another_budget_on_the_same_out_trains_again_and_a_finished_tab
     again = run_cli("arvrm-experiment", *common, f"--results={tmp_path / 'four'}")
     assert "lerobot-train" not in again and "lerobot-eval" not in again and "cell done" not in again
     assert json.loads((tmp_path / "four" / cell).read_text()) == four
+
+
+@pytest.mark.libero
+def test_a_libero_table_collects_trains_and_evaluates_with_lerobots_libero_env_and_counts_subgoals(tmp_path):
+    """--benchmark=libero: arvrm-collect-libero data of libero_10's two-step task 0, lerobot-train
+    with LIBERO's 2-D gripper, lerobot-eval --env.type=arvrm_libero; the cell holds each episode's
+    subgoal count and the table reports them."""
+    pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
+    config = tmp_path / "tiny_libero.json"
+    config.write_text(json.dumps({**TINY, "benchmark": "libero", "tasks": "libero_10/0", "resolution": 32}))
+    results = tmp_path / "results"
+    run_cli("arvrm-experiment", f"--config_path={config}", f"--out={tmp_path / 'out'}", f"--results={results}", timeout=1800)
+    cell = json.loads((results / "cells/no_pretraining/seed0/libero_10-0.json").read_text())
+    assert len(cell["successes"]) == 1 and cell["subgoals"][0] in (0.0, 1.0, 2.0)
+    assert cell["settings"]["benchmark"] == "libero" and len(cell["heldout_mse"]) == 1
+    table = json.loads((results / "table.json").read_text())
+    assert "subgoals" in table["rows"]["no pretraining"]
+    assert "few-shot LIBERO" in (results / "table.md").read_text()

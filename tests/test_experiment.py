@@ -234,7 +234,8 @@ def _changed(value):
     raise TypeError(f"no other value of {value!r}: teach _changed this type")
 
 
-@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(ExperimentConfig) if f.name not in NOT_CELL_SETTINGS])
+# (benchmark: another one names other tasks, so other cells; test_a_later_setting_is_recorded_where_set)
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(ExperimentConfig) if f.name not in (*NOT_CELL_SETTINGS, "benchmark")])
 def test_every_config_field_but_the_excluded_is_a_cell_setting(tmp_path, name):
     """A field added to the config later is covered by default: changing it refuses the cells."""
     cfg = _cfg(tmp_path)
@@ -496,7 +497,7 @@ def test_a_row_s_placeholders_name_the_stage1_checkpoint_and_the_corpus(tmp_path
 
     seen = {}
     monkeypatch.setattr(experiment, "_robot_data", lambda cfg: (tmp_path / "robot", {"Open a drawer": [0, 1, 2]}))
-    monkeypatch.setattr(demo, "make_human_dataset", lambda out, variants, workers: out / "human")
+    monkeypatch.setattr(demo, "make_human_dataset", lambda out, variants, workers, tasks: out / "human")
     monkeypatch.setattr(demo, "pretrain", lambda out, human, steps, batch, config, target, **kwargs: out / f"stage1 {target}")
 
     def finetune(root, name, robot, human, steps, batch_size, config, flags, **kwargs):
@@ -688,3 +689,45 @@ def test_the_human_branch_screen_configs_parse_and_their_rows_are_valid_policy_f
         flags = [f.replace("{stage1}", str(tmp_path)).replace("{corpus}", str(tmp_path)).removeprefix("--policy.") for f in row.flags]
         config = draccus.parse(ARVRMConfig, args=[f"--{f}" for f in flags] + [f"--human_root={tmp_path}"])
         assert config.human_branch in ("none", "ar"), row.name
+
+
+def test_a_later_setting_is_recorded_where_set_so_older_cells_stay_valid(tmp_path):
+    """benchmark and human_tasks came after cells were committed: at their first values a cell
+    does not record them (a committed table stays this config's), set otherwise it does."""
+    from lerobot_arvrm.experiment import LATER_SETTINGS, cell_settings
+
+    cfg = _cfg(tmp_path)
+    assert not set(LATER_SETTINGS) & set(cell_settings(cfg, cfg.rows[0]))
+    libero = dataclasses.replace(cfg, benchmark="libero", tasks="libero_object/0,libero_10/0", human_tasks="all")
+    settings = cell_settings(libero, libero.rows[0])
+    assert (settings["benchmark"], settings["human_tasks"]) == ("libero", "all")
+
+
+@pytest.mark.parametrize("tasks, conditions, message", [
+    ("libero_object/0,libero_10/1", ["train"], r"every id in every suite"),
+    ("libero_object", ["train"], r"suite/task id"),
+    ("libero_object/0", ["train", "unseen_scene"], r"only train"),
+])  # fmt: skip
+def test_a_libero_table_is_refused_where_lerobots_libero_flags_cannot_name_its_tasks(tmp_path, tasks, conditions, message):
+    cfg = dataclasses.replace(_cfg(tmp_path), benchmark="libero", tasks=tasks, eval_conditions=conditions)
+    with pytest.raises(ExperimentError, match=message):
+        cfg.validate()
+
+
+def test_libero_cells_carry_chained_subgoals_into_the_table(tmp_path):
+    """On LIBERO every cell holds each episode's subgoal count beside its success; the table gives
+    each row's mean count with its interval and its paired difference to the baseline."""
+    cfg = dataclasses.replace(_cfg(tmp_path), benchmark="libero", tasks="libero_object/0,libero_10/0", eval_tasks="")
+
+    def eval_with_subgoals(cfg, row, seed, task, trained, condition):
+        count = [2.0, 1.0, 1.0, 0.0] if row.name == "full AR-VRM" else [1.0, 1.0, 0.0, 0.0]
+        return {**fake_eval(cfg, row, seed, "a-v3", trained, condition), "subgoals": count}
+
+    run_cells(cfg, fake_train, eval_with_subgoals)
+    assert cell_path(cfg.results, "full AR-VRM", 0, "libero_10/0").name == "libero_10-0.json"
+    rows = summarize(cfg)["rows"]
+    assert rows["full AR-VRM"]["subgoals"][0] == pytest.approx(1.0) and rows["no pretraining"]["subgoals"][0] == pytest.approx(0.5)
+    point, low, high = rows["full AR-VRM"]["subgoals_difference_to_baseline"]
+    assert point == pytest.approx(0.5) and low <= point <= high
+    table = (cfg.results / "table.md").read_text()
+    assert "few-shot LIBERO" in table and "| full AR-VRM | 1.00 [" in table and "chained subgoals" in table

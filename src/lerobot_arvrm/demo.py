@@ -38,11 +38,12 @@ def human_corpus_root(out: Path) -> Path:
     return out / "human_corpus"
 
 
-def make_human_dataset(out: Path, variants: int, workers: int) -> Path:
-    """Steps 1-2: the generated corpus and its converted LeRobotDataset; returns the dataset root."""
+def make_human_dataset(out: Path, variants: int, workers: int, tasks: str = "metaworld") -> Path:
+    """Steps 1-2: the generated corpus (of ``tasks``, ``arvrm-make-human-corpus --tasks``) and its
+    converted LeRobotDataset; returns the dataset root."""
     corpus, human = human_corpus_root(out), out / "human"
     run([bin_path("arvrm-make-human-corpus"), "--root", str(corpus), "--variants-per-task", str(variants),
-         "--workers", str(workers)])  # fmt: skip
+         "--workers", str(workers), "--tasks", tasks])  # fmt: skip
     run([bin_path("arvrm-convert-human"), "--ego4d-root", str(corpus), "--output", str(human), "--repo-id",
          HUMAN_REPO_ID, "--workers", str(workers)])  # fmt: skip
     return human
@@ -52,6 +53,14 @@ def collect_robot_dataset(out: Path, tasks: str, episodes: int, resolution: int)
     robot = out / "robot"
     run([bin_path("arvrm-collect-metaworld"), "--tasks", tasks, "--episodes-per-task", str(episodes),
          "--resolution", str(resolution), "--root", str(robot), "--repo-id", ROBOT_REPO_ID])  # fmt: skip
+    return robot
+
+
+def collect_libero_dataset(out: Path, suites: list[str], task_ids: list[int], episodes: int, resolution: int) -> Path:
+    """The scripted expert's LIBERO demonstrations of ``task_ids`` of every one of ``suites``, one dataset."""
+    robot = out / "robot"
+    run([bin_path("arvrm-collect-libero"), f"--suite={','.join(suites)}", f"--task_ids=[{','.join(map(str, task_ids))}]",
+         f"--episodes_per_task={episodes}", f"--resolution={resolution}", f"--root={robot}", f"--repo_id={ROBOT_REPO_ID}"])  # fmt: skip
     return robot
 
 

@@ -100,8 +100,17 @@ def ladder_rows() -> list[Row]:
 
 @dataclass
 class ExperimentConfig:
+    benchmark: str = "metaworld"
+    """Where the rows train and are evaluated (``BENCHMARKS``): ``metaworld`` (``arvrm-collect-metaworld``,
+    ``--env.type=arvrm_metaworld``) or ``libero`` (``arvrm-collect-libero``, ``--env.type=arvrm_libero``,
+    which adds the chained-subgoal count to every cell)."""
     tasks: str = "button-press-topdown-v3,drawer-open-v3,drawer-close-v3,door-open-v3"
-    """Meta-World tasks (comma list); every row trains one policy on all of them."""
+    """The training tasks (comma list); every row trains one policy on all of them. Meta-World:
+    task names. LIBERO: ``suite/task id`` (``libero_object/0,libero_10/0``), the same ids in every
+    suite, as LeRobot's ``--env.task`` and ``--env.task_ids`` take them."""
+    human_tasks: str = "metaworld"
+    """The tasks of the generated human corpus (``arvrm-make-human-corpus --tasks``): ``metaworld``,
+    ``libero``, ``all`` or task names."""
     eval_tasks: str = ""
     """The tasks evaluated, a cell each (comma list, some of ``tasks``); empty: every one of ``tasks``."""
     eval_conditions: list[str] = field(default_factory=lambda: ["train"])
@@ -151,6 +160,11 @@ class ExperimentConfig:
         """The training tasks."""
         return [t.strip() for t in self.tasks.split(",") if t.strip()]
 
+    def libero_suites_and_ids(self) -> tuple[list[str], list[int]]:
+        """LIBERO's suites and task ids of ``tasks`` (``libero_object/0`` -> ``libero_object``, 0), each once, in order."""
+        pairs = [t.split("/", 1) for t in self.task_list()]
+        return list(dict.fromkeys(suite for suite, _ in pairs)), sorted({int(i) for _, i in pairs})
+
     def eval_task_list(self) -> list[str]:
         """The evaluated tasks: a cell per row, seed and one of these."""
         return [t.strip() for t in self.eval_tasks.split(",") if t.strip()] or self.task_list()
@@ -198,8 +212,12 @@ class ExperimentConfig:
                 f"condition_episodes={self.condition_episodes}: 0 (eval_episodes) or 1..{self.eval_episodes} (their eval seeds "
                 "are the first ones of the train column's, so a condition's cell pairs with the first episodes of its train cell)"
             )
+        if self.benchmark not in BENCHMARKS:
+            raise ExperimentError(f"benchmark: {self.benchmark!r} is not one of {list(BENCHMARKS)}")
         if not self.task_list():
             raise ExperimentError("tasks is empty (--tasks=a-v3,b-v3)")
+        if self.benchmark == "libero":
+            self._validate_libero()
         if len(set(self.eval_task_list())) != len(self.eval_task_list()):
             raise ExperimentError(f"eval_tasks {self.eval_task_list()} names a task twice")
         if extra := [t for t in self.eval_task_list() if t not in self.task_list()]:
@@ -212,6 +230,22 @@ class ExperimentConfig:
                 "other conditions are read against) and no condition twice"
             )
 
+    def _validate_libero(self) -> None:
+        tasks = self.task_list()
+        if bad := [t for t in tasks if len(t.split("/")) != 2 or not t.split("/")[1].isdigit()]:
+            raise ExperimentError(f"tasks {bad}: a LIBERO task is suite/task id (libero_object/0)")
+        suites, ids = self.libero_suites_and_ids()
+        if sorted(tasks) != sorted(f"{suite}/{i}" for suite in suites for i in ids):
+            raise ExperimentError(
+                f"tasks {tasks}: the data is collected as LeRobot's --env.task={','.join(suites)} --env.task_ids={ids} "
+                "name it, every id in every suite; name the same ids in each suite"
+            )
+        if self.eval_conditions != ["train"]:
+            raise ExperimentError(f"eval_conditions {self.eval_conditions}: on LIBERO only train (the others are arvrm_metaworld's looks)")
+
+
+#: The benchmarks of ``ExperimentConfig.benchmark``, as the table's title names them.
+BENCHMARKS = {"metaworld": "Meta-World", "libero": "LIBERO"}
 
 #: The evaluation conditions of ``ExperimentConfig.eval_conditions``: the ``arvrm_metaworld`` env
 #: fields each sets on top of the training data's look (``pipeline.training_data_look``).
@@ -228,9 +262,14 @@ def row_dir(name: str) -> str:
 
 
 def cell_path(results: Path, row: str, seed: int, task: str, condition: str = "train") -> Path:
-    """``cells/<row>/seed<s>/<task>.json``, under ``<condition>/`` for a condition other than ``train``."""
+    """``cells/<row>/seed<s>/<task>.json`` (``task_file``), under ``<condition>/`` for a condition other than ``train``."""
     seed_dir = Path(results) / "cells" / row_dir(row) / f"seed{seed}"
-    return (seed_dir if condition == "train" else seed_dir / condition) / f"{task}.json"
+    return (seed_dir if condition == "train" else seed_dir / condition) / f"{task_file(task)}.json"
+
+
+def task_file(task: str) -> str:
+    """A task in a file name: a LIBERO task's ``/`` (``libero_object/0``) as ``-``."""
+    return task.replace("/", "-")
 
 
 # lerobot-train flags the runner sets for every row (``train_row``); a row's flags come last, so
@@ -256,10 +295,16 @@ CELL_FIELDS = ("row", "seed", "task", "settings", "made_by", "made_on", "checkpo
                "heldout_mse")  # fmt: skip
 
 
+# Cell settings that came after cells were committed, with their value then: a cell records them only
+# where they differ from it, so the older cells stay cells of a config that leaves them so.
+LATER_SETTINGS = {"benchmark": "metaworld", "human_tasks": "metaworld"}
+
+
 def cell_settings(cfg: ExperimentConfig, row: Row) -> dict:
     """What a cell of ``row`` was made with: the row's flags and policy, every cell setting of ``cfg``
-    (``tasks`` as its list: "a-v3, b-v3" is "a-v3,b-v3")."""
-    values = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in NOT_CELL_SETTINGS}
+    (``tasks`` as its list: "a-v3, b-v3" is "a-v3,b-v3"; ``LATER_SETTINGS`` only where set otherwise)."""
+    values = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in NOT_CELL_SETTINGS
+              and not (f.name in LATER_SETTINGS and getattr(cfg, f.name) == LATER_SETTINGS[f.name])}  # fmt: skip
     values["tasks"] = cfg.task_list()
     return json.loads(json.dumps({"row_flags": row.flags, "policy": row.policy, **values}, default=str))
 
@@ -494,18 +539,33 @@ def split_episodes(by_task: dict[str, list[int]], demos: int, heldout: int) -> t
 
 # --------------------------------------------------------------------------------- the real cell
 def _robot_data(cfg: ExperimentConfig) -> tuple[Path, dict[str, list[int]]]:
-    """The demonstrations (collected once; the collector resumes or reports them) and their episodes by task."""
-    from .demo import collect_robot_dataset
+    """The demonstrations (collected once; the collector resumes or reports them) and their episodes
+    by task, keyed as ``cfg.tasks`` names them."""
+    from .demo import collect_libero_dataset, collect_robot_dataset
     from .envs.fewshot import episodes_by_task
+    from .envs.paraphrases import training_instruction
 
     if cfg.out not in _ROBOT:
-        robot = collect_robot_dataset(cfg.out.resolve(), cfg.tasks, cfg.demos + cfg.heldout, cfg.resolution)
-        _ROBOT[cfg.out] = robot, episodes_by_task(robot)
+        episodes = cfg.demos + cfg.heldout
+        if cfg.benchmark == "libero":
+            robot = collect_libero_dataset(cfg.out.resolve(), *cfg.libero_suites_and_ids(), episodes, cfg.resolution)
+            by_task: dict[str, list[int]] = {}
+            for e in json.loads((robot / "meta" / "arvrm_collect_libero.json").read_text())["episodes"]:
+                by_task.setdefault(f"{e['suite']}/{e['task_id']}", []).append(int(e["episode_index"]))
+        else:
+            robot = collect_robot_dataset(cfg.out.resolve(), cfg.tasks, episodes, cfg.resolution)
+            by_instruction = episodes_by_task(robot)
+            by_task = {task: by_instruction[training_instruction(task)] for task in cfg.task_list()}
+        _ROBOT[cfg.out] = robot, by_task
     return _ROBOT[cfg.out]
 
 
 _ROBOT: dict[Path, tuple[Path, dict[str, list[int]]]] = {}
 
+
+# What every row's lerobot-train gets on a benchmark: LIBERO's state ends in the gripper's two finger
+# positions (docs/design.md, "Robot components and the action").
+BENCHMARK_TRAIN_FLAGS = {"metaworld": (), "libero": ("--policy.gripper_state_dims=2",)}
 
 # A row's placeholders for a stage-1 checkpoint (``Row.flags``), by what it was pretrained on.
 STAGE1_PLACEHOLDERS = {"{stage1}": "keypoints", "{stage1_frames}": "frames"}
@@ -530,7 +590,8 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
     exact = {"keyed": True, "resume_interrupted": False}
     robot, by_task = _robot_data(cfg)
     train_eps, _ = split_episodes(by_task, cfg.demos, cfg.heldout)
-    common = [f"--seed={seed}", f"--dataset.episodes=[{','.join(map(str, train_eps))}]", f"--batch_size={cfg.batch_size}"]
+    common = [f"--seed={seed}", f"--dataset.episodes=[{','.join(map(str, train_eps))}]", f"--batch_size={cfg.batch_size}",
+              *BENCHMARK_TRAIN_FLAGS[cfg.benchmark]]  # fmt: skip
     data = [f"--dataset.repo_id={ROBOT_REPO_ID}", f"--dataset.root={robot}"]
     train_dir = out / "train" / f"{row_dir(row.name)}_seed{seed}"
     if row.policy != "arvrm":
@@ -543,7 +604,7 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
     elif not _needs_human_data(row):
         checkpoint = train(train_dir, cfg.steps, ["--policy.stage=finetune", *data, *common, *row.flags], **exact)
     else:
-        human = make_human_dataset(out, cfg.human_variants, workers=2)
+        human = make_human_dataset(out, cfg.human_variants, workers=2, tasks=cfg.human_tasks)
         # Each stage-1 checkpoint a row names is trained once per seed's --out (and reused by its rows).
         placeholders = {"{corpus}": human_corpus_root(out)}
         for name, target in STAGE1_PLACEHOLDERS.items():
@@ -605,24 +666,32 @@ def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -
 
 
 def evaluate_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, trained: Trained, condition: str) -> dict:
-    """The row-seed's checkpoint evaluated on ``task`` under ``condition`` (lerobot-eval, the env
-    fields of ``EVAL_CONDITIONS`` on the training data's look) and, under ``train``, its held-out
-    MSE on ``task`` (the held-out demonstrations are of the training look and instructions)."""
+    """The row-seed's checkpoint evaluated on ``task`` under ``condition`` (lerobot-eval; Meta-World:
+    the env fields of ``EVAL_CONDITIONS`` on the training data's look; LIBERO: ``arvrm_libero`` as
+    the data was rendered, each episode's chained subgoals as ``subgoals``) and, under ``train``,
+    its held-out MSE on ``task`` (the held-out demonstrations are of the training look and instructions)."""
     from .demo import ROBOT_REPO_ID
-    from .envs.paraphrases import training_instruction
-    from .pipeline import evaluate, training_data_look
+    from .pipeline import evaluate, evaluate_libero, training_data_look
 
     heldout = {}
     if condition == "train":
         robot, by_task = _robot_data(cfg)
         _, held = split_episodes(by_task, cfg.demos, cfg.heldout)
-        task_held = [e for e in held if e in set(by_task[training_instruction(task)])]
+        task_held = [e for e in held if e in set(by_task[task])]
         mse = heldout_action_mse(trained.path, robot, ROBOT_REPO_ID, task_held)
         heldout = {"heldout_episodes": task_held, "heldout_mse": [mse[e] for e in task_held]}
-    name = f"{row_dir(row.name)}_seed{seed}_{task}" + ("" if condition == "train" else f"_{condition}")
+    name = f"{row_dir(row.name)}_seed{seed}_{task_file(task)}" + ("" if condition == "train" else f"_{condition}")
+    eval_dir = cfg.out.resolve() / "eval" / name
+    if cfg.benchmark == "libero":
+        suite, task_id = task.split("/")
+        info = evaluate_libero(trained.path, eval_dir, suite, int(task_id), cfg.episodes(condition), seed=cfg.eval_seed,
+                               batch_size=cfg.eval_batch_size)  # fmt: skip
+        (metrics,) = [entry["metrics"] for entry in info["per_task"]]
+        return {"successes": [bool(x) for x in metrics["successes"]], "subgoals": [float(x) for x in metrics["max_rewards"]],
+                "heldout_episodes": [], "heldout_mse": [], **heldout}  # fmt: skip
     look = {**training_data_look(trained.path), **EVAL_CONDITIONS[condition]}
-    info = evaluate(trained.path, cfg.out.resolve() / "eval" / name, task, cfg.episodes(condition), seed=cfg.eval_seed,
-                    batch_size=cfg.eval_batch_size, look=look)  # fmt: skip
+    info = evaluate(trained.path, eval_dir, task, cfg.episodes(condition), seed=cfg.eval_seed, batch_size=cfg.eval_batch_size,
+                    look=look)  # fmt: skip
     return {"successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
             "heldout_episodes": [], "heldout_mse": [], **heldout}  # fmt: skip
 
@@ -685,11 +754,16 @@ def summarize(cfg: ExperimentConfig) -> dict:
                 for name, rows in cells.items()}  # fmt: skip
 
     success, mse = values("successes", "train"), values("heldout_mse", "train")
+    subgoals = values("subgoals", "train") if cfg.benchmark == "libero" else {}
     n_row = len(seeds) * len(tasks) * cfg.eval_episodes
     under = {c: values("successes", c) for c in cfg.eval_conditions[1:]}
     rows = {}
     for name in success:
         entry = _compare(cfg, success, name)
+        if subgoals:  # LIBERO's chained subgoals: per row, and their paired difference to the baseline
+            entry["subgoals"] = list(stats.bootstrap_mean(subgoals[name]))
+            if name != cfg.baseline:
+                entry["subgoals_difference_to_baseline"] = list(stats.bootstrap_paired_difference(subgoals[name], subgoals[cfg.baseline]))
         entry.update({
             "cells": {_unit_key(s, *u): _cell_summary(cell["successes"]) for s, per_seed in zip(seeds, cells[name])
                       for u, cell in per_seed.items()},
@@ -762,10 +836,24 @@ def _detectable_text(detectable: float | None, episodes: int) -> str:
             "as independent, so with seed-to-seed variation the true figure is larger).")  # fmt: skip
 
 
+def _subgoal_lines(cfg: ExperimentConfig, result: dict) -> list[str]:
+    """LIBERO's chained subgoals per row (``envs.libero_env``: the goal's predicates reached in order
+    by an episode's end, CALVIN's average length in spirit), before the table's notes."""
+    rows = {name: r for name, r in result["rows"].items() if "subgoals" in r}
+    if not rows:
+        return []
+    lines = ["", f"| row | chained subgoals per episode, 95% CI | difference to {cfg.baseline}, 95% CI |", "|---|---:|---:|"]
+    for name, r in rows.items():
+        mean, low, high = r["subgoals"]
+        diff = r.get("subgoals_difference_to_baseline")
+        lines.append(f"| {name} | {mean:.2f} [{low:.2f}, {high:.2f}] | " + (f"{diff[0]:+.2f} [{diff[1]:+.2f}, {diff[2]:+.2f}]" if diff else "-") + " |")
+    return [*lines, ""]
+
+
 def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
     compared = "".join(f" difference to {r}, 95% CI |" for r in [cfg.baseline, *cfg.compare_to])
     lines = [
-        f"# {cfg.results.name}: few-shot Meta-World",
+        f"# {cfg.results.name}: few-shot {BENCHMARKS[cfg.benchmark]}",
         "",
         (f"Tasks {', '.join(tasks)}" if tasks == cfg.task_list() else
          f"Trained on {', '.join(cfg.task_list())}, evaluated on {', '.join(tasks)}")
@@ -787,6 +875,7 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
                      f"{minutes(cost['evaluation'])} |")  # fmt: skip
     lines += [
         "",
+        *_subgoal_lines(cfg, result),
         "Success CI: bootstrap over training seeds and, within each (seed, task) cell, its episodes (2000 draws); "
         "the difference resamples both rows together (paired by seed and eval seed). Held-out MSE: the same "
         "bootstrap over seeds and held-out episodes. Minutes: wall clock, median over the seeds, the training of the "

@@ -286,34 +286,38 @@ def train(
     return checkpoint_of(train_dir)
 
 
-def training_data_look(checkpoint: Path) -> dict:
-    """How the frames of ``checkpoint``'s training data were rendered, as ``arvrm_metaworld`` env fields.
-
-    Reads the dataset from the checkpoint's ``train_config.json`` (a relative ``root`` is where
-    lerobot-train found it: relative to the current directory, as there; no ``root`` is LeRobot's
-    local default, ``$HF_LEROBOT_HOME/<repo_id>``) and its collection settings from the dataset's
-    ``meta/arvrm_collect.json`` (``envs.metaworld_collect.rendered_look``).
-    """
+def training_data_root(checkpoint: Path) -> Path:
+    """The directory of ``checkpoint``'s training dataset, from its ``train_config.json`` (a relative
+    ``root`` is where lerobot-train found it: relative to the current directory, as there; no
+    ``root`` is LeRobot's local default, ``$HF_LEROBOT_HOME/<repo_id>``)."""
     from lerobot.utils.constants import HF_LEROBOT_HOME
-
-    from .envs.metaworld_collect import INFO_FILE, rendered_look
 
     train_config = checkpoint / "train_config.json"
     dataset = json.loads(train_config.read_text())["dataset"]
     root = Path(dataset["root"]) if dataset.get("root") else Path(HF_LEROBOT_HOME) / dataset["repo_id"]
-    where = f"the training data of {train_config}"
     if not root.is_dir():
         raise FileNotFoundError(
-            f"{root.absolute()} ({where}, dataset.root={dataset.get('root')!r}) is not a directory here, so the frames "
-            "to evaluate on cannot be rendered as the training frames were: run from the directory lerobot-train "
-            "ran in, or pass the look (evaluate(..., look=...))"
+            f"{root.absolute()} (the training data of {train_config}, dataset.root={dataset.get('root')!r}) is not a "
+            "directory here, so the frames to evaluate on cannot be rendered as the training frames were: run from the "
+            "directory lerobot-train ran in, or pass the look (evaluate(..., look=...))"
         )
+    return root
+
+
+def training_data_look(checkpoint: Path) -> dict:
+    """How the frames of ``checkpoint``'s training data (``training_data_root``) were rendered, as
+    ``arvrm_metaworld`` env fields, from the dataset's ``meta/arvrm_collect.json``
+    (``envs.metaworld_collect.rendered_look``)."""
+    from .envs.metaworld_collect import INFO_FILE, rendered_look
+
+    root = training_data_root(checkpoint)
     look = rendered_look(root)
     if look is None:
         raise FileNotFoundError(
-            f"{root / 'meta' / INFO_FILE} ({where}) does not exist, so the frames to evaluate on cannot be rendered "
-            "as the training frames were: collect the data with arvrm-collect-metaworld, give an edited copy its "
-            "sidecars with arvrm-carry-sidecars, or pass the look (evaluate(..., look=...))"
+            f"{root / 'meta' / INFO_FILE} (the training data of {checkpoint / 'train_config.json'}) does not exist, so the "
+            "frames to evaluate on cannot be rendered as the training frames were: collect the data with "
+            "arvrm-collect-metaworld, give an edited copy its sidecars with arvrm-carry-sidecars, or pass the look "
+            "(evaluate(..., look=...))"
         )
     return look
 
@@ -345,13 +349,47 @@ def evaluate(
     """
     from .envs.metaworld_collect import env_flags
 
+    env = [
+        "--env.type=arvrm_metaworld", f"--env.task={tasks}", *env_flags(training_data_look(checkpoint) if look is None else look),
+        *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),
+    ]  # fmt: skip
+    return lerobot_eval(checkpoint, eval_dir, env, episodes, seed=seed, reuse=reuse, batch_size=batch_size, policy_flags=policy_flags)
+
+
+def evaluate_libero(
+    checkpoint: Path, eval_dir: Path, suite: str, task_id: int, episodes: int, *, seed: int = 1000, batch_size: int = EVAL_BATCH_SIZE
+) -> dict:
+    """``lerobot-eval`` on ``arvrm_libero`` (LeRobot's LIBERO env whose reward is the chained
+    subgoal count: ``max_rewards`` per episode), task ``task_id`` of ``suite``, rendered as the
+    checkpoint's training data was (``envs.libero_collect.rendered_look``); returns eval_info.json."""
+    from .envs.libero_collect import INFO_FILE, env_flags, rendered_look
+
+    root = training_data_root(checkpoint)
+    look = rendered_look(root)
+    if look is None:
+        raise FileNotFoundError(f"{root / 'meta' / INFO_FILE} (the training data of {checkpoint}) does not exist, so the frames to "
+                                "evaluate on cannot be rendered as the training frames were: collect the data with arvrm-collect-libero")  # fmt: skip
+    return lerobot_eval(checkpoint, eval_dir, [*env_flags(look, suite), f"--env.task_ids=[{task_id}]"], episodes, seed=seed,
+                        batch_size=batch_size)  # fmt: skip
+
+
+def lerobot_eval(
+    checkpoint: Path,
+    eval_dir: Path,
+    env: list[str],
+    episodes: int,
+    *,
+    seed: int,
+    reuse: bool = False,
+    batch_size: int = EVAL_BATCH_SIZE,
+    policy_flags: tuple[str, ...] = (),
+) -> dict:
+    """``lerobot-eval`` of ``checkpoint`` with the ``--env.*`` flags ``env``; returns its
+    eval_info.json (``reuse``: as ``evaluate`` says)."""
     cmd = [
-        bin_path("lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=arvrm_metaworld", f"--env.task={tasks}",
-        *env_flags(training_data_look(checkpoint) if look is None else look),
+        bin_path("lerobot-eval"), f"--policy.path={checkpoint}", *env,
         f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}",
-        "--eval.use_async_envs=false", "--policy.device=cpu",
-        f"--seed={seed}", f"--output_dir={eval_dir}",
-        *([f"--env.episode_length={episode_length}"] if episode_length is not None else []), *policy_flags,
+        "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={seed}", f"--output_dir={eval_dir}", *policy_flags,
     ]  # fmt: skip
     info, command = eval_dir / "eval_info.json", eval_dir / "arvrm_eval_command.json"
     if (
