@@ -691,6 +691,27 @@ def test_the_human_branch_screen_configs_parse_and_their_rows_are_valid_policy_f
         assert config.human_branch in ("none", "ar"), row.name
 
 
+def test_the_confirmation_runs_the_chosen_row_on_seeds_and_eval_seeds_no_screen_used(tmp_path):
+    """The confirmation (issue 20, deliverable 6): the row CHOSEN.md names, with the changes round's
+    flags, against pretraining only and no pretraining, on training and eval seeds that neither the
+    screen nor the changes round used, at 8 seeds x the four tasks."""
+    import draccus
+
+    from lerobot_arvrm.config_files import config_path
+
+    parse = lambda name: draccus.parse(ExperimentConfig, args=[f"--config_path={config_path(name)}"])  # noqa: E731
+    confirm, changes, screen = parse("confirm_human_branch"), parse("changes_human_branch"), parse("screen_human_branch")
+    confirm.validate()
+    chosen = (Path(__file__).parents[1] / "benchmarks/results/confirm_human_branch/CHOSEN.md").read_text()
+    (row,) = [r for r in confirm.rows if r.name not in ("pretraining only", "no pretraining")]
+    assert f'**Chosen: "{row.name}"**' in chosen
+    assert row.flags == next(r.flags for r in changes.rows if r.name == row.name)
+    assert {r.name for r in confirm.rows} == {row.name, "pretraining only", "no pretraining"}
+    assert len(confirm.seeds) >= 8 and not set(confirm.seeds) & (set(changes.seeds) | set(screen.seeds))
+    assert confirm.eval_seed >= max(changes.eval_seed, screen.eval_seed) + 1000
+    assert confirm.eval_task_list() == confirm.task_list() == changes.task_list() and confirm.eval_episodes >= 25
+
+
 def test_a_later_setting_is_recorded_where_set_so_older_cells_stay_valid(tmp_path):
     """benchmark and human_tasks came after cells were committed: at their first values a cell
     does not record them (a committed table stays this config's), set otherwise it does."""
