@@ -40,6 +40,18 @@ def test_policy_defaults(dataset):
     get_policy_class("arvrm")(config)
 
 
+def test_auto_is_pretraining_only_even_with_human_data_as_the_changes_round_decided(caplog):
+    """No AR configuration beat pretraining only on the changes round, so by its pre-registered rule
+    auto trains L_state alone when a human dataset is given, and says the AR branch is one flag away."""
+    import logging
+
+    with caplog.at_level(logging.WARNING):
+        config = make_policy_config("arvrm", **OFFLINE, human_root="/data/human", human_repo_id="local/human")
+    assert config.human_branch == "none" and not config.uses_human_clips
+    assert "--policy.human_branch=ar" in caplog.text
+    assert make_policy_config("arvrm", **OFFLINE, human_root="/data/human", human_branch="ar").human_branch == "ar"
+
+
 def test_save_and_load_pretrained(dataset, tmp_path):
     config = default_config(dataset.meta)
     policy_cls = get_policy_class("arvrm")

@@ -168,9 +168,12 @@ class ARVRMConfig(PreTrainedConfig):
     # "ar": L = L_state + ar_loss_weight * L_AR with retrieved human windows (the full method);
     # "replay": L = L_state + replay_loss_weight * L_kpt on the retrieved windows (ablation row
     # "+ retrieval", no analogical map); "none": L_state only (GR-1-style; no human data);
-    # "auto": "ar" when a human dataset is given (human_root / human_repo_id), else "none", so
-    # that a plain `lerobot-train --policy.type=arvrm` on a robot dataset trains. The choice is
-    # logged and saved with the checkpoint as the concrete branch.
+    # "auto": "none", also when a human dataset is given: stage 2 trains L_state alone, from the
+    # stage-1 checkpoint when one is given ("pretraining only"), and the AR branch is one flag away
+    # (human_branch=ar). On the human-branch changes round (docs/evaluation.md, "The changes
+    # round"), no AR configuration beat pretraining only, so by the rule written before it the
+    # default is pretraining only until a confirmation says otherwise. The choice is logged and
+    # saved with the checkpoint as the concrete branch.
     human_branch: str = "auto"
     # The human LeRobotDataset (from arvrm-convert-human) that stage 2 retrieves from. Its frozen
     # features and retrieval index are computed once and stored under
@@ -339,12 +342,15 @@ class ARVRMConfig(PreTrainedConfig):
                 "(a stage-1 checkpoint's own config says what it was pretrained on)."
             )
         if self.human_branch == "auto":
-            has_human_data = bool(self.human_root or self.human_repo_id)
-            self.human_branch = "ar" if has_human_data and self.stage == "finetune" else "none"
-            logging.info(
-                "ARVRM human_branch=auto -> %r (%s)", self.human_branch,
-                "a human dataset is given" if has_human_data else "no --policy.human_root: robot data only",
-            )  # fmt: skip
+            self.human_branch = "none"
+            if self.stage == "finetune" and (self.human_root or self.human_repo_id):
+                logging.warning(
+                    "ARVRM human_branch=auto -> 'none': stage 2 does not retrieve from the human dataset it is given. "
+                    "No AR configuration beat pretraining only on the changes round (docs/evaluation.md); pass "
+                    "--policy.human_branch=ar for the full method."
+                )
+            else:
+                logging.info("ARVRM human_branch=auto -> 'none'")
         if self.inference_head != "state" and self.human_branch != "ar":
             raise ValueError(
                 f"inference_head={self.inference_head!r} reads the analogical map, which only "
