@@ -752,3 +752,18 @@ def test_libero_cells_carry_chained_subgoals_into_the_table(tmp_path):
     assert point == pytest.approx(0.5) and low <= point <= high
     table = (cfg.results / "table.md").read_text()
     assert "few-shot LIBERO" in table and "| full AR-VRM | 1.00 [" in table and "chained subgoals" in table
+
+
+def test_the_first_libero_table_config_parses_and_runs_the_human_branchs_chosen_row(tmp_path):
+    """issue 22's first LIBERO table: one libero_object and one libero_10 two-step task, 3 seeds x 20
+    episodes, and the AR row is the one the human-branch confirmation runs."""
+    import draccus
+
+    from lerobot_arvrm.config_files import config_path
+
+    table = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('libero_first_table')}"])
+    table.validate()
+    confirm = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('confirm_human_branch')}"])
+    assert table.benchmark == "libero" and table.task_list() == ["libero_object/0", "libero_10/0"]
+    assert len(table.seeds) >= 3 and table.eval_episodes >= 20
+    assert [(r.name, r.flags) for r in table.rows] == [(r.name, r.flags) for r in confirm.rows]
