@@ -357,11 +357,8 @@ def mujoco_id(model, kind: str, name: str) -> int | None:
 def _extent(problem, name: str) -> tuple[float, float]:
     """(bottom, top) world height of an object's collision geoms (their bounding boxes)."""
     model, data = problem.sim.model._model, problem.sim.data._data
-    body = problem.obj_body_id[name]
     bottoms, tops = [], []
-    for geom in range(model.ngeom):
-        if model.geom_bodyid[geom] != body or model.geom_contype[geom] == 0 and model.geom_conaffinity[geom] == 0:
-            continue
+    for geom in _collision_geoms(model, problem.obj_body_id[name]):
         center, half = model.geom_aabb[geom, :3], model.geom_aabb[geom, 3:]
         rotation = data.geom_xmat[geom].reshape(3, 3)
         z = data.geom_xpos[geom][2] + rotation[2] @ center
