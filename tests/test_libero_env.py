@@ -189,29 +189,19 @@ def test_the_corpus_shows_the_basket_tasks_and_their_instructions_find_their_own
     margin, each task's LIBERO instruction finds narrations of putting in, not of taking out, and
     the best of them names the task's (first) grocery as LIBERO words it."""
     pytest.importorskip("libero", reason="LIBERO runs in its own venv: make test-libero")
-    import json
-
     import torch
     import torch.nn.functional as F
     from libero.libero import benchmark
 
     from lerobot_arvrm.configuration_arvrm import ARVRMConfig
     from lerobot_arvrm.envs.libero_expert import UnsupportedGoal, goal_steps_of_bddl
-    from lerobot_arvrm.human.corpus import LIBERO_TASKS, draw_video_spec, libero_corpus_task
-    from lerobot_arvrm.human.narration import clean_narration
-    from lerobot_arvrm.model.encoders import FrozenTextEncoder
-    from lerobot_arvrm.pipeline import SMALL_CPU_CONFIG
+    from corpus_narrations import demo_text_encoder, narrations_by_action
 
-    performs = {}
-    for task in LIBERO_TASKS:
-        for variant in range(10):
-            spec = draw_video_spec(task, variant, seed=0)
-            for entries in spec.narrations.values():
-                for action, (_, raw) in zip(spec.actions, entries, strict=True):
-                    if (text := clean_narration(raw).text) is not None:
-                        performs.setdefault(text, set()).add(action.performs)
+    from lerobot_arvrm.human.corpus import LIBERO_TASKS, libero_corpus_task
+
+    performs = narrations_by_action(LIBERO_TASKS, 10)
     texts = sorted(performs)
-    encoder = FrozenTextEncoder(json.loads(SMALL_CPU_CONFIG.read_text())["policy"]["text_encoder"])
+    encoder = demo_text_encoder()
     margin = ARVRMConfig().retrieval_language_margin
     shown = {}
     with torch.no_grad():

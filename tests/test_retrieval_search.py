@@ -5,7 +5,6 @@ Constructed corpora use orthonormal basis vectors, so every cosine in a test is 
 every other ``e(t)``, t != j.
 """
 
-import json
 import logging
 import math
 import subprocess
@@ -259,22 +258,13 @@ def test_the_default_margin_keeps_each_ladder_instruction_to_its_own_actions_nar
     narration, leaving a gap of 0.032 (benchmarks/results/corpus_dose.md measures them)."""
     from lerobot_arvrm.configuration_arvrm import ARVRMConfig
     from lerobot_arvrm.envs.paraphrases import training_instruction
-    from lerobot_arvrm.human.corpus.scenes import METAWORLD_TASKS, draw_video_spec
-    from lerobot_arvrm.human.narration import clean_narration
-    from lerobot_arvrm.model.encoders import FrozenTextEncoder
-    from lerobot_arvrm.pipeline import SMALL_CPU_CONFIG
+    from corpus_narrations import demo_text_encoder, narrations_by_action
 
-    performs = {}
-    for task in METAWORLD_TASKS:  # the demo's corpus
-        for variant in range(videos_per_task):
-            spec = draw_video_spec(task, variant, seed=0)
-            for entries in spec.narrations.values():
-                for action, (_, raw) in zip(spec.actions, entries, strict=True):
-                    if (text := clean_narration(raw).text) is not None:
-                        performs.setdefault(text, set()).add(action.performs)
+    from lerobot_arvrm.human.corpus.scenes import METAWORLD_TASKS
+
+    performs = narrations_by_action(METAWORLD_TASKS, videos_per_task)  # the demo's corpus
     texts = sorted(performs)
-    # ARVRMConfig's default text encoder is a hub model; the demo's is in a wheel.
-    encoder = FrozenTextEncoder(json.loads(SMALL_CPU_CONFIG.read_text())["policy"]["text_encoder"])
+    encoder = demo_text_encoder()
     margin = ARVRMConfig().retrieval_language_margin
     with torch.no_grad():
         embeddings = F.normalize(encoder(texts).float(), dim=-1)
