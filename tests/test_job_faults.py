@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from human_synthetic import (
+    MANIFEST_FIELDS,
     assert_same_dataset,
     convert_config,
     make_ego4d_corpus,
@@ -419,3 +420,77 @@ def test_overwrite_never_replaces_another_tools_output_that_shares_its_info_file
     with pytest.raises(JobError, match=r"is an output of tool-a, not of tool-b.*even with --overwrite"):
         Second(JobConfig(overwrite=True, progress=False)).run()
     assert json.loads((tmp_path / "out" / "data.json").read_text()) == {"made by": "tool-a"}
+
+
+# ---------------------------------------------------------------------------------------------
+# video writing under load
+
+
+def _long_clip_corpus(root: Path, seconds: float = 20.0) -> dict:
+    """One clip of ``seconds`` of video: at the conversion's 5 fps, more frames than LeRobot's
+    streaming encoder queues by default (30)."""
+    import av
+
+    (root / "videos").mkdir(parents=True)
+    with av.open(str(root / "videos" / "long.mp4"), "w") as container:
+        stream = container.add_stream("libx264", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        for f in range(int(10 * seconds) + 10):
+            image = np.full((48, 64, 3), f % 200, dtype=np.uint8)
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")))
+        container.mux(stream.encode())
+    write_keypoints(root / "keypoints", "long", sampled_frames(0.0, seconds, fps=5), seed=0, hands="all")
+    values = ("long", "videos/long.mp4", 0.0, seconds, "open the drawer")
+    (root / "manifest.jsonl").write_text(json.dumps(dict(zip(MANIFEST_FIELDS, values, strict=True))) + "\n")
+    return {"manifest": root / "manifest.jsonl", "keypoints_dir": root / "keypoints"}
+
+
+def _stored_frames(root: Path) -> int:
+    import av
+
+    (video,) = root.glob("videos/*/*/*.mp4")
+    with av.open(str(video)) as container:
+        return sum(1 for packet in container.demux(video=0) if packet.size)
+
+
+def test_a_stalled_video_encoder_loses_no_frame(tmp_path, monkeypatch):
+    """The encoder thread stalls 3 s at an episode's start, as on a loaded machine. LeRobot's
+    default queue (30 frames, 0.1 s per put) then dropped about 30 of the clip's 100 frames,
+    with only a warning, and the short video was published."""
+    from lerobot.datasets import video_utils
+
+    run = video_utils._CameraEncoderThread.run
+
+    def stalled_run(thread):
+        time.sleep(3.0)
+        run(thread)
+
+    monkeypatch.setattr(video_utils._CameraEncoderThread, "run", stalled_run)
+    corpus = _long_clip_corpus(tmp_path / "corpus")
+    root = tmp_path / "ds"
+    result = convert(_cfg(corpus, root, video=True, fps=5))
+    assert result.num_frames == 100
+    assert _stored_frames(root) == 100
+
+
+def test_a_video_that_lost_frames_is_a_named_error_and_is_not_published(tmp_path, monkeypatch):
+    """Whatever loses frames on the way to the video file, the dataset is not published with a
+    video shorter than its episodes; the error names the file, and the rerun publishes it whole."""
+    from lerobot.datasets import video_utils
+
+    feed = video_utils.StreamingVideoEncoder.feed_frame
+    calls = iter(range(10**6))
+
+    def lossy_feed(encoder, key, image):
+        if next(calls) % 10 != 9:  # every tenth frame lost
+            feed(encoder, key, image)
+
+    corpus = _long_clip_corpus(tmp_path / "corpus")
+    root = tmp_path / "ds"
+    with monkeypatch.context() as patch:
+        patch.setattr(video_utils.StreamingVideoEncoder, "feed_frame", lossy_feed)
+        with pytest.raises(ConvertError, match=r"frames were lost .*file-000\.mp4: 90 frames, its episodes have 100"):
+            convert(_cfg(corpus, root, video=True, fps=5))
+    assert not root.exists()
+    convert(_cfg(corpus, root, video=True, fps=5))
+    assert _stored_frames(root) == 100

@@ -60,6 +60,7 @@ from .resumable import (
     publish_dir,
     quiet_dataset_writing,
     quiet_video_encoders,
+    video_frame_shortfalls,
 )
 
 __all__ = ["JobConfig", "JobError", "ResumableJob", "die_with", "in_own_process_group", "parse_config"]
@@ -171,12 +172,40 @@ class ResumableJob(abc.ABC, Generic[Result]):
     @contextlib.contextmanager
     def dataset_build(self, work: Path) -> Iterator[Path]:
         """``<work>/dataset``, empty, for a LeRobotDataset the base then publishes (a build a kill
-        interrupted is started over; ``datasets``' per-episode bars are hidden meanwhile)."""
+        interrupted is started over; ``datasets``' per-episode bars are hidden meanwhile). On
+        leaving, a video that lacks frames of its episodes is a named error, before publication."""
         build = work / "dataset"
         if build.exists():
             shutil.rmtree(build)
         with quiet_dataset_writing(build):
             yield build
+        if short := video_frame_shortfalls(build):
+            raise self.error(
+                f"frames were lost while writing the dataset's videos ({'; '.join(short)}). "
+                "Nothing was published. Rerun the same command: the journal keeps the finished "
+                "work and only the writing is redone."
+            )
+
+    def create_dataset(self, build: Path, *, video: bool, longest_episode: int, **create_kwargs):
+        """``LeRobotDataset.create`` at ``build`` for episodes of at most ``longest_episode`` frames.
+
+        With ``video``, frames are encoded while they are added (LeRobot's streaming encoder: the
+        same bitstream, about 1.7x faster than writing PNG files first). That encoder drops a
+        frame, with only a warning, when its queue stays full for 0.1 s, as on a loaded machine;
+        its default queue holds 30 frames. A queue that holds a whole episode cannot fill, so no
+        frame is dropped, at the cost of buffering one episode's frames (a 600-frame episode of
+        two 256 x 256 cameras: 240 MB). :meth:`dataset_build` still counts every video's frames.
+        """
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        return LeRobotDataset.create(
+            root=build,
+            use_videos=video,
+            streaming_encoding=video,
+            encoder_queue_maxsize=max(longest_episode, 30),
+            image_writer_threads=0 if video else 2,
+            **create_kwargs,
+        )
 
     def bar(self, **kwargs):
         """A progress bar on stderr, hidden with ``--no-progress``."""

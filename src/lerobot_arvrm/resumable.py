@@ -51,6 +51,7 @@ __all__ = [
     "publish_dir",
     "quiet_dataset_writing",
     "quiet_video_encoders",
+    "video_frame_shortfalls",
 ]
 
 
@@ -325,6 +326,40 @@ def publish_dir(build: Path, root: Path, *, replaces: tuple[int, int] | None = N
     fsync_dir(root.parent)
     if aside.exists():
         shutil.rmtree(aside)
+
+
+def video_frame_shortfalls(root: Path) -> list[str]:
+    """The video files of the LeRobotDataset at ``root`` whose frame count is not its episodes'.
+
+    LeRobot concatenates episodes into video files; each file must hold the sum of its episodes'
+    ``length`` frames. Fewer means frames were lost while writing (LeRobot's streaming
+    encoder drops frames with only a warning). Counts the stored packets, one per frame, without
+    decoding. Returns one line per such file: ``"<file>: <n> frames, its episodes have <m>"``.
+    """
+    import av
+    import pyarrow.parquet as pq
+
+    info = json.loads((root / "meta" / "info.json").read_text())
+    video_keys = [key for key, feature in info["features"].items() if feature["dtype"] == "video"]
+    if not video_keys:
+        return []
+    episodes = pq.read_table(root / "meta" / "episodes").to_pylist()
+    expected: dict[str, int] = {}
+    for key in video_keys:
+        for episode in episodes:
+            name = info["video_path"].format(
+                video_key=key,
+                chunk_index=episode[f"videos/{key}/chunk_index"],
+                file_index=episode[f"videos/{key}/file_index"],
+            )
+            expected[name] = expected.get(name, 0) + episode["length"]
+    short = []
+    for name, frames in sorted(expected.items()):
+        with av.open(str(root / name)) as container:
+            stored = sum(1 for packet in container.demux(video=0) if packet.size)
+        if stored != frames:
+            short.append(f"{root / name}: {stored} frames, its episodes have {frames}")
+    return short
 
 
 @contextlib.contextmanager

@@ -350,12 +350,10 @@ class LiberoCollectJob(ResumableJob[CollectResult]):
 
     def _build_dataset(self, kept: dict[tuple[str, int], list[dict]], stats: dict[tuple[str, int], TaskStats], work: Path,
                        build: Path) -> None:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
         cfg = self.cfg
-        ds = LeRobotDataset.create(repo_id=cfg.repo_id, fps=FPS, features=dataset_features(cfg.resolution, cfg.video), root=build,
-                                   robot_type=ROBOT_TYPE, use_videos=cfg.video, streaming_encoding=cfg.video,
-                                   image_writer_threads=0 if cfg.video else 2)  # fmt: skip
+        ds = self.create_dataset(build, video=cfg.video, longest_episode=max(e["n_frames"] for v in kept.values() for e in v),
+                                 repo_id=cfg.repo_id, fps=FPS, features=dataset_features(cfg.resolution, cfg.video),
+                                 robot_type=ROBOT_TYPE)  # fmt: skip
         bar = self.bar(total=sum(len(v) for v in kept.values()), desc="writing", unit="ep")
         try:
             for key, entries in kept.items():

@@ -524,19 +524,15 @@ class CollectJob(ResumableJob[CollectResult]):
             self.event("attempt", entry)
 
     def _build_dataset(self, kept, stats, work, build) -> None:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
         cfg = self.cfg
-        ds = LeRobotDataset.create(
+        ds = self.create_dataset(
+            build,
+            video=cfg.video,
+            longest_episode=max(e["n_frames"] for entries in kept.values() for e in entries),
             repo_id=cfg.repo_id,
             fps=FPS,
             features=dataset_features(cfg.resolution, cfg.video),
-            root=build,
             robot_type=ROBOT_TYPE,
-            use_videos=cfg.video,
-            # video: encode while frames are added (same bitstream, ~1.7x faster than PNG files)
-            streaming_encoding=cfg.video,
-            image_writer_threads=0 if cfg.video else 2,
         )
         bar = self.bar(total=sum(len(v) for v in kept.values()), desc="writing", unit="ep")
         try:

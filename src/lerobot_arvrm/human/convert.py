@@ -799,18 +799,15 @@ class ConvertJob(ResumableJob[ConvertResult]):
         return build, info, result
 
     def _write_dataset(self, kept, entries, clips_dir: Path, build: Path) -> None:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
         cfg = self.cfg
-        dataset = LeRobotDataset.create(
+        dataset = self.create_dataset(
+            build,
+            video=cfg.video,
+            longest_episode=max(entries[clip.clip_id]["frames"] for clip in kept),
             repo_id=cfg.repo_id,
             fps=int(cfg.fps),
             features=dataset_features(cfg.resolution, cfg.video),
-            root=build,
             robot_type=ROBOT_TYPE,
-            use_videos=cfg.video,
-            streaming_encoding=cfg.video,  # encode while frames are added
-            image_writer_threads=0 if cfg.video else 2,
         )
         bar = self.bar(total=len(kept), desc="writing", unit="ep")
         try:
