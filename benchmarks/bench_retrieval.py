@@ -177,9 +177,10 @@ def measure_backend(
     text, visual, valid = queries
     row = {"backend": name, **build, "index_mib": saved_mib(index, workdir / name)}
     if index.backend == "exact":
-        row["scan"] = "bf16" if index._texts.bf16 else "fp32"
-        # The matrix the scan reads (held in memory, not saved): the bf16 copy beside the fp32 texts.
-        row["scan_matrix_mib"] = index._texts.matrix.nbytes / 2**20
+        row["scan"] = index._texts.scan
+        # The matrix the scan reads (held in memory, not saved): for bf16 and int8 a copy beside
+        # the fp32 texts (int8 built by the first search, so measure after one).
+        row["scan_matrix_mib"] = index._texts.scan_bytes / 2**20
     if index.backend == "faiss":
         row.update(nlist=index._texts.nlist, nprobe=index.nprobe)
     reset_peak_rss()
@@ -261,7 +262,7 @@ def run_scale(source: SyntheticCorpus, num_texts: int, num_frames: int, args, wo
         backend = "faiss" if name == "faiss" else "exact"
         index = HumanWindowIndex(**inputs, backend=backend, **settings, **faiss_settings)
         if name == "exact_fp32":
-            index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, bf16=False)
+            index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, scan="fp32")
         index.fingerprint  # hashed once here, outside the recall measurement
         build = {"build_s": time.perf_counter() - start, "build_peak_rss_mib": peak_rss_mib()}
         scale[name] = measure_backend(name, index, queries, robot, tuple(args.batches), build, workdir)

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from lerobot_arvrm.retrieval import HumanWindowIndex, IndexMismatchError, measure_recall
 from lerobot_arvrm.retrieval import search as search_module
 from lerobot_arvrm.retrieval import text_index as text_index_module
+from lerobot_arvrm.retrieval.search import ShortlistCache
 from lerobot_arvrm.retrieval.text_index import ExactTexts, FaissTexts
 
 D_TEXT, D_VISUAL = 8, 16
@@ -211,7 +212,7 @@ def margin_reference(inputs: dict, text, visual, valid, k: int, margin: float, s
     return torch.stack(top)
 
 
-@pytest.mark.parametrize("backend", ["exact", "bf16", "faiss"])
+@pytest.mark.parametrize("backend", ["exact", "bf16", "int8", "faiss"])
 @pytest.mark.parametrize("margin", [0.0, 0.05, 0.3])
 def test_language_margin_search_equals_the_rule_written_out(backend, margin):
     inputs = random_corpus(seed=11, texts=60, episodes=120, clusters=3)
@@ -220,8 +221,8 @@ def test_language_margin_search_equals_the_rule_written_out(backend, margin):
     # probes all its lists (with fewer it is approximate, and recall is measure_recall's).
     index = HumanWindowIndex(**inputs, window=3, shortlist=40, backend="faiss" if backend == "faiss" else "exact",
                              vis_sum_normalize=True, language_margin=margin, nlist=4, nprobe=4)  # fmt: skip
-    if backend == "bf16":
-        index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, bf16=True)
+    if backend in ("bf16", "int8"):
+        index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, scan=backend)
     found = index.search(*queries, k=4).frame_indices
     assert found.tolist() == margin_reference(inputs, *queries, k=4, margin=margin, shortlist=40).tolist()
 
@@ -572,39 +573,80 @@ def test_bad_inputs_name_the_field():
         index.search(text, visual, valid, k=index.num_units + 1)
 
 
+@pytest.mark.parametrize("scan", ["bf16", "int8"])
 @pytest.mark.parametrize("normalize", [False, True])
-def test_bf16_text_scan_returns_the_fp32_scan_results_among_near_ties(monkeypatch, normalize):
-    """Texts closer than bf16 resolves: the bf16 scan's ceiling must widen the scan until its
+def test_a_reduced_precision_text_scan_returns_the_fp32_scan_results_among_near_ties(monkeypatch, normalize, scan):
+    """Texts closer than bf16 or int8 resolve: the scan's ceiling must widen it until its
     shortlist is the fp32 one, so every result equals the fp32 scan's."""
     inputs = random_corpus(seed=6, texts=400, episodes=900, clusters=4)
     centres = F.normalize(inputs["text_embeddings"][::100], dim=-1)
-    # Four clusters of texts a few 1e-4 apart: their bf16 scores tie or swap.
+    # Four clusters of texts a few 1e-4 apart: their bf16 and int8 scores tie or swap.
     g = torch.Generator().manual_seed(7)
     inputs["text_embeddings"] = F.normalize(centres.repeat_interleave(100, 0) + 3e-4 * torch.randn(400, D_TEXT, generator=g), dim=-1)
     queries = random_queries(seed=8, batch=12, window=4, text_embeddings=inputs["text_embeddings"])
     settings = dict(window=4, shortlist=40, backend="exact", vis_sum_normalize=normalize)
     scans = {}
-    for bf16 in (False, True):
+    for name in ("fp32", scan):
         index = HumanWindowIndex(**inputs, **settings)
-        index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, bf16=bf16)
-        scans[bf16] = index
+        index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, scan=name)
+        scans[name] = index
     calls = []
-    candidates = scans[True]._texts.candidates
-    monkeypatch.setattr(scans[True]._texts, "candidates", lambda q, k, n: calls.append(len(q)) or candidates(q, k, n))
-    fp32, bf16 = scans[False].search(*queries, k=6), scans[True].search(*queries, k=6)
-    assert len(calls) > 1  # some queries fell within the bf16 error and were scanned again
-    assert torch.equal(fp32.frame_indices, bf16.frame_indices)
-    assert torch.equal(fp32.paired_steps, bf16.paired_steps)
+    candidates = scans[scan]._texts.candidates
+    monkeypatch.setattr(scans[scan]._texts, "candidates", lambda q, k, n: calls.append(len(q)) or candidates(q, k, n))
+    fp32, reduced = scans["fp32"].search(*queries, k=6), scans[scan].search(*queries, k=6)
+    assert len(calls) > 1  # some queries fell within the scan's error and were scanned again
+    assert torch.equal(fp32.frame_indices, reduced.frame_indices)
+    assert torch.equal(fp32.paired_steps, reduced.paired_steps)
     for name in ("scores", "language", "visual"):  # fp32 both, rounded in another order
-        torch.testing.assert_close(getattr(fp32, name), getattr(bf16, name), rtol=0, atol=1e-6)
+        torch.testing.assert_close(getattr(fp32, name), getattr(reduced, name), rtol=0, atol=1e-6)
 
 
-def test_exact_scan_is_bf16_where_the_cpu_has_bf16_matmuls(monkeypatch):
+@pytest.mark.parametrize("dim", [64, 384, 1024])
+def test_the_int8_scans_ceiling_bounds_its_error_on_this_machines_kernel(dim):
+    """The int8 scan's error bound is a proof about fbgemm's arithmetic (the query grid it must
+    leave unchanged, no int16 saturation): it must hold on the kernel this machine runs, for
+    random queries, queries that are texts, and queries whose entries all sit at the extremes."""
+    g = torch.Generator().manual_seed(dim)
+    texts = F.normalize(torch.randn(3000, dim, generator=g), dim=1)
+    texts[:1000] = F.normalize(texts[:1] + 0.05 * torch.randn(1000, dim, generator=g), dim=1)  # a tight cluster
+    texts[1000] = F.normalize(torch.ones(dim), dim=0)  # every entry at the row's maximum
+    scan = ExactTexts(texts, torch.ones(len(texts), dtype=torch.bool), scan="int8")
+    signs = torch.where(torch.rand(8, dim, generator=g) < 0.5, -1.0, 1.0)
+    batches = [torch.randn(8, dim, generator=g), texts[torch.randint(0, 3000, (8,), generator=g)], signs, signs.abs()]
+    for queries in batches:
+        queries = F.normalize(queries, dim=1)
+        scores, bound = scan._int8_scores(queries)
+        error = (scores.double() - queries.double() @ texts.double().T).abs().amax(1)
+        assert (error <= bound.double()).all(), (error, bound)
+        assert (bound < 0.05).all()  # a bound this loose would make every search widen
+
+
+def test_the_exact_scan_is_bf16_where_bf16_is_fast_else_int8_on_x86s_int8_kernels(monkeypatch):
     inputs = random_corpus(seed=9)
-    for has_bf16 in (False, True):
+    for has_bf16, engine, expected in ((True, "x86", "bf16"), (False, "x86", "int8"), (False, "fbgemm", "int8"),
+                                       (False, "qnnpack", "fp32")):  # fmt: skip
         monkeypatch.setattr(text_index_module, "bf16_is_fast", lambda device, has=has_bf16: has)
+        monkeypatch.setattr(torch.backends.quantized, "engine", engine, raising=False)
         index = HumanWindowIndex(**inputs, window=3, backend="exact")
-        assert index._texts.matrix.dtype == (torch.bfloat16 if has_bf16 else torch.float32)
+        assert index._texts.scan == expected
+        assert index._texts.matrix.dtype == (torch.bfloat16 if expected == "bf16" else torch.float32)
+
+
+@pytest.mark.filterwarnings("error")
+def test_an_index_with_an_int8_scan_pickles_quietly_and_searches_alike_after(tmp_path):
+    """A DataLoader worker started by spawn receives the index pickled. fbgemm's packed int8
+    matrix is left out (pickling it warns, and it is 200 MB at 505k texts) and rebuilt there:
+    the copy must search as the original does."""
+    import pickle
+
+    inputs = random_corpus(seed=13)
+    queries = random_queries(seed=14, batch=4, window=3, text_embeddings=inputs["text_embeddings"])
+    index = HumanWindowIndex(**inputs, window=3, backend="exact")
+    index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, scan="int8")
+    before = index.search(*queries, k=2)
+    copy = pickle.loads(pickle.dumps(index))
+    index.shortlist_cache = copy.shortlist_cache = ShortlistCache(0)
+    assert torch.equal(copy.search(*queries, k=2).frame_indices, before.frame_indices)
 
 
 # ---------------------------------------------------------------------- stage 1's cache
@@ -618,7 +660,7 @@ def task_batches(inputs: dict, tasks: int, batches: int, batch: int, window: int
         yield text, visual, valid
 
 
-@pytest.mark.parametrize("backend", ["exact", "bf16", "faiss"])
+@pytest.mark.parametrize("backend", ["exact", "bf16", "int8", "faiss"])
 @pytest.mark.parametrize("margin", [None, 0.05])
 def test_the_shortlist_cache_returns_what_an_uncached_search_returns(backend, margin, monkeypatch):
     monkeypatch.setattr(text_index_module, "bf16_is_fast", lambda device: backend == "bf16")
@@ -678,7 +720,7 @@ def test_a_changed_setting_is_not_answered_from_the_cache(change):
     assert not all(torch.equal(g, w) for g, w in zip(before, want, strict=True))  # the change mattered here
 
 
-@pytest.mark.parametrize("backend", ["exact", "bf16", "faiss"])
+@pytest.mark.parametrize("backend", ["exact", "bf16", "int8", "faiss"])
 def test_a_shortlist_cached_from_a_batch_of_one_equals_an_uncached_batch_search(backend, monkeypatch):
     # At a real text width (MiniLM's 384) a batched matmul rounds a row's scores with the batch's
     # shape; the cache then kept the rounding of whichever batch first saw the instruction.

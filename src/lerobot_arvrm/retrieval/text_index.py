@@ -6,9 +6,9 @@ retrieval unit), and either None or a (B,) bound on the score of every text not 
 texts itself and orders them, so both backends rank the texts they propose identically and break
 ties the same way.
 
-* :class:`ExactTexts`: one matmul against the searchable texts (torch), in bf16 with a ceiling
-  where the CPU has bf16 matmuls, else in fp32: exact top-k, among texts of equal score the lower
-  id kept at the k-th place.
+* :class:`ExactTexts`: one matmul against the searchable texts (torch), in bf16 where the CPU
+  has bf16 matmuls, else in int8 on x86, else in fp32, the first two with a ceiling that makes
+  the result exact: exact top-k, among texts of equal score the lower id kept at the k-th place.
 * :class:`FaissTexts`: a faiss ``IndexIVFFlat`` over inner products (``faiss-cpu``, the extra
   ``lerobot_policy_arvrm[retrieval]``), approximate.
 
@@ -32,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -55,6 +56,12 @@ KMEANS_FILE = "kmeans.npz"
 # product by at most 2u + u^2 (u = 2^-8, Cauchy-Schwarz), rounding the result by u|s| <= u, and
 # oneDNN accumulates in fp32; 2^-6 covers all three with room.
 BF16_SCORE_ERROR = 2.0**-6
+# Text scans of ``ExactTexts``.
+SCANS = ("fp32", "bf16", "int8")
+# Bound on the float rounding of fbgemm's int8 output, in units of the query's scale a: it converts
+# an exact int32 sum (|sum| < 2^24 at D_l <= 1024) to float and multiplies by two scales, a few
+# ulps of a score |x . s_i c_i| <= |x| |t_i| <= 33 at D_l <= 1024; 1e-4 covers it with room.
+INT8_OUTPUT_SLACK = 1e-4
 
 
 def try_import_faiss():
@@ -79,47 +86,77 @@ def default_nlist(num_texts: int) -> int:
 
 
 class ExactTexts:
-    """Exact top-k over the searchable texts: one matmul ``queries @ texts.T``.
+    """Exact top-k over the searchable texts: one scan of ``texts @ queries.T``.
 
-    Where bf16 matmuls are fast (``precision.bf16_is_fast``: AMX / AVX-512-BF16 here) the scan runs
-    in bf16, about 4x faster than fp32 on the benchmark's 100k texts, and only proposes: the caller
-    re-scores the proposals in fp32, and ``candidates`` also returns, per query, a ceiling on the
-    fp32 score of every text it did not propose (the k-th bf16 score plus ``BF16_SCORE_ERROR``). A
-    query whose last taken text does not clear the ceiling is widened, so the result is the exact
-    top of the fp32 ranking either way.
+    The scan only proposes; the caller re-scores the proposals exactly. At B = 8 queries the fp32
+    scan of 505k texts x 384 reads 776 MB per batch and is bound by memory bandwidth, so where the
+    CPU allows, the scan reads a smaller copy of the texts and returns, per query, a ceiling on
+    the exact score of every text it did not propose:
+
+    * ``"bf16"`` where bf16 matmuls are fast (``precision.bf16_is_fast``: AMX / AVX-512-BF16):
+      about 4x faster than fp32 on the benchmark's 100k texts; ceiling = the k-th bf16 score plus
+      ``BF16_SCORE_ERROR``.
+    * ``"int8"`` elsewhere on x86 (PyTorch's fbgemm int8 matmul, ``torch.ops.quantized``): each
+      text row quantised to int8 with its own scale, the queries put on an int8 grid that the
+      matmul reproduces exactly (:meth:`_int8_scores`); the ceiling is a per-query bound from the
+      rounding residuals (Cauchy-Schwarz). 3.4-5.3x faster than the fp32 scan at 505k x 384,
+      B = 8, on a loaded AVX2 CPU, reading a quarter of the bytes.
+    * ``"fp32"``: the scan is the exact score; no ceiling.
+
+    A query whose last taken text does not clear the ceiling is widened, so the result is the
+    exact top of the fp32 ranking whichever scan runs.
     """
 
-    BF16_WIDEN = 2
+    WIDEN = 2
 
-    def __init__(self, text_embeddings: Tensor, searchable: Tensor, bf16: bool | None = None):
+    def __init__(self, text_embeddings: Tensor, searchable: Tensor, scan: str | None = None):
         # Texts without a unit can never be returned: they are left out of the matrix.
         self.ids = torch.nonzero(searchable).squeeze(1)
-        self.bf16 = bf16_is_fast("cpu") if bf16 is None else bf16
+        self.scan = default_scan() if scan is None else scan
+        if self.scan not in SCANS:
+            raise ValueError(f"scan must be one of {SCANS}, got {self.scan!r}")
         matrix = text_embeddings if len(self.ids) == len(text_embeddings) else text_embeddings[self.ids]
-        self.matrix = matrix.bfloat16() if self.bf16 else matrix  # (S, D_l), unit rows
+        self.matrix = matrix.bfloat16() if self.scan == "bf16" else matrix  # (S, D_l), unit rows
+        self._int8: _Int8Texts | None = None  # built by the first int8 scan
+
+    def __getstate__(self) -> dict:
+        # Pickled (to a spawned DataLoader worker) without the int8 copy, rebuilt there by its
+        # first scan (about a second at 505k texts): the copy would be 200 MB more to send, and
+        # pickling quantised tensors warns of a deprecated storage API.
+        return {**self.__dict__, "_int8": None}
 
     @property
     def size(self) -> int:
         return len(self.ids)
 
+    @property
+    def scan_bytes(self) -> int:
+        """The bytes the scan reads per batch (for int8: the packed matrix and its row scales)."""
+        if self.scan == "int8":
+            return self.matrix.shape[0] * (self.matrix.shape[1] + 8)
+        return self.matrix.nbytes
+
     def candidates(self, queries: Tensor, k: int, nprobe: int) -> tuple[Tensor, Tensor | None]:
         """queries (B, D_l) unit rows -> (B, k') text ids and the (B,) ceiling on the score of the
         texts left out (None: the ids are the exact fp32 top-k, k' = k). ``nprobe`` is faiss's.
 
-        In bf16 k' = ``BF16_WIDEN`` x k: on the benchmark's corpus (100k texts) the caller takes
-        about k/2 texts, and the ceiling at 2k clears them by 0.02 or more for every query, where
-        at k a third of the queries fell within the error bound and had to be scanned again."""
-        k = min(self.BF16_WIDEN * k if self.bf16 else k, self.size)
-        # (S, B) then transposed: about 2x faster than queries @ matrix.T at B = 8 (oneDNN).
-        scores = (self.matrix @ queries.to(self.matrix.dtype).T).T.contiguous()  # (B, S)
+        With a ceiling k' = ``WIDEN`` x k: on the benchmark's corpus (100k texts) the caller takes
+        about k/2 texts, and the bf16 ceiling at 2k clears them by 0.02 or more for every query,
+        where at k a third of the queries fell within the error bound and had to be scanned again."""
+        k = min(k if self.scan == "fp32" else self.WIDEN * k, self.size)
+        if self.scan == "int8":
+            scores, error = self._int8_scores(queries)
+        else:
+            # (S, B) then transposed: about 2x faster than queries @ matrix.T at B = 8 (oneDNN).
+            scores, error = (self.matrix @ queries.to(self.matrix.dtype).T).T.contiguous(), BF16_SCORE_ERROR
         # One more than asked: the (k+1)-th score is the best left out, so a tie across the k-th
         # place shows as the two being equal. topk leaves open which of equal scores it keeps;
         # there a stable sort of the row keeps the lowest ids, as the documented order says.
         values, rows = scores.topk(min(k + 1, scores.shape[1]), dim=1)
         ceiling = None
         if values.shape[1] > k:
-            if self.bf16:
-                ceiling = values[:, k].float() + BF16_SCORE_ERROR
+            if self.scan != "fp32":
+                ceiling = values[:, k].float() + error
             else:
                 tied = values[:, k] == values[:, k - 1]
                 if tied.any():
@@ -127,11 +164,75 @@ class ExactTexts:
             rows = rows[:, :k]
         return self.ids[rows], ceiling
 
+    def _int8_scores(self, queries: Tensor) -> tuple[Tensor, Tensor]:
+        """Int8 scores (B, S) of the queries against the texts, and a (B,) bound on their error.
+
+        The texts: t_i = s_i c_i + r_i, with int8 codes c_i, scale s_i = max|t_i| / 127 and
+        residual r_i. fbgemm quantises its input per tensor on the grid
+        ``(code - zero point) x (max - min) / 127``, codes 0..127: with ``reduce_range``, which
+        its AVX2 kernel needs (it sums pairs of uint8 x int8 products in int16, and full 8-bit
+        inputs saturate it: errors of 0.2 on unit vectors). Each query q is put on that grid
+        itself: x = round(63 q / max|q|) / 64, and a last row holding -1 and 63/64 fixes the grid
+        at step 1/64 with zero point 64, both exact in binary, so the matmul's own quantisation
+        leaves x unchanged (``tests/test_retrieval_search.py`` checks the bound on this
+        machine's kernel). With a = max|q| x 64/63 and d = q - a x (known exactly):
+
+            q . t_i = a x . (s_i c_i) + a x . r_i + d . t_i,
+            |a x . r_i + d . t_i| <= a |x| max_i |r_i| + |d| max_i |t_i|  (Cauchy-Schwarz),
+
+        plus the float rounding of the kernel's int32 -> float output (``INT8_OUTPUT_SLACK``).
+        On unit texts of 384 dimensions the bound is about 0.027, against measured errors of
+        at most 0.004. (Splitting q over two rows, x and its rounding residual, halves the bound
+        but doubled to quadrupled the scan's time here: fbgemm's cost grows with the rows.)
+        """
+        if self._int8 is None:
+            self._int8 = _int8_texts(self.matrix)
+        packed, residual, norm = self._int8
+        q = queries.float()
+        peak = q.abs().amax(1, keepdim=True).clamp(min=torch.finfo(torch.float32).tiny)  # (B, 1)
+        x = torch.round(63 * q / peak) / 64
+        grid = torch.zeros(1, q.shape[1])
+        grid[0, 0], grid[0, -1] = -1.0, 63 / 64
+        a = peak * (64 / 63)  # (B, 1): q ~ a x
+        scores = torch.ops.quantized.linear_dynamic(torch.cat([x, grid]), packed, True)[:-1] * a
+        d = (q.double() - a.double() * x.double()).norm(dim=1)
+        error = a.squeeze(1).double() * x.double().norm(dim=1) * residual + d * norm
+        return scores, (error + INT8_OUTPUT_SLACK * a.squeeze(1).double()).float()
+
     def is_exhaustive(self, nprobe: int) -> bool:
         return True
 
     def save(self, directory: Path) -> None:
         """Nothing to store: the matrix is the caller's ``text_embeddings``."""
+
+
+class _Int8Texts(NamedTuple):
+    """The int8 copy of the texts fbgemm scans, with the bounds :meth:`ExactTexts._int8_scores`
+    takes: the largest residual norm max_i |t_i - s_i c_i| and the largest text norm."""
+
+    packed: object
+    residual: float
+    norm: float
+
+
+def _int8_texts(matrix: Tensor) -> _Int8Texts:
+    matrix = matrix.float()
+    scale = (matrix.abs().amax(1) / 127).clamp(min=torch.finfo(torch.float32).tiny).double()
+    codes = torch.quantize_per_channel(matrix, scale, torch.zeros(len(matrix), dtype=torch.long), 0, torch.qint8)
+    residual, norm = 0.0, 0.0
+    for start in range(0, len(matrix), ADD_CHUNK):  # in chunks: no float64 copy of all texts
+        rows = matrix[start : start + ADD_CHUNK].double()
+        residual = max(residual, float((rows - codes[start : start + ADD_CHUNK].dequantize().double()).norm(dim=1).max()))
+        norm = max(norm, float(rows.norm(dim=1).max()))
+    return _Int8Texts(torch.ops.quantized.linear_prepack(codes, None), residual, norm)
+
+
+def default_scan() -> str:
+    """The exact scan this machine runs fastest (``ExactTexts``): bf16 where bf16 matmuls are
+    fast, else int8 where PyTorch's x86 int8 kernels are the quantized engine, else fp32."""
+    if bf16_is_fast("cpu"):
+        return "bf16"
+    return "int8" if torch.backends.quantized.engine in ("x86", "fbgemm") else "fp32"
 
 
 class FaissTexts:
