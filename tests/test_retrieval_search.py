@@ -629,7 +629,8 @@ def test_the_exact_scan_is_bf16_where_bf16_is_fast_else_int8_on_x86s_int8_kernel
         monkeypatch.setattr(torch.backends.quantized, "engine", engine, raising=False)
         index = HumanWindowIndex(**inputs, window=3, backend="exact")
         assert index._texts.scan == expected
-        assert index._texts.matrix.dtype == (torch.bfloat16 if expected == "bf16" else torch.float32)
+        if expected != "int8":  # int8 holds no fp32 or bf16 copy of the texts
+            assert index._texts.matrix.dtype == (torch.bfloat16 if expected == "bf16" else torch.float32)
 
 
 @pytest.mark.filterwarnings("error")

@@ -115,9 +115,14 @@ class ExactTexts:
         self.scan = default_scan() if scan is None else scan
         if self.scan not in SCANS:
             raise ValueError(f"scan must be one of {SCANS}, got {self.scan!r}")
-        matrix = text_embeddings if len(self.ids) == len(text_embeddings) else text_embeddings[self.ids]
-        self.matrix = matrix.bfloat16() if self.scan == "bf16" else matrix  # (S, D_l), unit rows
-        self._int8: _Int8Texts | None = None  # built by the first int8 scan
+        self.dim = text_embeddings.shape[1]
+        self.matrix = None  # (S, D_l) unit rows, fp32 or bf16; int8: the caller's texts and the int8 copy
+        self._texts, self._int8 = None, None
+        if self.scan == "int8":
+            self._texts = text_embeddings  # the caller's, not copied: the int8 copy is built from it
+        else:
+            matrix = text_embeddings if len(self.ids) == len(text_embeddings) else text_embeddings[self.ids]
+            self.matrix = matrix.bfloat16() if self.scan == "bf16" else matrix
 
     def __getstate__(self) -> dict:
         # Pickled (to a spawned DataLoader worker) without the int8 copy, rebuilt there by its
@@ -131,9 +136,10 @@ class ExactTexts:
 
     @property
     def scan_bytes(self) -> int:
-        """The bytes the scan reads per batch (for int8: the packed matrix and its row scales)."""
+        """The bytes the scan reads per batch, held beside the caller's texts (for int8: the packed
+        matrix and its row scales)."""
         if self.scan == "int8":
-            return self.matrix.shape[0] * (self.matrix.shape[1] + 8)
+            return self.size * (self.dim + 8)
         return self.matrix.nbytes
 
     def candidates(self, queries: Tensor, k: int, nprobe: int) -> tuple[Tensor, Tensor | None]:
@@ -186,7 +192,7 @@ class ExactTexts:
         but doubled to quadrupled the scan's time here: fbgemm's cost grows with the rows.)
         """
         if self._int8 is None:
-            self._int8 = _int8_texts(self.matrix)
+            self._int8 = _int8_texts(self._texts, self.ids)
         packed, residual, norm = self._int8
         q = queries.float()
         peak = q.abs().amax(1, keepdim=True).clamp(min=torch.finfo(torch.float32).tiny)  # (B, 1)
@@ -215,16 +221,21 @@ class _Int8Texts(NamedTuple):
     norm: float
 
 
-def _int8_texts(matrix: Tensor) -> _Int8Texts:
-    matrix = matrix.float()
-    scale = (matrix.abs().amax(1) / 127).clamp(min=torch.finfo(torch.float32).tiny).double()
-    codes = torch.quantize_per_channel(matrix, scale, torch.zeros(len(matrix), dtype=torch.long), 0, torch.qint8)
+def _int8_texts(texts: Tensor, ids: Tensor) -> _Int8Texts:
+    """fbgemm's packed int8 copy of ``texts[ids]``, built in chunks: no fp32 or float64 copy of
+    all the texts is held (at 505k x 384: 198 MB of codes, where an fp32 copy is 776 MB)."""
+    codes = torch.empty(len(ids), texts.shape[1], dtype=torch.int8)
+    scale = torch.empty(len(ids), dtype=torch.float64)
     residual, norm = 0.0, 0.0
-    for start in range(0, len(matrix), ADD_CHUNK):  # in chunks: no float64 copy of all texts
-        rows = matrix[start : start + ADD_CHUNK].double()
-        residual = max(residual, float((rows - codes[start : start + ADD_CHUNK].dequantize().double()).norm(dim=1).max()))
+    for start in range(0, len(ids), ADD_CHUNK):
+        rows = texts[ids[start : start + ADD_CHUNK]].double()
+        step = (rows.abs().amax(1) / 127).float().clamp(min=torch.finfo(torch.float32).tiny).double()  # as fbgemm stores it
+        chunk = torch.round(rows / step[:, None]).clamp(-127, 127)
+        codes[start : start + ADD_CHUNK], scale[start : start + ADD_CHUNK] = chunk.to(torch.int8), step
+        residual = max(residual, float((rows - chunk * step[:, None]).norm(dim=1).max()))
         norm = max(norm, float(rows.norm(dim=1).max()))
-    return _Int8Texts(torch.ops.quantized.linear_prepack(codes, None), residual, norm)
+    quantized = torch._make_per_channel_quantized_tensor(codes, scale, torch.zeros(len(ids), dtype=torch.long), 0)
+    return _Int8Texts(torch.ops.quantized.linear_prepack(quantized, None), residual, norm)
 
 
 def default_scan() -> str:
