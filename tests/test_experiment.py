@@ -234,8 +234,10 @@ def _changed(value):
     raise TypeError(f"no other value of {value!r}: teach _changed this type")
 
 
-# (benchmark: another one names other tasks, so other cells; test_a_later_setting_is_recorded_where_set)
-@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(ExperimentConfig) if f.name not in (*NOT_CELL_SETTINGS, "benchmark")])
+# (benchmark: another one names other tasks, so other cells; device: cuda needs a GPU to pass validation;
+# both in test_a_later_setting_is_recorded_where_set)
+@pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(ExperimentConfig)
+                                  if f.name not in (*NOT_CELL_SETTINGS, "benchmark", "device")])  # fmt: skip
 def test_every_config_field_but_the_excluded_is_a_cell_setting(tmp_path, name):
     """A field added to the config later is covered by default: changing it refuses the cells."""
     cfg = _cfg(tmp_path)
@@ -713,15 +715,17 @@ def test_the_confirmation_runs_the_chosen_row_on_seeds_and_eval_seeds_no_screen_
 
 
 def test_a_later_setting_is_recorded_where_set_so_older_cells_stay_valid(tmp_path):
-    """benchmark and human_tasks came after cells were committed: at their first values a cell
-    does not record them (a committed table stays this config's), set otherwise it does."""
+    """benchmark, human_tasks, device and async_envs came after cells were committed: at their
+    first values a cell does not record them (a committed table stays this config's), set
+    otherwise it does."""
     from lerobot_arvrm.experiment import LATER_SETTINGS, cell_settings
 
     cfg = _cfg(tmp_path)
     assert not set(LATER_SETTINGS) & set(cell_settings(cfg, cfg.rows[0]))
-    libero = dataclasses.replace(cfg, benchmark="libero", tasks="libero_object/0,libero_10/0", human_tasks="all")
+    libero = dataclasses.replace(cfg, benchmark="libero", tasks="libero_object/0,libero_10/0", human_tasks="all", device="cuda",
+                                 async_envs=True)  # fmt: skip
     settings = cell_settings(libero, libero.rows[0])
-    assert (settings["benchmark"], settings["human_tasks"]) == ("libero", "all")
+    assert [settings[name] for name in LATER_SETTINGS] == ["libero", "all", "cuda", True]
 
 
 @pytest.mark.parametrize("tasks, conditions, message", [
@@ -767,3 +771,71 @@ def test_the_first_libero_table_config_parses_and_runs_the_human_branchs_chosen_
     assert table.benchmark == "libero" and table.task_list() == ["libero_object/0", "libero_10/0"]
     assert len(table.seeds) >= 3 and table.eval_episodes >= 20
     assert [(r.name, r.flags) for r in table.rows] == [(r.name, r.flags) for r in confirm.rows]
+
+
+def test_a_cuda_table_runs_every_training_and_evaluation_on_the_gpu_and_is_refused_without_one(tmp_path, monkeypatch):
+    """``device=cuda`` (the GPU-sized config): every lerobot-train (stage 1, stage 2, a peer) and
+    lerobot-eval gets ``--policy.device=cuda``, and the cells name the GPU. On a CPU table the
+    arvrm recipes stay as they were (no device flag: the config file says cpu). Without a GPU the
+    config is refused before any work."""
+    import torch
+
+    from lerobot_arvrm import demo, experiment, pipeline
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ExperimentError, match=r"no CUDA GPU.*--device=cpu"):
+        ExperimentConfig(device="cuda", out=tmp_path / "out").validate()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda *a: "Fake GPU")
+    monkeypatch.setattr(experiment, "_robot_data", lambda cfg: (tmp_path / "robot", {"Open a drawer": [0, 1, 2]}))
+    monkeypatch.setattr(demo, "make_human_dataset", lambda out, variants, workers, tasks: out / "human")
+    monkeypatch.setattr(demo, "retrieval_shortlist", lambda human: 10)
+    monkeypatch.setattr(experiment.Trained, "of", staticmethod(lambda checkpoint: checkpoint))
+    flags = {}
+
+    def fake_train(train_dir, steps, args, config=None, **kwargs):
+        flags.setdefault(train_dir.name.rsplit("_seed", 1)[0], []).extend(args)
+        return train_dir
+
+    monkeypatch.setattr(pipeline, "train", fake_train)
+    monkeypatch.setattr(demo, "train", fake_train)
+    rows = [Row("no pretraining", ["--policy.human_branch=none"]),
+            Row("AR", ["--policy.stage1_checkpoint={stage1}", "--policy.human_branch=ar"]), Row("ACT", [], policy="act")]  # fmt: skip
+    for device in ("cpu", "cuda"):
+        flags.clear()
+        cfg = ExperimentConfig(rows=rows, baseline="no pretraining", demos=2, heldout=1, device=device, out=tmp_path / device)
+        cfg.validate()
+        for row in rows:
+            experiment.train_row(cfg, row, 0)
+        if device == "cuda":
+            assert all("--policy.device=cuda" in args and "--policy.device=cpu" not in args for args in flags.values()), flags
+            assert set(flags) == {"no_pretraining", "stage1", "AR", "ACT"}
+        else:
+            assert [name for name, args in flags.items() if any(a.startswith("--policy.device") for a in args)] == ["ACT"]
+            assert "--policy.device=cpu" in flags["ACT"]
+    commands = []
+    monkeypatch.setattr(pipeline, "run", lambda cmd, log=None: commands.append(cmd) or (tmp_path / "eval").mkdir()
+                        or (tmp_path / "eval" / "eval_info.json").write_text("{}"))  # fmt: skip
+    pipeline.lerobot_eval(tmp_path / "ckpt", tmp_path / "eval", ["--env.type=arvrm_metaworld"], 50, seed=3000, batch_size=50,
+                          device="cuda", async_envs=True)  # fmt: skip
+    assert {"--policy.device=cuda", "--eval.use_async_envs=true", "--eval.batch_size=50"} <= set(commands[0])
+    assert experiment.made_on("cuda")["machine"].startswith("Fake GPU (CUDA), ")
+
+
+def test_the_gpu_sized_libero_config_runs_the_first_tables_rows_on_every_covered_task(tmp_path, monkeypatch):
+    """The full-size LIBERO table for a GPU machine: the first table's rows, the tasks the scripted
+    expert covers in both suites, 8 seeds, every episode on an init state the data never used."""
+    import draccus
+    import torch
+
+    from lerobot_arvrm.config_files import config_path
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    full = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('libero_full_gpu')}"])
+    full.validate()
+    first = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('libero_first_table')}"])
+    assert (full.device, full.async_envs, len(full.seeds)) == ("cuda", True, 8)
+    assert [(r.name, r.flags) for r in full.rows] == [(r.name, r.flags) for r in first.rows]
+    assert set(first.task_list()) < set(full.task_list())
+    with pytest.raises(ExperimentError, match=r"eval_episodes=26: .* at most 25 episodes"):
+        dataclasses.replace(full, eval_episodes=26).validate()

@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from .pipeline import SMALL_CPU_CONFIG, bin_path, evaluate, parse_train_log, plot_losses, run, success_table, train
@@ -65,14 +66,16 @@ def collect_libero_dataset(out: Path, suites: list[str], task_ids: list[int], ep
 
 
 def pretrain(
-    out: Path, human: Path, steps: int, batch_size: int, config: Path, target: str = "keypoints", **options
+    out: Path, human: Path, steps: int, batch_size: int, config: Path, target: str = "keypoints", flags: Sequence[str] = (),
+    **options,
 ) -> Path:
     """Step 4; returns the stage-1 checkpoint (``target``: ARVRMConfig.pretrain_target, "frames"
-    for GR-1-style video pretraining, in ``stage1_frames``). ``options``: ``pipeline.train``'s."""
+    for GR-1-style video pretraining, in ``stage1_frames``). ``flags``: more lerobot-train flags
+    (``--policy.device=cuda``). ``options``: ``pipeline.train``'s."""
     return train(
         out / ("stage1" if target == "keypoints" else f"stage1_{target}"), steps,
         ["--policy.stage=pretrain", *([f"--policy.pretrain_target={target}"] if target != "keypoints" else []),
-         f"--dataset.repo_id={HUMAN_REPO_ID}", f"--dataset.root={human}", f"--batch_size={batch_size}"],
+         f"--dataset.repo_id={HUMAN_REPO_ID}", f"--dataset.root={human}", f"--batch_size={batch_size}", *flags],
         config, **options,
     )  # fmt: skip
 

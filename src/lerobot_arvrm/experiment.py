@@ -147,6 +147,14 @@ class ExperimentConfig:
     """Camera resolution of the collected demonstrations (evaluation renders as they were rendered)."""
     eval_batch_size: int = 25
     """Episodes evaluated side by side (``lerobot-eval --eval.batch_size``)."""
+    device: str = "cpu"
+    """Where lerobot-train and lerobot-eval run the policies (``--policy.device``): ``cpu``, or ``cuda``
+    on a GPU machine (``configs/experiment/libero_full_gpu.json``). Cells made with ``cuda`` name the
+    GPU in ``made_on``, so a seed stays on one kind of GPU as it stays on one CPU."""
+    async_envs: bool = False
+    """``lerobot-eval --eval.use_async_envs``: each of the ``eval_batch_size`` envs in a subprocess of
+    its own. Off on a 2-core CPU, where starting them costs more than they save; on for a machine
+    with a core per env."""
     baseline: str = "no pretraining"
     """The row every other row is compared with (paired difference)."""
     compare_to: list[str] = field(default_factory=list)
@@ -214,6 +222,14 @@ class ExperimentConfig:
             )
         if self.benchmark not in BENCHMARKS:
             raise ExperimentError(f"benchmark: {self.benchmark!r} is not one of {list(BENCHMARKS)}")
+        if self.device not in DEVICES:
+            raise ExperimentError(f"device: {self.device!r} is not one of {list(DEVICES)}")
+        if self.device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ExperimentError("device: cuda, but torch finds no CUDA GPU here (torch.cuda.is_available() is False): "
+                                      "run this config on a GPU machine, or pass --device=cpu")  # fmt: skip
         if not self.task_list():
             raise ExperimentError("tasks is empty (--tasks=a-v3,b-v3)")
         if self.benchmark == "libero":
@@ -242,10 +258,20 @@ class ExperimentConfig:
             )
         if self.eval_conditions != ["train"]:
             raise ExperimentError(f"eval_conditions {self.eval_conditions}: on LIBERO only train (the others are arvrm_metaworld's looks)")
+        from .envs.libero_collect import LiberoCollectConfig
+
+        first = LiberoCollectConfig.first_init_state  # where the runner's data starts
+        if self.eval_episodes > first:
+            raise ExperimentError(
+                f"eval_episodes={self.eval_episodes}: lerobot-eval's episode e starts from LIBERO's init state e, and the "
+                f"demonstrations start from init state {first}, so at most {first} episodes evaluate on start states "
+                "training never saw"
+            )
 
 
 #: The benchmarks of ``ExperimentConfig.benchmark``, as the table's title names them.
 BENCHMARKS = {"metaworld": "Meta-World", "libero": "LIBERO"}
+DEVICES = ("cpu", "cuda")
 
 #: The evaluation conditions of ``ExperimentConfig.eval_conditions``: the ``arvrm_metaworld`` env
 #: fields each sets on top of the training data's look (``pipeline.training_data_look``).
@@ -297,7 +323,7 @@ CELL_FIELDS = ("row", "seed", "task", "settings", "made_by", "made_on", "checkpo
 
 # Cell settings that came after cells were committed, with their value then: a cell records them only
 # where they differ from it, so the older cells stay cells of a config that leaves them so.
-LATER_SETTINGS = {"benchmark": "metaworld", "human_tasks": "metaworld"}
+LATER_SETTINGS = {"benchmark": "metaworld", "human_tasks": "metaworld", "device": "cpu", "async_envs": False}
 
 
 def cell_settings(cfg: ExperimentConfig, row: Row) -> dict:
@@ -317,13 +343,18 @@ def made_by() -> dict:
     return {"code": code_digest(), "versions": installed_versions((*TRAINING_PACKAGES, *EVAL_PACKAGES))}
 
 
-def made_on() -> dict:
-    """Where a cell was made. The ``machine`` (CPU and its bf16 matmuls) must be one per seed: the
-    same seed trained on two CPUs gives other weights, and the rows of a seed are compared paired."""
+def made_on(device: str = "cpu") -> dict:
+    """Where a cell was made. The ``machine`` (CPU and its bf16 matmuls; with ``device`` cuda the GPU
+    first) must be one per seed: the same seed trained on two CPUs or GPUs gives other weights, and
+    the rows of a seed are compared paired."""
     from .precision import cpu_has_bf16, cpu_name
 
-    return {"machine": f"{cpu_name()} ({'with' if cpu_has_bf16() else 'without'} bf16 matmuls)", "host": platform.node(),
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}  # fmt: skip
+    machine = f"{cpu_name()} ({'with' if cpu_has_bf16() else 'without'} bf16 matmuls)"
+    if device == "cuda":
+        import torch
+
+        machine = f"{torch.cuda.get_device_name()} (CUDA), {machine}"
+    return {"machine": machine, "host": platform.node(), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
 
 
 @dataclass(frozen=True)
@@ -436,7 +467,7 @@ def _refuse_other_origin(cfg: ExperimentConfig, cells: dict) -> None:
     todo = [s for s in cfg.seeds if not all(_row_seed_is_done([cells.get((r.name, s, *u)) for u in cfg.eval_units(s)]) for r in cfg.rows)]
     if not todo or not cells:
         return
-    now_by, now_on = made_by(), made_on()["machine"]
+    now_by, now_on = made_by(), made_on(cfg.device)["machine"]
     if (there := next(iter(cells.values()))["made_by"]) != now_by:
         raise ExperimentError(
             f"the cells under {cfg.results} were made by other code or packages than this run's "
@@ -493,7 +524,7 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
                                           f"episodes, expected {cfg.episodes(condition)}")  # fmt: skip
                 minutes = {"training": trained.training_minutes, "evaluation": (time.monotonic() - started) / 60}
                 cell = {"row": row.name, "seed": seed, "task": task, "condition": condition, "settings": cell_settings(cfg, row),
-                        "made_by": made_by(), "made_on": made_on(), "checkpoint": trained.digest, "heldout_episodes": [],
+                        "made_by": made_by(), "made_on": made_on(cfg.device), "checkpoint": trained.digest, "heldout_episodes": [],
                         "minutes": minutes, **result}  # fmt: skip
                 atomic_write_json(path, cell)
                 print(f"cell done: {path}", flush=True)
@@ -590,6 +621,8 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
     exact = {"keyed": True, "resume_interrupted": False}
     robot, by_task = _robot_data(cfg)
     train_eps, _ = split_episodes(by_task, cfg.demos, cfg.heldout)
+    # arvrm's config file says cpu; the flag only where it is overridden, so CPU recipes stay as they were
+    device = [f"--policy.device={cfg.device}"] if cfg.device != "cpu" else []
     common = [f"--seed={seed}", f"--dataset.episodes=[{','.join(map(str, train_eps))}]", f"--batch_size={cfg.batch_size}",
               *BENCHMARK_TRAIN_FLAGS[cfg.benchmark]]  # fmt: skip
     data = [f"--dataset.repo_id={ROBOT_REPO_ID}", f"--dataset.root={robot}"]
@@ -598,25 +631,26 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
         checkpoint = train(
             train_dir, cfg.steps,
             [f"--policy.type={row.policy}", "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false",
-             "--policy.device=cpu", "--wandb.enable=false", "--num_workers=2", *data, *common, *row.flags],
+             f"--policy.device={cfg.device}", "--wandb.enable=false", "--num_workers=2", *data, *common, *row.flags],
             config=None, **exact,
         )  # fmt: skip
     elif not _needs_human_data(row):
-        checkpoint = train(train_dir, cfg.steps, ["--policy.stage=finetune", *data, *common, *row.flags], **exact)
+        checkpoint = train(train_dir, cfg.steps, ["--policy.stage=finetune", *data, *common, *device, *row.flags], **exact)
     else:
         human = make_human_dataset(out, cfg.human_variants, workers=2, tasks=cfg.human_tasks)
         # Each stage-1 checkpoint a row names is trained once per seed's --out (and reused by its rows).
         placeholders = {"{corpus}": human_corpus_root(out)}
         for name, target in STAGE1_PLACEHOLDERS.items():
             if any(name in f for f in row.flags):
-                placeholders[name] = pretrain(out, human, cfg.pretrain_steps, cfg.batch_size, SMALL_CPU_CONFIG, target, **exact)
+                placeholders[name] = pretrain(out, human, cfg.pretrain_steps, cfg.batch_size, SMALL_CPU_CONFIG, target,
+                                              flags=device, **exact)  # fmt: skip
         flags = []
         for f in row.flags:
             for name, value in placeholders.items():
                 f = f.replace(name, str(value))
             flags.append(f)
         checkpoint = finetune(out / "train", train_dir.name, robot, human, cfg.steps, cfg.batch_size, SMALL_CPU_CONFIG,
-                              [*flags, *common], **exact)  # fmt: skip
+                              [*flags, *common, *device], **exact)  # fmt: skip
     return Trained.of(checkpoint)
 
 
@@ -685,13 +719,13 @@ def evaluate_cell(cfg: ExperimentConfig, row: Row, seed: int, task: str, trained
     if cfg.benchmark == "libero":
         suite, task_id = task.split("/")
         info = evaluate_libero(trained.path, eval_dir, suite, int(task_id), cfg.episodes(condition), seed=cfg.eval_seed,
-                               batch_size=cfg.eval_batch_size)  # fmt: skip
+                               batch_size=cfg.eval_batch_size, device=cfg.device, async_envs=cfg.async_envs)  # fmt: skip
         (metrics,) = [entry["metrics"] for entry in info["per_task"]]
         return {"successes": [bool(x) for x in metrics["successes"]], "subgoals": [float(x) for x in metrics["max_rewards"]],
                 "heldout_episodes": [], "heldout_mse": [], **heldout}  # fmt: skip
     look = {**training_data_look(trained.path), **EVAL_CONDITIONS[condition]}
     info = evaluate(trained.path, eval_dir, task, cfg.episodes(condition), seed=cfg.eval_seed, batch_size=cfg.eval_batch_size,
-                    look=look)  # fmt: skip
+                    look=look, device=cfg.device, async_envs=cfg.async_envs)  # fmt: skip
     return {"successes": [bool(x) for entry in info["per_task"] for x in entry["metrics"]["successes"]],
             "heldout_episodes": [], "heldout_mse": [], **heldout}  # fmt: skip
 

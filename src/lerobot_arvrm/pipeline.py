@@ -334,6 +334,8 @@ def evaluate(
     episode_length: int | None = None,
     look: dict | None = None,
     policy_flags: tuple[str, ...] = (),
+    device: str = "cpu",
+    async_envs: bool = False,
 ) -> dict:
     """``lerobot-eval`` on ``arvrm_metaworld``; returns its eval_info.json.
 
@@ -353,11 +355,13 @@ def evaluate(
         "--env.type=arvrm_metaworld", f"--env.task={tasks}", *env_flags(training_data_look(checkpoint) if look is None else look),
         *([f"--env.episode_length={episode_length}"] if episode_length is not None else []),
     ]  # fmt: skip
-    return lerobot_eval(checkpoint, eval_dir, env, episodes, seed=seed, reuse=reuse, batch_size=batch_size, policy_flags=policy_flags)
+    return lerobot_eval(checkpoint, eval_dir, env, episodes, seed=seed, reuse=reuse, batch_size=batch_size, policy_flags=policy_flags,
+                        device=device, async_envs=async_envs)  # fmt: skip
 
 
 def evaluate_libero(
-    checkpoint: Path, eval_dir: Path, suite: str, task_id: int, episodes: int, *, seed: int = 1000, batch_size: int = EVAL_BATCH_SIZE
+    checkpoint: Path, eval_dir: Path, suite: str, task_id: int, episodes: int, *, seed: int = 1000, batch_size: int = EVAL_BATCH_SIZE,
+    device: str = "cpu", async_envs: bool = False,
 ) -> dict:
     """``lerobot-eval`` on ``arvrm_libero`` (LeRobot's LIBERO env whose reward is the chained
     subgoal count: ``max_rewards`` per episode), task ``task_id`` of ``suite``, rendered as the
@@ -370,7 +374,7 @@ def evaluate_libero(
         raise FileNotFoundError(f"{root / 'meta' / INFO_FILE} (the training data of {checkpoint}) does not exist, so the frames to "
                                 "evaluate on cannot be rendered as the training frames were: collect the data with arvrm-collect-libero")  # fmt: skip
     return lerobot_eval(checkpoint, eval_dir, [*env_flags(look, suite), f"--env.task_ids=[{task_id}]"], episodes, seed=seed,
-                        batch_size=batch_size)  # fmt: skip
+                        batch_size=batch_size, device=device, async_envs=async_envs)  # fmt: skip
 
 
 def lerobot_eval(
@@ -383,13 +387,16 @@ def lerobot_eval(
     reuse: bool = False,
     batch_size: int = EVAL_BATCH_SIZE,
     policy_flags: tuple[str, ...] = (),
+    device: str = "cpu",
+    async_envs: bool = False,
 ) -> dict:
-    """``lerobot-eval`` of ``checkpoint`` with the ``--env.*`` flags ``env``; returns its
-    eval_info.json (``reuse``: as ``evaluate`` says)."""
+    """``lerobot-eval`` of ``checkpoint`` with the ``--env.*`` flags ``env`` on ``device``, its envs
+    in this process or (``async_envs``) a subprocess each; returns its eval_info.json (``reuse``:
+    as ``evaluate`` says)."""
     cmd = [
         bin_path("lerobot-eval"), f"--policy.path={checkpoint}", *env,
         f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(batch_size, episodes)}",
-        "--eval.use_async_envs=false", "--policy.device=cpu", f"--seed={seed}", f"--output_dir={eval_dir}", *policy_flags,
+        f"--eval.use_async_envs={str(async_envs).lower()}", f"--policy.device={device}", f"--seed={seed}", f"--output_dir={eval_dir}", *policy_flags,
     ]  # fmt: skip
     info, command = eval_dir / "eval_info.json", eval_dir / "arvrm_eval_command.json"
     if (
