@@ -179,7 +179,7 @@ def measure_backend(
     if index.backend == "exact":
         row["scan"] = index._texts.scan
         # The matrix the scan reads (held in memory, not saved): for bf16 and int8 a copy beside
-        # the fp32 texts (int8 built by the first search, so measure after one).
+        # the fp32 texts.
         row["scan_matrix_mib"] = index._texts.scan_bytes / 2**20
     if index.backend == "faiss":
         row.update(nlist=index._texts.nlist, nprobe=index.nprobe)

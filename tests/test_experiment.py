@@ -2,6 +2,7 @@
 cells and checkpoints reused only when they are what the run would make, one runner per results directory."""
 
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -159,8 +160,10 @@ def test_split_keeps_heldout_episodes_out_of_training():
     by_task = {"task a": [0, 1, 2, 3, 4], "task b": [5, 6, 7, 8, 9]}
     train, held = split_episodes(by_task, demos=3, heldout=2)
     assert train == [0, 1, 2, 5, 6, 7] and held == [3, 4, 8, 9]
-    with pytest.raises(ValueError, match="demos \\+ heldout"):
+    with pytest.raises(ExperimentError, match="'task a' has 5 demonstrations; demos \\+ heldout = 6 are needed"):
         split_episodes(by_task, demos=4, heldout=2)
+    with pytest.raises(ExperimentError, match="'task b' has 0 demonstrations"):  # a task the expert never solved
+        split_episodes({"task a": [0, 1, 2], "task b": []}, demos=2, heldout=1)
 
 
 def test_heldout_mse_reads_only_heldout_episodes(tmp_path):
@@ -783,8 +786,19 @@ def test_a_cuda_table_runs_every_training_and_evaluation_on_the_gpu_and_is_refus
     from lerobot_arvrm import demo, experiment, pipeline
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    cpu = _cfg(tmp_path)
+    run_cells(cpu, fake_train, fake_eval)
+    gpu = dataclasses.replace(cpu, device="cuda", results=tmp_path / "gpu results")
     with pytest.raises(ExperimentError, match=r"no CUDA GPU.*--device=cpu"):
-        ExperimentConfig(device="cuda", out=tmp_path / "out").validate()
+        run_cells(gpu, lambda *a: pytest.fail("trained"), fake_eval)
+    for path in (cpu.results / "cells").rglob("*.json"):  # cells made on a GPU ...
+        target = gpu.results / path.relative_to(cpu.results)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        cell = json.loads(path.read_text())
+        cell["settings"]["device"] = "cuda"
+        target.write_text(json.dumps(cell))
+    run_cells(gpu, lambda *a: pytest.fail("trained"), fake_eval)  # ... finished: nothing to run, no GPU needed
+    summarize(gpu)  # and summarised on a machine without one
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "get_device_name", lambda *a: "Fake GPU")
     monkeypatch.setattr(experiment, "_robot_data", lambda cfg: (tmp_path / "robot", {"Open a drawer": [0, 1, 2]}))
@@ -793,12 +807,12 @@ def test_a_cuda_table_runs_every_training_and_evaluation_on_the_gpu_and_is_refus
     monkeypatch.setattr(experiment.Trained, "of", staticmethod(lambda checkpoint: checkpoint))
     flags = {}
 
-    def fake_train(train_dir, steps, args, config=None, **kwargs):
+    def lerobot_train(train_dir, steps, args, config=None, **kwargs):
         flags.setdefault(train_dir.name.rsplit("_seed", 1)[0], []).extend(args)
         return train_dir
 
-    monkeypatch.setattr(pipeline, "train", fake_train)
-    monkeypatch.setattr(demo, "train", fake_train)
+    monkeypatch.setattr(pipeline, "train", lerobot_train)
+    monkeypatch.setattr(demo, "train", lerobot_train)
     rows = [Row("no pretraining", ["--policy.human_branch=none"]),
             Row("AR", ["--policy.stage1_checkpoint={stage1}", "--policy.human_branch=ar"]), Row("ACT", [], policy="act")]  # fmt: skip
     for device in ("cpu", "cuda"):

@@ -212,7 +212,7 @@ def margin_reference(inputs: dict, text, visual, valid, k: int, margin: float, s
     return torch.stack(top)
 
 
-@pytest.mark.parametrize("backend", ["exact", "bf16", "int8", "faiss"])
+@pytest.mark.parametrize("backend", ["fp32", "bf16", "int8", "faiss"])
 @pytest.mark.parametrize("margin", [0.0, 0.05, 0.3])
 def test_language_margin_search_equals_the_rule_written_out(backend, margin):
     inputs = random_corpus(seed=11, texts=60, episodes=120, clusters=3)
@@ -221,7 +221,7 @@ def test_language_margin_search_equals_the_rule_written_out(backend, margin):
     # probes all its lists (with fewer it is approximate, and recall is measure_recall's).
     index = HumanWindowIndex(**inputs, window=3, shortlist=40, backend="faiss" if backend == "faiss" else "exact",
                              vis_sum_normalize=True, language_margin=margin, nlist=4, nprobe=4)  # fmt: skip
-    if backend in ("bf16", "int8"):
+    if backend != "faiss":
         index._texts = ExactTexts(index.text_embeddings, index.text_unit_offsets.diff() > 0, scan=backend)
     found = index.search(*queries, k=4).frame_indices
     assert found.tolist() == margin_reference(inputs, *queries, k=4, margin=margin, shortlist=40).tolist()
@@ -661,7 +661,7 @@ def task_batches(inputs: dict, tasks: int, batches: int, batch: int, window: int
         yield text, visual, valid
 
 
-@pytest.mark.parametrize("backend", ["exact", "bf16", "int8", "faiss"])
+@pytest.mark.parametrize("backend", ["fp32", "bf16", "int8", "faiss"])
 @pytest.mark.parametrize("margin", [None, 0.05])
 def test_the_shortlist_cache_returns_what_an_uncached_search_returns(backend, margin, monkeypatch):
     monkeypatch.setattr(text_index_module, "bf16_is_fast", lambda device: backend == "bf16")
@@ -721,7 +721,7 @@ def test_a_changed_setting_is_not_answered_from_the_cache(change):
     assert not all(torch.equal(g, w) for g, w in zip(before, want, strict=True))  # the change mattered here
 
 
-@pytest.mark.parametrize("backend", ["exact", "bf16", "int8", "faiss"])
+@pytest.mark.parametrize("backend", ["fp32", "bf16", "int8", "faiss"])
 def test_a_shortlist_cached_from_a_batch_of_one_equals_an_uncached_batch_search(backend, monkeypatch):
     # At a real text width (MiniLM's 384) a batched matmul rounds a row's scores with the batch's
     # shape; the cache then kept the rounding of whichever batch first saw the instruction.

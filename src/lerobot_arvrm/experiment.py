@@ -224,12 +224,6 @@ class ExperimentConfig:
             raise ExperimentError(f"benchmark: {self.benchmark!r} is not one of {list(BENCHMARKS)}")
         if self.device not in DEVICES:
             raise ExperimentError(f"device: {self.device!r} is not one of {list(DEVICES)}")
-        if self.device == "cuda":
-            import torch
-
-            if not torch.cuda.is_available():
-                raise ExperimentError("device: cuda, but torch finds no CUDA GPU here (torch.cuda.is_available() is False): "
-                                      "run this config on a GPU machine, or pass --device=cpu")  # fmt: skip
         if not self.task_list():
             raise ExperimentError("tasks is empty (--tasks=a-v3,b-v3)")
         if self.benchmark == "libero":
@@ -463,8 +457,15 @@ def _row_seed_is_done(cells: list[dict | None]) -> bool:
 
 def _refuse_other_origin(cfg: ExperimentConfig, cells: dict) -> None:
     """Before the runner adds to ``cells``: they must have been made by this code and packages, and
-    each seed it still has work in on this machine (a finished table is left as it is)."""
+    each seed it still has work in on this machine, with a GPU here for ``device`` cuda (a finished
+    table is left as it is, and summarised anywhere)."""
     todo = [s for s in cfg.seeds if not all(_row_seed_is_done([cells.get((r.name, s, *u)) for u in cfg.eval_units(s)]) for r in cfg.rows)]
+    if todo and cfg.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ExperimentError(f"device: cuda, but torch finds no CUDA GPU here (torch.cuda.is_available() is False) and seeds "
+                                  f"{todo} have cells to make: run this config on a GPU machine, or pass --device=cpu")  # fmt: skip
     if not todo or not cells:
         return
     now_by, now_on = made_by(), made_on(cfg.device)["machine"]
@@ -562,7 +563,11 @@ def split_episodes(by_task: dict[str, list[int]], demos: int, heldout: int) -> t
     for task, episodes in by_task.items():
         episodes = sorted(episodes)
         if len(episodes) < demos + heldout:
-            raise ValueError(f"task {task!r} has {len(episodes)} episodes; demos + heldout = {demos + heldout} are needed")
+            raise ExperimentError(
+                f"task {task!r} has {len(episodes)} demonstrations; demos + heldout = {demos + heldout} are needed. The "
+                "scripted expert succeeded that often in its attempts (the collector's summary says so): lower --demos, or "
+                "choose tasks it solves (benchmarks/libero_expert_table.py measures them on LIBERO)"
+            )
         train += episodes[:demos]
         held += episodes[demos : demos + heldout]
     return sorted(train), sorted(held)
@@ -580,7 +585,7 @@ def _robot_data(cfg: ExperimentConfig) -> tuple[Path, dict[str, list[int]]]:
         episodes = cfg.demos + cfg.heldout
         if cfg.benchmark == "libero":
             robot = collect_libero_dataset(cfg.out.resolve(), *cfg.libero_suites_and_ids(), episodes, cfg.resolution)
-            by_task: dict[str, list[int]] = {}
+            by_task: dict[str, list[int]] = {task: [] for task in cfg.task_list()}  # a task the expert never solved too
             for e in json.loads((robot / "meta" / "arvrm_collect_libero.json").read_text())["episodes"]:
                 by_task.setdefault(f"{e['suite']}/{e['task_id']}", []).append(int(e["episode_index"]))
         else:

@@ -182,8 +182,10 @@ class ResumableJob(abc.ABC, Generic[Result]):
         if short := video_frame_shortfalls(build):
             raise self.error(
                 f"frames were lost while writing the dataset's videos ({'; '.join(short)}). "
-                "Nothing was published. Rerun the same command: the journal keeps the finished "
-                "work and only the writing is redone."
+                "Nothing was published. Rerun the same command, on a less loaded machine if the "
+                "encoder could not keep up (LeRobot waits 120 s for it to finish an episode): the "
+                "journal keeps the finished work and only the writing is redone. --video=false "
+                "writes PNG frames instead, which no load can lose."
             )
 
     def create_dataset(self, build: Path, *, video: bool, longest_episode: int, **create_kwargs):

@@ -425,7 +425,7 @@ class HumanWindowIndex:
                 done &= capped <= within
                 taken = torch.minimum(proposed, torch.maximum(torch.minimum(taken, within), _texts_holding(units, k)))
                 # Otherwise a candidate past the margin must prove that no text left out is within
-                # it (exact: the candidates are the top ones; bf16: only if its ceiling is past it).
+                # it (exact: the candidates are the top ones; a bf16 or int8 scan: only if its ceiling is past it).
                 closed = within < proposed
                 if ceiling is not None:
                     closed &= ceiling < cutoff.squeeze(1)

@@ -58,9 +58,10 @@ KMEANS_FILE = "kmeans.npz"
 BF16_SCORE_ERROR = 2.0**-6
 # Text scans of ``ExactTexts``.
 SCANS = ("fp32", "bf16", "int8")
-# Bound on the float rounding of fbgemm's int8 output, in units of the query's scale a: it converts
-# an exact int32 sum (|sum| < 2^24 at D_l <= 1024) to float and multiplies by two scales, a few
-# ulps of a score |x . s_i c_i| <= |x| |t_i| <= 33 at D_l <= 1024; 1e-4 covers it with room.
+# Bound on the float rounding of fbgemm's int8 output, in units of a max_i |t_i| (a: the query's
+# scale): it converts an exact int32 sum (|sum| < 2^24 at D_l <= 1024) to float and multiplies by
+# two scales, a few ulps of a score |x . s_i c_i| <= |x| |t_i| <= 33 |t_i| at D_l <= 1024; 1e-4
+# covers it with room.
 INT8_OUTPUT_SLACK = 1e-4
 
 
@@ -116,7 +117,7 @@ class ExactTexts:
         if self.scan not in SCANS:
             raise ValueError(f"scan must be one of {SCANS}, got {self.scan!r}")
         self.dim = text_embeddings.shape[1]
-        self.matrix = None  # (S, D_l) unit rows, fp32 or bf16; int8: the caller's texts and the int8 copy
+        self.matrix = None  # (S, D_l) unit rows in fp32 or bf16; None for int8, which scans its int8 copy
         self._texts, self._int8 = None, None
         if self.scan == "int8":
             self._texts = text_embeddings  # the caller's, not copied: the int8 copy is built from it
@@ -203,7 +204,7 @@ class ExactTexts:
         scores = torch.ops.quantized.linear_dynamic(torch.cat([x, grid]), packed, True)[:-1] * a
         d = (q.double() - a.double() * x.double()).norm(dim=1)
         error = a.squeeze(1).double() * x.double().norm(dim=1) * residual + d * norm
-        return scores, (error + INT8_OUTPUT_SLACK * a.squeeze(1).double()).float()
+        return scores, (error + INT8_OUTPUT_SLACK * a.squeeze(1).double() * norm).float()
 
     def is_exhaustive(self, nprobe: int) -> bool:
         return True
