@@ -58,6 +58,9 @@ KMEANS_FILE = "kmeans.npz"
 BF16_SCORE_ERROR = 2.0**-6
 # Text scans of ``ExactTexts``.
 SCANS = ("fp32", "bf16", "int8")
+# Queries per int8 matmul. On a 2-core AVX2 EPYC at 505k x 384, a call took 3.3-5.2 ms per row at
+# 5-9 rows and 6.5-6.6 ms per row at 17-65 (the grid row included; benchmarks/results/retrieval_8m).
+INT8_QUERIES = 8
 # Bound on the float rounding of fbgemm's int8 output, in units of a max_i |t_i| (a: the query's
 # scale): it converts an exact int32 sum (|sum| < 2^24 at D_l <= 1024) to float and multiplies by
 # two scales, a few ulps of a score |x . s_i c_i| <= |x| |t_i| <= 33 |t_i| at D_l <= 1024; 1e-4
@@ -201,7 +204,9 @@ class ExactTexts:
         grid = torch.zeros(1, q.shape[1])
         grid[0, 0], grid[0, -1] = -1.0, 63 / 64
         a = peak * (64 / 63)  # (B, 1): q ~ a x
-        scores = torch.ops.quantized.linear_dynamic(torch.cat([x, grid]), packed, True)[:-1] * a
+        # In chunks of INT8_QUERIES: fbgemm's time per row doubles past about 8 rows (here).
+        scores = torch.cat([torch.ops.quantized.linear_dynamic(torch.cat([chunk, grid]), packed, True)[:-1]
+                            for chunk in x.split(INT8_QUERIES)]) * a  # fmt: skip
         d = (q.double() - a.double() * x.double()).norm(dim=1)
         error = a.squeeze(1).double() * x.double().norm(dim=1) * residual + d * norm
         return scores, (error + INT8_OUTPUT_SLACK * a.squeeze(1).double() * norm).float()
