@@ -601,7 +601,7 @@ def test_a_reduced_precision_text_scan_returns_the_fp32_scan_results_among_near_
         torch.testing.assert_close(getattr(fp32, name), getattr(reduced, name), rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("dim", [64, 384, 1024])
+@pytest.mark.parametrize("dim", [1, 64, 384, 1024])
 def test_the_int8_scans_ceiling_bounds_its_error_on_this_machines_kernel(dim):
     """The int8 scan's error bound is a proof about fbgemm's arithmetic (the query grid it must
     leave unchanged, no int16 saturation): it must hold on the kernel this machine runs, for

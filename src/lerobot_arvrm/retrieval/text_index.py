@@ -103,8 +103,9 @@ class ExactTexts:
     * ``"int8"`` elsewhere on x86 (PyTorch's fbgemm int8 matmul, ``torch.ops.quantized``): each
       text row quantised to int8 with its own scale, the queries put on an int8 grid that the
       matmul reproduces exactly (:meth:`_int8_scores`); the ceiling is a per-query bound from the
-      rounding residuals (Cauchy-Schwarz). 3.4-5.3x faster than the fp32 scan at 505k x 384,
-      B = 8, on a loaded AVX2 CPU, reading a quarter of the bytes.
+      rounding residuals (Cauchy-Schwarz). It reads a quarter of fp32's bytes; at 505k x 384 it
+      was 1.5-4.1x faster than the fp32 scan at B = 8 on a loaded AVX2 CPU
+      (``benchmarks/results/retrieval_8m``, ``benchmarks/results/text_scan.md``).
     * ``"fp32"``: the scan is the exact score; no ceiling.
 
     A query whose last taken text does not clear the ceiling is widened, so the result is the
@@ -193,7 +194,7 @@ class ExactTexts:
         plus the float rounding of the kernel's int32 -> float output (``INT8_OUTPUT_SLACK``).
         On unit texts of 384 dimensions the bound is about 0.027, against measured errors of
         at most 0.004. (Splitting q over two rows, x and its rounding residual, halves the bound
-        but doubled to quadrupled the scan's time here: fbgemm's cost grows with the rows.)
+        but doubles the rows, and fbgemm's time grows with them.)
         """
         if self._int8 is None:
             self._int8 = _int8_texts(self._texts, self.ids)
@@ -201,11 +202,11 @@ class ExactTexts:
         q = queries.float()
         peak = q.abs().amax(1, keepdim=True).clamp(min=torch.finfo(torch.float32).tiny)  # (B, 1)
         x = torch.round(63 * q / peak) / 64
-        grid = torch.zeros(1, q.shape[1])
-        grid[0, 0], grid[0, -1] = -1.0, 63 / 64
+        grid = torch.zeros(1 if self.dim > 1 else 2, self.dim)  # both ends of the grid (two rows at D_l = 1)
+        grid.view(-1)[0], grid.view(-1)[-1] = -1.0, 63 / 64
         a = peak * (64 / 63)  # (B, 1): q ~ a x
         # In chunks of INT8_QUERIES: fbgemm's time per row doubles past about 8 rows (here).
-        scores = torch.cat([torch.ops.quantized.linear_dynamic(torch.cat([chunk, grid]), packed, True)[:-1]
+        scores = torch.cat([torch.ops.quantized.linear_dynamic(torch.cat([chunk, grid]), packed, True)[: len(chunk)]
                             for chunk in x.split(INT8_QUERIES)]) * a  # fmt: skip
         d = (q.double() - a.double() * x.double()).norm(dim=1)
         error = a.squeeze(1).double() * x.double().norm(dim=1) * residual + d * norm
