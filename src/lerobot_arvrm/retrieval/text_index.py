@@ -58,8 +58,10 @@ KMEANS_FILE = "kmeans.npz"
 BF16_SCORE_ERROR = 2.0**-6
 # Text scans of ``ExactTexts``.
 SCANS = ("fp32", "bf16", "int8")
-# Queries per int8 matmul. On a 2-core AVX2 EPYC at 505k x 384, a call took 3.3-5.2 ms per row at
-# 5-9 rows and 6.5-6.6 ms per row at 17-65 (the grid row included; benchmarks/results/retrieval_8m).
+# Queries per int8 matmul. On a 2-core AVX2 EPYC at 505k x 384 (load 5-8), a call took 3.3-5.2 ms
+# per row at 5-9 rows and 6.5-6.6 at 17-65 in one run, 8.4-9.8 and 7.1-17.6 in another
+# (benchmarks/results/text_scan.md; the grid row included). With all 64 queries in one call the
+# int8 scan was 2x slower than fp32 (retrieval_8m, paper's shortlist); in calls of 8, 1.07-1.2x faster.
 INT8_QUERIES = 8
 # Bound on the float rounding of fbgemm's int8 output, in units of a max_i |t_i| (a: the query's
 # scale): it converts an exact int32 sum (|sum| < 2^24 at D_l <= 1024) to float and multiplies by
