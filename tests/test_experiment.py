@@ -853,3 +853,20 @@ def test_the_gpu_sized_libero_config_runs_the_first_tables_rows_on_every_covered
     assert set(first.task_list()) < set(full.task_list())
     with pytest.raises(ExperimentError, match=r"eval_episodes=26: .* at most 25 episodes"):
         dataclasses.replace(full, eval_episodes=26).validate()
+
+
+def test_a_libero_task_the_expert_never_solved_stops_the_run_before_training(tmp_path, monkeypatch):
+    """The collected data lists episodes by task; a task with none was left out of the split, so
+    its policy was trained without it and evaluated on it as if it had been."""
+    from lerobot_arvrm import demo, experiment
+
+    robot = tmp_path / "robot"
+    (robot / "meta").mkdir(parents=True)
+    episodes = [{"suite": "libero_object", "task_id": 0, "episode_index": i} for i in range(3)]
+    (robot / "meta" / "arvrm_collect_libero.json").write_text(json.dumps({"episodes": episodes}))
+    monkeypatch.setattr(demo, "collect_libero_dataset", lambda *args: robot)
+    cfg = ExperimentConfig(benchmark="libero", tasks="libero_object/0,libero_10/0", eval_episodes=20, demos=2, heldout=1,
+                           rows=[Row("no pretraining")], out=tmp_path / "out")  # fmt: skip
+    monkeypatch.setattr(experiment, "_ROBOT", {})
+    with pytest.raises(ExperimentError, match=r"'libero_10/0' has 0 demonstrations"):
+        experiment.train_row(cfg, cfg.rows[0], 0)
