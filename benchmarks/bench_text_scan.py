@@ -14,7 +14,9 @@ Writes ``text_scan.md`` and ``text_scan.json``.
 import argparse
 import json
 import os
+import shlex
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -67,8 +69,7 @@ def main() -> None:
         ms = statistics.median(timed(lambda: torch.ops.quantized.linear_dynamic(x, packed, True)) for _ in range(args.repeats))
         per_row.append({"rows": n, "ms": ms, "ms_per_row": ms / n})
     result = {
-        "command": "python benchmarks/bench_text_scan.py " + " ".join(f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-                                                                      for k, v in vars(args).items() if k != "out"),  # fmt: skip
+        "command": shlex.join(["python", "benchmarks/bench_text_scan.py", *sys.argv[1:]]),
         "machine": f"{cpu_name()}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads)",
         "load_before": load_before, "load_after": os.getloadavg(), "int8_queries_per_call": INT8_QUERIES,
         "scans": rows, "int8_matmul_rows": per_row,
