@@ -696,6 +696,32 @@ def test_the_human_branch_screen_configs_parse_and_their_rows_are_valid_policy_f
         assert config.human_branch in ("none", "ar"), row.name
 
 
+def test_the_peer_screen_config_parses_and_its_rows_are_valid_configs_of_their_policies():
+    """The peer screen (issue 21, deliverable 2): every row's flags parse as its policy's LeRobot
+    config (a typo, or a Diffusion horizon its U-Net cannot halve, would surface hours in), on
+    seeds and eval seeds that no table uses."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_arvrm.config_files import config_path
+
+    screen = draccus.parse(ExperimentConfig, args=[f"--config_path={config_path('peer_screen')}"])
+    screen.validate()
+    tables = [draccus.parse(ExperimentConfig, args=[f"--config_path={config_path(n)}"]) for n in ("ladder", "confirm_human_branch")]
+    assert not set(screen.seeds) & {s for t in tables for s in t.seeds}
+    assert screen.eval_seed >= max(t.eval_seed + t.eval_episodes for t in tables)
+    assert screen.steps == tables[1].steps and screen.batch_size == tables[1].batch_size and screen.tasks == tables[1].tasks
+    policies = set()
+    for row in screen.rows:
+        policies.add(row.policy)
+        if row.policy == "arvrm":
+            continue
+        config = draccus.parse(PreTrainedConfig.get_choice_class(row.policy), args=[f"--{f.removeprefix('--policy.')}" for f in row.flags])
+        executable = config.chunk_size if row.policy == "act" else config.horizon - config.n_obs_steps + 1
+        assert config.n_action_steps <= executable, row.name
+    assert policies == {"arvrm", "act", "diffusion"}
+
+
 def test_the_confirmation_runs_the_chosen_row_on_seeds_and_eval_seeds_no_screen_used(tmp_path):
     """The confirmation (issue 20, deliverable 6): the row CHOSEN.md names, with the changes round's
     flags, against pretraining only and no pretraining, on training and eval seeds that neither the
@@ -870,3 +896,81 @@ def test_a_libero_task_the_expert_never_solved_stops_the_run_before_training(tmp
     monkeypatch.setattr(experiment, "_ROBOT", {})
     with pytest.raises(ExperimentError, match=r"'libero_10/0' has 0 demonstrations"):
         experiment.train_row(cfg, cfg.rows[0], 0)
+
+
+def test_heldout_mse_of_a_diffusion_policy_reads_its_observation_history(tmp_path):
+    """LeRobot's Diffusion Policy reads n_obs_steps frames; a held-out dataset of single frames
+    failed its shape check. Each frame's prediction must see the previous frame too."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+
+    from lerobot_arvrm.experiment import heldout_action_mse
+
+    features = {"observation.image": {"dtype": "image", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
+                "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+                "action": {"dtype": "float32", "shape": (4,), "names": None}}  # fmt: skip
+    rng = np.random.default_rng(0)
+    ds = LeRobotDataset.create(repo_id="local/diffusion", fps=10, features=features, root=tmp_path / "ds", use_videos=False)
+    for ep in range(3):
+        for t in range(6):
+            ds.add_frame({"observation.image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
+                          "observation.state": np.full(4, 10 * ep + t, np.float32),
+                          "action": rng.normal(size=4).astype(np.float32), "task": "task a"})  # fmt: skip
+        ds.save_episode()
+    ds.finalize()
+    meta = LeRobotDatasetMetadata("local/diffusion", root=tmp_path / "ds")
+    config = make_policy_config("diffusion", device="cpu", push_to_hub=False, pretrained_backbone_weights=None,
+                                horizon=8, n_action_steps=4, drop_n_last_frames=3, down_dims=(16, 32),
+                                noise_scheduler_type="DDIM", num_inference_steps=2)  # fmt: skip
+    torch.manual_seed(0)
+    policy = make_policy(config, ds_meta=meta)
+    preprocessor, postprocessor = make_pre_post_processors(config, dataset_stats=meta.stats)
+    checkpoint = tmp_path / "checkpoint"
+    for part in (policy, preprocessor, postprocessor):
+        part.save_pretrained(checkpoint)
+    seen = []
+    generate = type(policy.diffusion).generate_actions
+
+    def spy(self, batch, noise=None):
+        seen.append(batch["observation.state"][..., 0].clone())
+        return generate(self, batch, noise=noise)
+
+    from unittest import mock
+
+    with mock.patch.object(type(policy.diffusion), "generate_actions", spy):
+        mse = heldout_action_mse(checkpoint, tmp_path / "ds", "local/diffusion", [1, 2])
+    assert set(mse) == {1, 2} and all(np.isfinite(v) for v in mse.values())
+    states = torch.cat(seen)  # normalised: the previous frame's state is below the frame's own
+    assert states.shape == (12, 2)
+    assert (states[:, 0] <= states[:, 1]).all() and (states[:, 0] < states[:, 1]).sum() == 10  # each episode's first frame is padded
+
+
+def test_a_row_with_steps_of_its_own_trains_them_and_says_so(tmp_path, monkeypatch):
+    """A peer at arvrm's wall-clock trains fewer steps than the config's: its lerobot-train gets
+    them, its cells record them (the other rows' cells stay as they were), the table names them."""
+    from lerobot_arvrm import experiment, pipeline
+    from lerobot_arvrm.experiment import cell_settings
+
+    trained = {}
+    monkeypatch.setattr(experiment, "_robot_data", lambda cfg: (tmp_path / "robot", {"a-v3": [0, 1, 2]}))
+
+    def train(train_dir, steps, args, config=None, **kwargs):
+        trained[train_dir.name] = (steps, [a for a in args if a.startswith("--policy.type")])
+        train_dir.mkdir(parents=True)
+        return train_dir
+
+    monkeypatch.setattr(pipeline, "train", train)
+    rows = [Row("no pretraining"), Row("ACT, same minutes", policy="act", steps=150), Row("ACT", policy="act")]
+    cfg = ExperimentConfig(tasks="a-v3", rows=rows, baseline="no pretraining", demos=2, heldout=1, steps=600,
+                           out=tmp_path / "out", results=tmp_path / "res")  # fmt: skip
+    for row in rows:
+        experiment.train_row(cfg, row, 0)
+    assert trained == {"no_pretraining_seed0": (600, []), "ACT,_same_minutes_seed0": (150, ["--policy.type=act"]),
+                       "ACT_seed0": (600, ["--policy.type=act"])}  # fmt: skip
+    assert cell_settings(cfg, rows[1])["row_steps"] == 150
+    assert "row_steps" not in cell_settings(cfg, rows[2]) and cell_settings(cfg, rows[2])["steps"] == 600
+    experiment.run_experiment(cfg, fake_train, fake_eval)
+    assert "(rows with steps of their own: ACT, same minutes: 150)" in (tmp_path / "res" / "table.md").read_text()
+    with pytest.raises(ExperimentError, match=r"rows \['ACT, same minutes'\]: steps must be 0"):
+        dataclasses.replace(cfg, rows=[rows[0], Row("ACT, same minutes", policy="act", steps=-1)]).validate()

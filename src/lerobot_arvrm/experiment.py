@@ -83,7 +83,14 @@ class Row:
     (``pretrain_target=frames``), ``{corpus}`` by the generated human corpus
     (``--policy.oracle_corpus_root={corpus}``: oracle retrieval)."""
     policy: str = "arvrm"
-    """``arvrm`` (the small CPU config) or a LeRobot policy type trained with its defaults (``act``)."""
+    """``arvrm`` (the small CPU config) or a LeRobot policy type (``act``, ``diffusion``): its defaults,
+    without a pretrained backbone (none is reachable offline), and the row's ``flags``."""
+    steps: int = 0
+    """Training steps of this row (stage 2 for the AR-VRM rows); 0: the config's ``steps``. A peer
+    compared at arvrm's wall-clock, or measured at several budgets, trains its own."""
+
+    def training_steps(self, cfg: "ExperimentConfig") -> int:
+        return self.steps or cfg.steps
 
 
 def ladder_rows() -> list[Row]:
@@ -209,6 +216,8 @@ class ExperimentConfig:
                     "budget, seed, output, human data), and its cells would say otherwise: set them in the config "
                     "(--steps, --batch_size, --demos, ...) instead"
                 )
+        if negative := [r.name for r in self.rows if r.steps < 0]:
+            raise ExperimentError(f"rows {negative}: steps must be 0 (the config's steps={self.steps}) or more")
         if self.baseline not in names:
             raise ExperimentError(f"rows {names}: the baseline={self.baseline!r} is not one of them (--baseline)")
         if unknown := [r for r in self.compare_to if r not in names or r == self.baseline]:
@@ -322,11 +331,14 @@ LATER_SETTINGS = {"benchmark": "metaworld", "human_tasks": "metaworld", "device"
 
 def cell_settings(cfg: ExperimentConfig, row: Row) -> dict:
     """What a cell of ``row`` was made with: the row's flags and policy, every cell setting of ``cfg``
-    (``tasks`` as its list: "a-v3, b-v3" is "a-v3,b-v3"; ``LATER_SETTINGS`` only where set otherwise)."""
+    (``tasks`` as its list: "a-v3, b-v3" is "a-v3,b-v3"; ``LATER_SETTINGS`` only where set otherwise),
+    and the row's own ``steps`` where it has them (as ``row_steps``: cells made before rows had
+    steps stay valid)."""
     values = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in NOT_CELL_SETTINGS
               and not (f.name in LATER_SETTINGS and getattr(cfg, f.name) == LATER_SETTINGS[f.name])}  # fmt: skip
     values["tasks"] = cfg.task_list()
-    return json.loads(json.dumps({"row_flags": row.flags, "policy": row.policy, **values}, default=str))
+    own = {"row_steps": row.steps} if row.steps else {}
+    return json.loads(json.dumps({"row_flags": row.flags, "policy": row.policy, **own, **values}, default=str))
 
 
 def made_by() -> dict:
@@ -634,13 +646,13 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
     train_dir = out / "train" / f"{row_dir(row.name)}_seed{seed}"
     if row.policy != "arvrm":
         checkpoint = train(
-            train_dir, cfg.steps,
+            train_dir, row.training_steps(cfg),
             [f"--policy.type={row.policy}", "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false",
              f"--policy.device={cfg.device}", "--wandb.enable=false", "--num_workers=2", *data, *common, *row.flags],
             config=None, **exact,
         )  # fmt: skip
     elif not _needs_human_data(row):
-        checkpoint = train(train_dir, cfg.steps, ["--policy.stage=finetune", *data, *common, *device, *row.flags], **exact)
+        checkpoint = train(train_dir, row.training_steps(cfg), ["--policy.stage=finetune", *data, *common, *device, *row.flags], **exact)
     else:
         human = make_human_dataset(out, cfg.human_variants, workers=2, tasks=cfg.human_tasks)
         # Each stage-1 checkpoint a row names is trained once per seed's --out (and reused by its rows).
@@ -654,7 +666,7 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
             for name, value in placeholders.items():
                 f = f.replace(name, str(value))
             flags.append(f)
-        checkpoint = finetune(out / "train", train_dir.name, robot, human, cfg.steps, cfg.batch_size, SMALL_CPU_CONFIG,
+        checkpoint = finetune(out / "train", train_dir.name, robot, human, row.training_steps(cfg), cfg.batch_size, SMALL_CPU_CONFIG,
                               [*flags, *common, *device], **exact)  # fmt: skip
     return Trained.of(checkpoint)
 
@@ -662,13 +674,28 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
 def heldout_action_mse(checkpoint: Path, root: Path, repo_id: str, episodes: list[int]) -> dict[int, float]:
     """{episode: mean action MSE over its frames}, normalised actions, for the held-out ``episodes``."""
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     policy_cfg = PreTrainedConfig.from_pretrained(checkpoint)
     policy = get_policy_class(policy_cfg.type).from_pretrained(checkpoint).eval()
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
-    return action_mse_by_episode(policy, pre, LeRobotDataset(repo_id, root=root, episodes=episodes))
+    return action_mse_by_episode(policy, pre, heldout_dataset(policy, repo_id, root, episodes))
+
+
+def heldout_dataset(policy, repo_id: str, root: Path, episodes: list[int]):
+    """The held-out ``episodes``, one item per frame, each with the observation history the policy
+    reads (its ``observation_delta_indices``: Diffusion Policy's ``n_obs_steps`` frames, LeRobot
+    padding before an episode's start as in training) and the frame's own action. ARVRM replays
+    episodes through ``select_action`` instead (``action_mse_by_episode``), so it loads single frames."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    deltas = None if hasattr(policy, "predict_window") else policy.config.observation_delta_indices
+    if deltas is None:
+        return LeRobotDataset(repo_id, root=root, episodes=episodes)
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    history = [i / meta.fps for i in deltas]
+    return LeRobotDataset(repo_id, root=root, episodes=episodes,
+                          delta_timestamps={key: history for key in meta.features if key.startswith("observation.")})  # fmt: skip
 
 
 def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -> dict[int, float]:
@@ -680,7 +707,8 @@ def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -
     ``inference_head="state"`` (the runner's rows) that equals ``predict_window``'s last step on
     the training window ending at the frame (loading that window per frame would decode every
     frame ``history_length`` times); with "ar"/"mean" it is the action those heads act with. Other LeRobot
-    policies act from the frame alone: their chunk's first action (``predict_action_chunk``).
+    policies act from the dataset's item (the frame, with the observation history they read:
+    ``heldout_dataset``): their chunk's first action (``predict_action_chunk``), the frame's own.
     """
     import torch
 
@@ -889,6 +917,11 @@ def _subgoal_lines(cfg: ExperimentConfig, result: dict) -> list[str]:
     return [*lines, ""]
 
 
+def _own_steps_text(cfg: ExperimentConfig) -> str:
+    own = [f"{r.name}: {r.steps}" for r in cfg.rows if r.steps]
+    return f" (rows with steps of their own: {'; '.join(own)})" if own else ""
+
+
 def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
     compared = "".join(f" difference to {r}, 95% CI |" for r in [cfg.baseline, *cfg.compare_to])
     lines = [
@@ -897,7 +930,7 @@ def _markdown(cfg: ExperimentConfig, tasks: list[str], result: dict) -> str:
         (f"Tasks {', '.join(tasks)}" if tasks == cfg.task_list() else
          f"Trained on {', '.join(cfg.task_list())}, evaluated on {', '.join(tasks)}")
         + f"; {cfg.demos} training demos per task ({cfg.heldout} more held out), "
-        f"{cfg.steps} training steps x batch {cfg.batch_size}, training seeds {result['finished_seeds']} (finished for "
+        f"{cfg.steps} training steps x batch {cfg.batch_size}{_own_steps_text(cfg)}, training seeds {result['finished_seeds']} (finished for "
         f"every row, of {cfg.seeds}), {cfg.eval_episodes} eval "
         f"episodes per task per seed (eval seeds {cfg.eval_seed}+, the same for every row): "
         f"{result['episodes_per_row']} episodes per row.",
