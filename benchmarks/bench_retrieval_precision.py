@@ -23,6 +23,13 @@ embeddings; c_t = per-step visual cosine over the n paired steps):
   (the mean, whole texts until a tenth of the corpus) with its default ``language_margin`` and
   without one.
 
+With ``--backends``, the policy's retrieval (its default margin, robot stride 1) is also run with
+each text-search backend that ``bench_retrieval.py`` times on synthetic corpora: exact search with
+stage 1's scan in fp32 (the reference), exact search with the scan this machine runs (int8 or
+bf16), and faiss IVF-Flat with ``--nlist`` lists at each ``--nprobes`` (forced: below ``FAISS_MIN_TEXTS`` the policy would
+search exactly). Each row gives its recall@J against the fp32 reference beside its precision, so the
+synthetic benchmark's recall can be read against what the same backends find on real features.
+
 A second table measures how much a window's steps differ in time, robot against human: the share
 of the variance of the robot actions (and of the human keypoints) that lies *within* windows
 rather than between them. A share near 0 means the T steps of a window are nearly the same, so
@@ -199,6 +206,9 @@ def main() -> None:
     parser.add_argument("--strides", default="1,4,8", help="robot history strides to compare")
     parser.add_argument("--top", type=int, default=2, help="J")
     parser.add_argument("--phase-weight", type=float, default=1.0, help="retrieval_phase_weight of the phase-aware row")
+    parser.add_argument("--backends", action="store_true", help="also run the policy's retrieval with each text-search backend")
+    parser.add_argument("--nprobes", type=int, nargs="+", default=[16, 128], help="faiss nprobe values of --backends")
+    parser.add_argument("--nlist", type=int, default=None, help="faiss inverted lists of --backends (default: the index's, about sqrt of the texts)")
     parser.add_argument("--name", default="retrieval_precision", help="the report's file names (<name>.json, <name>.md)")
     args = parser.parse_args()
     results = measure(args)
@@ -278,6 +288,10 @@ def measure(args: argparse.Namespace) -> dict:
             results["rows"].append(row)
             print(row, flush=True)
 
+    if args.backends:
+        results["backends"] = backend_rows(args, cfg, store, human_episode, robot_lang, robot_cls, robot_episode, robot_progress,
+                                           shortlists["a tenth"], (robot, human_task, human_action, scene_actions, phase))  # fmt: skip
+
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     actions = np.stack(LeRobotDataset(args.robot_repo_id, root=args.robot_root).hf_dataset["action"]).astype(np.float64)
@@ -287,6 +301,48 @@ def measure(args: argparse.Namespace) -> dict:
         "human keypoints (3 fps)": within_window_share(keypoints, human_episode, t, 1),
     }
     return results
+
+
+def backend_rows(args, cfg, store, human_episode, robot_lang, robot_cls, robot_episode, robot_progress, shortlist, labels) -> list[dict]:
+    """The policy's retrieval (default margin, stride 1) with each text-search backend: precision,
+    recall@``args.top`` against the fp32 exact scan, and search ms per robot window (all at once)."""
+    import time
+
+    from lerobot_arvrm.retrieval import measure_recall
+    from lerobot_arvrm.retrieval.search import HumanWindowIndex
+    from lerobot_arvrm.retrieval.text_index import ExactTexts, default_scan
+
+    r_steps, r_valid = window_steps(robot_episode, np.arange(len(robot_cls)), cfg.history_length, 1)
+    queries = (robot_lang, robot_cls[torch.from_numpy(r_steps)], torch.from_numpy(r_valid))
+
+    def index(backend: str, **kwargs) -> HumanWindowIndex:
+        return HumanWindowIndex(
+            store.text_embeddings, store.text_id, store.cls, human_episode, window=cfg.history_length, shortlist=shortlist,
+            vis_sum_normalize=cfg.retrieval_vis_sum_normalize, language_margin=cfg.retrieval_language_margin,
+            valid_units=torch.from_numpy(np.asarray(store.present).any(-1).copy()), progress=False, backend=backend,
+            shortlist_cache=0, **kwargs,
+        )  # fmt: skip
+
+    reference = index("exact")
+    reference._texts = ExactTexts(reference.text_embeddings, reference.text_unit_offsets.diff() > 0, scan="fp32")
+    candidates = [("exact, fp32 scan (reference)", reference)]
+    machine = index("exact")
+    machine._texts = ExactTexts(machine.text_embeddings, machine.text_unit_offsets.diff() > 0, scan=default_scan())
+    candidates.append((f"exact, {default_scan()} scan (this machine's)", machine))
+    for nprobe in args.nprobes:
+        approx = index("faiss", nprobe=nprobe, nlist=args.nlist)
+        candidates.append((f"faiss IVF-Flat, nlist {approx._texts.nlist}, nprobe {nprobe}", approx))
+    rows = []
+    for name, candidate in candidates:
+        start = time.perf_counter()
+        found = candidate.search(*queries, k=args.top)
+        ms = 1e3 * (time.perf_counter() - start) / len(robot_cls)
+        row = {"backend": name, "texts": int(candidate.num_texts), "search_ms_per_window": ms,
+               f"recall@{args.top}": measure_recall(candidate, reference, queries, args.top),
+               **precision_of(found.frame_indices.numpy(), *labels)}  # fmt: skip
+        rows.append(row)
+        print(row, flush=True)
+    return rows
 
 
 def write_report(results: dict, name: str) -> None:
@@ -322,6 +378,13 @@ def write_report(results: dict, name: str) -> None:
             + ("-" if r.get("phase_error") is None else f"{r['phase_error']:.3f}") + " | "
             + " | ".join(f"{r['per_task_action'][k]:.3f}" for k in tasks) + " |"
         )
+    if results.get("backends"):
+        first = results["backends"][0]
+        lines += ["", f"The policy's retrieval by text-search backend (robot stride 1, {first['texts']} texts; recall@{top} against "
+                  "the fp32 exact scan; search ms per robot window, all windows in one search):", "",
+                  f"| backend | recall@{top} | scene precision | action precision | other action | search ms |", "|---|---:|---:|---:|---:|---:|"]
+        lines += [f"| {r['backend']} | {r[f'recall@{top}']:.3f} | {r['precision']:.3f} | {r['action_precision']:.3f} | "
+                  f"{r['other_action']:.3f} | {r['search_ms_per_window']:.2f} |" for r in results["backends"]]
     lines += ["", f"Share of the variance within windows of T = {t} steps:", "", "| series | within-window share |", "|---|---:|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in results["within_window_variance"].items()]
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
