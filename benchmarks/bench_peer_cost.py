@@ -1,21 +1,24 @@
-"""What a training step and a rollout step cost for LeRobot's ACT and Diffusion Policy at sizes
-chosen for these demonstrations, beside arvrm's small CPU config, in one run.
+"""What a model step in training and an action in a rollout cost for LeRobot's ACT and Diffusion
+Policy at sizes chosen for these demonstrations, beside arvrm's small CPU config, in one run.
 
 It sizes the peer screen (``configs/experiment/peer_screen.json``): LeRobot's defaults are built
 for 50 Hz ALOHA demonstrations of hundreds of frames and a GPU (ACT: a chunk of 100 actions, a
-512-wide transformer; Diffusion: a 64-step horizon and a 255M-parameter U-Net denoised 100 times
+512-wide transformer; Diffusion: a 64-step horizon and a 250M-parameter U-Net denoised 100 times
 per chunk), while the Meta-World demonstrations here have about 80 frames and a 2-core CPU.
 
-Each variant is built the way ``lerobot-train`` builds it (``make_policy_config``, ``make_policy``
-with the dataset's metadata, ``make_pre_post_processors`` with its stats, the dataset with the
-policy's delta timestamps, the policy's optimizer preset), with no pretrained backbone (there is
-no ImageNet download offline). Per variant:
+Each variant's policy, processors and batches are built as ``lerobot-train`` builds them
+(``make_policy_config``, ``make_policy`` with the dataset's metadata, ``make_pre_post_processors``
+with its stats, the dataset with the policy's delta timestamps, the policy's optimizer preset),
+with no pretrained backbone (there is no ImageNet download offline). Per variant:
 
-* **train step**: forward + backward + optimizer step at the batch size, median of ``--steps``
-  steps after ``--warmup`` steps, on the same robot batches for every variant;
-* **rollout step**: ``select_action`` on one observation after ``reset``, mean over ``--acts``
-  calls (a chunking policy pays its chunk every ``n_action_steps`` calls, which the mean spreads);
-* parameters (trainable and all).
+* **model step**: forward + backward + optimizer step at the batch size on batches loaded
+  beforehand (no data loading, gradient clipping or LR scheduler), median of ``--steps`` steps
+  after ``--warmup``, on the same robot frames for every variant;
+* **rollout, per action**: ``select_action`` on one observation after ``reset``, over whole
+  chunks (at least ``--acts`` calls, a multiple of ``n_action_steps``): a chunking policy pays its
+  chunk once per ``n_action_steps`` actions, and this is that cost spread over them;
+* parameters, all and those of the vision encoder (ResNet-18 for the peers, trained; arvrm's
+  EfficientNet-Lite0 is frozen).
 
 Variants round-robin, one timed step each in turn, so the machine's load falls on all of them
 alike. ``--variant NAME=TYPE:key=value;key=value`` adds one (values are JSON; lists become tuples).
@@ -27,6 +30,7 @@ Writes ``benchmarks/results/peer_cost.{md,json}``.
 
 import argparse
 import json
+import math
 import os
 import platform
 import shlex
@@ -50,13 +54,18 @@ DEFAULT_VARIANTS = [
     "ACT, LeRobot's defaults=act:",
     "ACT, chunk 20, 256 wide=act:chunk_size=20;n_action_steps=20;dim_model=256;dim_feedforward=1024",
     "ACT, chunk 10, 256 wide=act:chunk_size=10;n_action_steps=10;dim_model=256;dim_feedforward=1024",
+    "ACT, chunk 50, 256 wide=act:chunk_size=50;n_action_steps=50;dim_model=256;dim_feedforward=1024",
     "ACT, chunk 20, 512 wide=act:chunk_size=20;n_action_steps=20",
     "Diffusion, LeRobot's defaults=diffusion:",
-    "Diffusion, horizon 16, U-Net 64-128-256, DDIM 10=diffusion:horizon=16;n_action_steps=8;drop_n_last_frames=7;"
-    "down_dims=[64,128,256];noise_scheduler_type=\"DDIM\";num_inference_steps=10",
-    "Diffusion, horizon 16, U-Net 128-256-512, DDIM 10=diffusion:horizon=16;n_action_steps=8;drop_n_last_frames=7;"
-    "down_dims=[128,256,512];noise_scheduler_type=\"DDIM\";num_inference_steps=10",
+    *[f"Diffusion, {name}, DDIM 10=diffusion:{fields};use_group_norm=true;crop_shape=[116,116];"
+      'noise_scheduler_type="DDIM";num_inference_steps=10'
+      for name, fields in [
+          ("horizon 16, U-Net 64-128-256", "horizon=16;n_action_steps=8;drop_n_last_frames=7;down_dims=[64,128,256]"),
+          ("horizon 16, U-Net 128-256-512", "horizon=16;n_action_steps=8;drop_n_last_frames=7;down_dims=[128,256,512]"),
+          ("horizon 32, U-Net 64-128-256", "horizon=32;n_action_steps=16;drop_n_last_frames=15;down_dims=[64,128,256]"),
+      ]],
 ]
+VISION = ("backbone", "rgb_encoder", "image_encoder")
 
 
 def parse_variant(spec: str) -> tuple[str, str, dict]:
@@ -141,6 +150,9 @@ class Variant:
         return time.perf_counter() - start
 
     def rollout_seconds(self, acts: int) -> float:
+        """Seconds per action over whole chunks of at least ``acts`` actions."""
+        chunk = getattr(self.policy.config, "n_action_steps", 1) or 1
+        acts = math.ceil(acts / chunk) * chunk
         self.policy.eval()
         self.policy.reset()
         with torch.no_grad():
@@ -159,6 +171,7 @@ class Variant:
             "rollout_step_ms": 1e3 * min(self.act_seconds), "rollout_step_ms_all": [1e3 * s for s in self.act_seconds],
             "parameters": sum(p.numel() for p in self.policy.parameters()),
             "trainable_parameters": sum(p.numel() for p in self.policy.parameters() if p.requires_grad),
+            "vision_parameters": sum(p.numel() for n, p in self.policy.named_parameters() if any(v in n for v in VISION)),
             "n_action_steps": getattr(config, "n_action_steps", None),
         }  # fmt: skip
 
@@ -174,22 +187,23 @@ def write(rows: list[dict], args, argv: list[str]) -> None:
     (out / "peer_cost.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
     reference = rows[0]["train_step_s"]
     lines = [
-        "# What a training step and a rollout step cost: LeRobot's ACT and Diffusion Policy beside arvrm",
+        "# What a model step and a rollout action cost: LeRobot's ACT and Diffusion Policy beside arvrm",
         "",
         f"`{command}`",
         "",
-        f"{meta['cpu']}, {meta['threads']} threads, batch {args.batch_size}; train step: median of {args.steps} steps "
-        f"after {args.warmup} warm-up steps, variants taken in turn; rollout step: `select_action` on one "
-        f"observation, fastest of {len(rows[0]['rollout_step_ms_all'])} means over {args.acts} calls. "
+        f"{meta['cpu']}, {meta['threads']} threads, batch {args.batch_size}; model step (forward, backward, optimizer; "
+        f"batches loaded beforehand): median of {args.steps} steps after {args.warmup} warm-up steps, variants taken in "
+        f"turn; rollout: `select_action` on one observation, ms per action over whole chunks (at least {args.acts} "
+        f"calls), fastest of {len(rows[0]['rollout_step_ms_all'])}. "
         f"Load average at the end: {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) on "
         f"{os.cpu_count()} cores.",
         "",
-        "| variant | parameters (trainable) | train step, s | vs arvrm | 800 steps, min | rollout step, ms |",
+        "| variant | parameters (trainable; vision encoder) | model step, s | vs arvrm | 800 steps, min | rollout, ms per action |",
         "|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['name']} | {r['parameters'] / 1e6:.1f}M ({r['trainable_parameters'] / 1e6:.1f}M) | "
+            f"| {r['name']} | {r['parameters'] / 1e6:.1f}M ({r['trainable_parameters'] / 1e6:.1f}M; {r['vision_parameters'] / 1e6:.1f}M) | "
             f"{r['train_step_s']:.3f} | {r['train_step_s'] / reference:.1f}x | {800 * r['train_step_s'] / 60:.1f} | "
             f"{r['rollout_step_ms']:.1f} |"
         )

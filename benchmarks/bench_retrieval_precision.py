@@ -27,8 +27,10 @@ With ``--backends``, the policy's retrieval (its default margin, robot stride 1)
 each text-search backend that ``bench_retrieval.py`` times on synthetic corpora: exact search with
 stage 1's scan in fp32 (the reference), exact search with the scan this machine runs (int8 or
 bf16), and faiss IVF-Flat with ``--nlist`` lists at each ``--nprobes`` (forced: below ``FAISS_MIN_TEXTS`` the policy would
-search exactly). Each row gives its recall@J against the fp32 reference beside its precision, so the
-synthetic benchmark's recall can be read against what the same backends find on real features.
+search exactly). Each row gives its recall@J against the fp32 reference beside its precision. On a
+generated corpus the texts are few (narrations) and stage 1 runs once per robot instruction, so
+this checks that the backends find the same windows on real features; it does not measure them at
+the synthetic benchmark's scale.
 
 A second table measures how much a window's steps differ in time, robot against human: the share
 of the variance of the robot actions (and of the human keypoints) that lies *within* windows
@@ -289,7 +291,7 @@ def measure(args: argparse.Namespace) -> dict:
             print(row, flush=True)
 
     if args.backends:
-        results["backends"] = backend_rows(args, cfg, store, human_episode, robot_lang, robot_cls, robot_episode, robot_progress,
+        results["backends"] = backend_rows(args, cfg, store, human_episode, robot_lang, robot_cls, robot_episode,
                                            shortlists["a tenth"], (robot, human_task, human_action, scene_actions, phase))  # fmt: skip
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -303,9 +305,14 @@ def measure(args: argparse.Namespace) -> dict:
     return results
 
 
-def backend_rows(args, cfg, store, human_episode, robot_lang, robot_cls, robot_episode, robot_progress, shortlist, labels) -> list[dict]:
+def backend_rows(args, cfg, store, human_episode, robot_lang, robot_cls, robot_episode, shortlist, labels) -> list[dict]:
     """The policy's retrieval (default margin, stride 1) with each text-search backend: precision,
-    recall@``args.top`` against the fp32 exact scan, and search ms per robot window (all at once)."""
+    recall@``args.top`` against the fp32 exact scan, and search ms per robot window (all at once,
+    after a first search that builds what a scan builds lazily, such as the int8 copy).
+
+    Stage 1 (the text search, where the backends differ) runs once per distinct robot
+    instruction, so the rows say how many there are; a faiss row with nprobe >= nlist scans every
+    list, which makes it exhaustive (recall 1 by construction)."""
     import time
 
     from lerobot_arvrm.retrieval import measure_recall
@@ -333,11 +340,15 @@ def backend_rows(args, cfg, store, human_episode, robot_lang, robot_cls, robot_e
         approx = index("faiss", nprobe=nprobe, nlist=args.nlist)
         candidates.append((f"faiss IVF-Flat, nlist {approx._texts.nlist}, nprobe {nprobe}", approx))
     rows = []
+    instructions = len(torch.unique(robot_lang, dim=0))
     for name, candidate in candidates:
+        candidate.search(*queries, k=args.top)  # warm-up
         start = time.perf_counter()
         found = candidate.search(*queries, k=args.top)
         ms = 1e3 * (time.perf_counter() - start) / len(robot_cls)
-        row = {"backend": name, "texts": int(candidate.num_texts), "search_ms_per_window": ms,
+        nlist = candidate._texts.nlist if candidate.backend == "faiss" else None
+        row = {"backend": name, "texts": int(candidate.num_texts), "instructions": instructions, "search_ms_per_window": ms,
+               "exhaustive": nlist is None or candidate.nprobe >= nlist,
                f"recall@{args.top}": measure_recall(candidate, reference, queries, args.top),
                **precision_of(found.frame_indices.numpy(), *labels)}  # fmt: skip
         rows.append(row)
@@ -380,11 +391,15 @@ def write_report(results: dict, name: str) -> None:
         )
     if results.get("backends"):
         first = results["backends"][0]
-        lines += ["", f"The policy's retrieval by text-search backend (robot stride 1, {first['texts']} texts; recall@{top} against "
-                  "the fp32 exact scan; search ms per robot window, all windows in one search):", "",
-                  f"| backend | recall@{top} | scene precision | action precision | other action | search ms |", "|---|---:|---:|---:|---:|---:|"]
-        lines += [f"| {r['backend']} | {r[f'recall@{top}']:.3f} | {r['precision']:.3f} | {r['action_precision']:.3f} | "
-                  f"{r['other_action']:.3f} | {r['search_ms_per_window']:.2f} |" for r in results["backends"]]
+        lines += ["", f"The policy's retrieval by text-search backend (robot stride 1, {first['texts']} texts, "
+                  f"{first['instructions']} distinct robot instructions, so stage 1's text search ran that many times; recall@{top} "
+                  "against the fp32 exact scan; search ms per robot window, all windows in one search after a warm-up; "
+                  "exhaustive: nprobe >= nlist, every text list scanned, so recall is 1 by construction; a query whose "
+                  "lists hold too few texts is searched again at twice the nprobe):", "",
+                  f"| backend | exhaustive | recall@{top} | scene precision | action precision | other action | search ms |",
+                  "|---|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+        lines += [f"| {r['backend']} | {'yes' if r['exhaustive'] else 'no'} | {r[f'recall@{top}']:.3f} | {r['precision']:.3f} | "
+                  f"{r['action_precision']:.3f} | {r['other_action']:.3f} | {r['search_ms_per_window']:.2f} |" for r in results["backends"]]
     lines += ["", f"Share of the variance within windows of T = {t} steps:", "", "| series | within-window share |", "|---|---:|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in results["within_window_variance"].items()]
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")

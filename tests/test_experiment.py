@@ -189,9 +189,12 @@ def test_heldout_mse_reads_only_heldout_episodes(tmp_path):
             seen.extend(batch["observation.state"][:, 0].tolist())
             return torch.zeros(len(batch["action"]), 1, 4)
 
-    mse = action_mse_by_episode(Policy(), lambda b: b, LeRobotDataset("local/heldout", root=tmp_path / "ds", episodes=held))
+    heldout = LeRobotDataset("local/heldout", root=tmp_path / "ds", episodes=held)
+    mse = action_mse_by_episode(Policy(), lambda b: b, lambda action: action, heldout)
     assert set(seen) == {2.0, 5.0} and not set(seen) & set(map(float, train))
-    assert mse == pytest.approx({2: 4.0, 5: 25.0})
+    std = np.std(np.arange(6))  # every episode's action is its index: in units of the actions' std
+    assert heldout.meta.stats["action"]["std"] == pytest.approx(np.full(4, std))
+    assert mse == pytest.approx({2: 4.0 / std**2, 5: 25.0 / std**2})
 
 
 def test_cli_reads_the_shipped_configs_and_refuses_a_missing_baseline(capsys):
@@ -353,15 +356,16 @@ def test_heldout_mse_replay_equals_the_training_windows_last_step(tmp_path, make
                           "action": rng.normal(size=4).astype(np.float32), "task": "open the drawer"})  # fmt: skip
         ds.save_episode()
     ds.finalize()
-    replayed = action_mse_by_episode(policy, lambda b: b, LeRobotDataset("local/replay", root=tmp_path / "ds"))
+    replayed = action_mse_by_episode(policy, lambda b: b, lambda action: action, LeRobotDataset("local/replay", root=tmp_path / "ds"))
 
     meta = LeRobotDatasetMetadata("local/replay", root=tmp_path / "ds")
     windows = LeRobotDataset("local/replay", root=tmp_path / "ds", delta_timestamps=resolve_delta_timestamps(policy.config, meta))
     errors = {}
+    std = torch.as_tensor(meta.stats["action"]["std"], dtype=torch.float32)
     with torch.no_grad():
         for batch in torch.utils.data.DataLoader(windows, batch_size=4):
             pred = policy.predict_window(batch)[:, -1]
-            for ep, err in zip(batch["episode_index"].tolist(), ((pred - batch["action"][:, -1]) ** 2).mean(-1).tolist()):
+            for ep, err in zip(batch["episode_index"].tolist(), (((pred - batch["action"][:, -1]) / std) ** 2).mean(-1).tolist()):
                 errors.setdefault(ep, []).append(err)
     assert replayed.keys() == {0, 1}
     assert replayed == pytest.approx({ep: sum(v) / len(v) for ep, v in errors.items()}, rel=1e-4)
@@ -696,6 +700,9 @@ def test_the_human_branch_screen_configs_parse_and_their_rows_are_valid_policy_f
         assert config.human_branch in ("none", "ar"), row.name
 
 
+PEER_EXECUTING_PART = ("ACT, chunk 20 executing 5, 256 wide, lr 1e-4", "ACT, chunk 20, 256 wide, lr 1e-4")
+
+
 def test_the_peer_screen_config_parses_and_its_rows_are_valid_configs_of_their_policies():
     """The peer screen (issue 21, deliverable 2): every row's flags parse as its policy's LeRobot
     config (a typo, or a Diffusion horizon its U-Net cannot halve, would surface hours in), on
@@ -719,7 +726,13 @@ def test_the_peer_screen_config_parses_and_its_rows_are_valid_configs_of_their_p
         config = draccus.parse(PreTrainedConfig.get_choice_class(row.policy), args=[f"--{f.removeprefix('--policy.')}" for f in row.flags])
         executable = config.chunk_size if row.policy == "act" else config.horizon - config.n_obs_steps + 1
         assert config.n_action_steps <= executable, row.name
+        if row.policy == "diffusion":  # trained from scratch: GroupNorm and a random crop, as Diffusion Policy's recipe
+            assert config.use_group_norm and config.crop_is_random and max(config.crop_shape) < 128, row.name
+            assert config.drop_n_last_frames == config.horizon - config.n_action_steps - config.n_obs_steps + 1, row.name
     assert policies == {"arvrm", "act", "diffusion"}
+    # peer_choice's n_action_steps comparison: two rows that differ only in what they execute
+    one, other = ({f.split("=")[0]: f for f in r.flags} for r in screen.rows if r.name in PEER_EXECUTING_PART)
+    assert {k for k in one if one[k] != other[k]} == {"--policy.n_action_steps"}
 
 
 def test_the_confirmation_runs_the_chosen_row_on_seeds_and_eval_seeds_no_screen_used(tmp_path):
@@ -900,18 +913,20 @@ def test_a_libero_task_the_expert_never_solved_stops_the_run_before_training(tmp
 
 def test_heldout_mse_of_a_diffusion_policy_reads_its_observation_history(tmp_path):
     """LeRobot's Diffusion Policy reads n_obs_steps frames; a held-out dataset of single frames
-    failed its shape check. Each frame's prediction must see the previous frame too."""
+    failed its shape check. Each frame's item holds the previous frame and the frame (the first
+    padded), from video as the robot data is; the MSE is repeatable (Diffusion samples noise) and
+    in units of the actions' std, although Diffusion normalises actions by their range."""
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
 
-    from lerobot_arvrm.experiment import heldout_action_mse
+    from lerobot_arvrm.experiment import action_mse_by_episode, heldout_action_mse, heldout_dataset
 
-    features = {"observation.image": {"dtype": "image", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
+    features = {"observation.image": {"dtype": "video", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
                 "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
                 "action": {"dtype": "float32", "shape": (4,), "names": None}}  # fmt: skip
     rng = np.random.default_rng(0)
-    ds = LeRobotDataset.create(repo_id="local/diffusion", fps=10, features=features, root=tmp_path / "ds", use_videos=False)
+    ds = LeRobotDataset.create(repo_id="local/diffusion", fps=10, features=features, root=tmp_path / "ds", use_videos=True)
     for ep in range(3):
         for t in range(6):
             ds.add_frame({"observation.image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
@@ -924,32 +939,42 @@ def test_heldout_mse_of_a_diffusion_policy_reads_its_observation_history(tmp_pat
                                 horizon=8, n_action_steps=4, drop_n_last_frames=3, down_dims=(16, 32),
                                 noise_scheduler_type="DDIM", num_inference_steps=2)  # fmt: skip
     torch.manual_seed(0)
-    policy = make_policy(config, ds_meta=meta)
+    policy = make_policy(config, ds_meta=meta).eval()
     preprocessor, postprocessor = make_pre_post_processors(config, dataset_stats=meta.stats)
+
+    held = heldout_dataset(policy, "local/diffusion", tmp_path / "ds", [1, 2])
+    states = torch.stack([held[i]["observation.state"][:, 0] for i in range(len(held))])
+    frame = torch.arange(6).repeat(2)
+    expected = (torch.tensor([10.0, 20.0]).repeat_interleave(6) + torch.stack([(frame - 1).clamp(min=0), frame], 1).T).T
+    assert torch.equal(states, expected)
+    assert [held[i]["observation.state_is_pad"].tolist() for i in range(len(held))] == [[t == 0, False] for t in frame.tolist()]
+    assert held[0]["observation.image"].shape == (2, 3, 64, 64) and held[0]["action"].shape == (4,)
+
     checkpoint = tmp_path / "checkpoint"
     for part in (policy, preprocessor, postprocessor):
         part.save_pretrained(checkpoint)
-    seen = []
-    generate = type(policy.diffusion).generate_actions
+    first = heldout_action_mse(checkpoint, tmp_path / "ds", "local/diffusion", [1, 2])
+    torch.manual_seed(123)  # what the process drew before does not change the MSE
+    assert heldout_action_mse(checkpoint, tmp_path / "ds", "local/diffusion", [1, 2]) == first
+    assert set(first) == {1, 2} and all(np.isfinite(v) for v in first.values())
 
-    def spy(self, batch, noise=None):
-        seen.append(batch["observation.state"][..., 0].clone())
-        return generate(self, batch, noise=noise)
+    class Middle:  # acts 0 in Diffusion's normalised space: the middle of each action's range
+        config = policy.config
 
-    from unittest import mock
+        def predict_action_chunk(self, batch):
+            return torch.zeros(len(batch["action"]), 1, 4)
 
-    with mock.patch.object(type(policy.diffusion), "generate_actions", spy):
-        mse = heldout_action_mse(checkpoint, tmp_path / "ds", "local/diffusion", [1, 2])
-    assert set(mse) == {1, 2} and all(np.isfinite(v) for v in mse.values())
-    states = torch.cat(seen)  # normalised: the previous frame's state is below the frame's own
-    assert states.shape == (12, 2)
-    assert (states[:, 0] <= states[:, 1]).all() and (states[:, 0] < states[:, 1]).sum() == 10  # each episode's first frame is padded
+    stats = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in meta.stats["action"].items()}
+    actions = torch.stack([held[i]["action"] for i in range(len(held))])
+    error = (((stats["min"] + stats["max"]) / 2 - actions) / stats["std"]).pow(2).mean(-1)
+    assert action_mse_by_episode(Middle(), preprocessor, postprocessor, held) == pytest.approx(
+        {1: float(error[:6].mean()), 2: float(error[6:].mean())}, rel=1e-5)
 
 
 def test_a_row_with_steps_of_its_own_trains_them_and_says_so(tmp_path, monkeypatch):
     """A peer at arvrm's wall-clock trains fewer steps than the config's: its lerobot-train gets
     them, its cells record them (the other rows' cells stay as they were), the table names them."""
-    from lerobot_arvrm import experiment, pipeline
+    from lerobot_arvrm import demo, experiment, pipeline
     from lerobot_arvrm.experiment import cell_settings
 
     trained = {}
@@ -960,17 +985,88 @@ def test_a_row_with_steps_of_its_own_trains_them_and_says_so(tmp_path, monkeypat
         train_dir.mkdir(parents=True)
         return train_dir
 
+    def finetune(root, name, robot, human, steps, batch_size, config, flags, **kwargs):
+        trained[name] = (steps, "finetune")
+        (root / name).mkdir(parents=True)
+        return root / name
+
     monkeypatch.setattr(pipeline, "train", train)
-    rows = [Row("no pretraining"), Row("ACT, same minutes", policy="act", steps=150), Row("ACT", policy="act")]
+    monkeypatch.setattr(demo, "finetune", finetune)
+    monkeypatch.setattr(demo, "make_human_dataset", lambda out, variants, workers, tasks: out / "human")
+    monkeypatch.setattr(demo, "pretrain", lambda out, human, steps, batch, config, target, **kwargs: out / "stage1")
+    rows = [Row("no pretraining"), Row("ACT, same minutes", policy="act", steps=150), Row("ACT", policy="act"),
+            Row("no pretraining, 300 steps", ["--policy.human_branch=none"], steps=300),
+            Row("pretraining only, 200 steps", ["--policy.stage1_checkpoint={stage1}", "--policy.human_branch=none"], steps=200)]
     cfg = ExperimentConfig(tasks="a-v3", rows=rows, baseline="no pretraining", demos=2, heldout=1, steps=600,
                            out=tmp_path / "out", results=tmp_path / "res")  # fmt: skip
     for row in rows:
         experiment.train_row(cfg, row, 0)
     assert trained == {"no_pretraining_seed0": (600, []), "ACT,_same_minutes_seed0": (150, ["--policy.type=act"]),
-                       "ACT_seed0": (600, ["--policy.type=act"])}  # fmt: skip
+                       "ACT_seed0": (600, ["--policy.type=act"]), "no_pretraining,_300_steps_seed0": (300, []),
+                       "pretraining_only,_200_steps_seed0": (200, "finetune")}  # fmt: skip
     assert cell_settings(cfg, rows[1])["row_steps"] == 150
     assert "row_steps" not in cell_settings(cfg, rows[2]) and cell_settings(cfg, rows[2])["steps"] == 600
     experiment.run_experiment(cfg, fake_train, fake_eval)
-    assert "(rows with steps of their own: ACT, same minutes: 150)" in (tmp_path / "res" / "table.md").read_text()
+    assert "(rows with steps of their own: ACT, same minutes: 150; no pretraining, 300 steps: 300; pretraining only, 200 steps: 200)" in (tmp_path / "res" / "table.md").read_text()
     with pytest.raises(ExperimentError, match=r"rows \['ACT, same minutes'\]: steps must be 0"):
         dataclasses.replace(cfg, rows=[rows[0], Row("ACT, same minutes", policy="act", steps=-1)]).validate()
+
+
+def test_a_row_whose_policy_cannot_be_built_here_is_refused_before_any_work(tmp_path, monkeypatch):
+    import importlib.util
+
+    cfg = dataclasses.replace(_cfg(tmp_path), rows=[Row("no pretraining"), Row("peer", policy="actt")], baseline="no pretraining")
+    with pytest.raises(ExperimentError, match=r"row 'peer': policy='actt' is not a LeRobot policy type \(.*\bact\b"):
+        cfg.validate()
+    diffusion = dataclasses.replace(cfg, rows=[Row("no pretraining"), Row("peer", policy="diffusion")])
+    diffusion.validate()  # the peers extra is installed here
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "diffusers" else find_spec(name, *a))
+    with pytest.raises(ExperimentError, match=r"needs diffusers, which is not installed: pip install 'lerobot_policy_arvrm\[peers\]'"):
+        diffusion.validate()
+
+
+def test_the_peer_choice_applies_its_rule_to_the_screens_cells(tmp_path, monkeypatch):
+    """benchmarks/peer_choice.py on cells made up for the screen's rows: within 3 successes of the
+    family's best, the lowest held-out MSE wins; executing a quarter of the chunk only with 3 or
+    more successes more; a family without a success says so; the steps at arvrm's wall-clock."""
+    import draccus
+
+    from lerobot_arvrm import experiment
+    from lerobot_arvrm.config_files import config_path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "benchmarks"))
+    import peer_choice
+
+    assert peer_choice.EXECUTING_PART == PEER_EXECUTING_PART
+    args = [f"--config_path={config_path('peer_screen')}", f"--results={tmp_path / 'res'}", f"--out={tmp_path / 'out'}"]
+    cfg = draccus.parse(ExperimentConfig, args=args)
+    # successes per task (4 tasks x 10 episodes), held-out MSE, training minutes
+    made_up = {"no pretraining": (6, 0.12, 10.0), "ACT, chunk 20, 256 wide, lr 1e-5": (5, 0.30, 14.0),
+               "ACT, chunk 20, 256 wide, lr 1e-4": (7, 0.10, 14.0), "ACT, chunk 10, 256 wide, lr 1e-4": (7.5, 0.15, 20.0),
+               "ACT, chunk 50, 256 wide, lr 1e-4": (8, 0.25, 14.0), "ACT, chunk 20, 512 wide, lr 1e-4": (7.25, 0.18, 27.0),
+               "ACT, chunk 20 executing 5, 256 wide, lr 1e-4": (7.75, 0.10, 14.0)}  # fmt: skip
+
+    def train(cfg, row, seed):
+        minutes = made_up.get(row.name, (0, 0.5 + 0.1 * len(row.flags), 25.0))[2]
+        return Trained(Path("/nowhere"), f"{row.name}/{seed}", minutes)
+
+    def evaluate(cfg, row, seed, task, trained, condition):
+        per_task, mse, _ = made_up.get(row.name, (0, 0.5 + 0.1 * len(row.flags), 0))
+        k = int(per_task) + (task == cfg.task_list()[0] and per_task % 1 > 0) * round(4 * (per_task % 1))
+        return {"successes": [i < k for i in range(cfg.eval_episodes)], "heldout_mse": [mse, mse]}
+
+    experiment.run_experiment(cfg, train, evaluate)
+    peer_choice.main(args)
+    chosen = (tmp_path / "res" / "CHOSEN.md").read_text()
+    # ACT: best 32 (chunk 50); candidates >= 29: chunk 50 (0.25), chunk 10 (30, 0.15), 512 wide (29, 0.18);
+    # the lowest MSE of all (chunk 20 at 1e-4, 0.10) is 4 successes below the best
+    assert "**Chosen: ACT, chunk 10, 256 wide, lr 1e-4**" in chosen
+    assert "| ACT, chunk 20, 256 wide, lr 1e-4 | 28/40 | 0.1000 | 14.0 | no |" in chosen
+    assert "| ACT, chunk 20, 512 wide, lr 1e-4 | 29/40 | 0.1800 | 27.0 | yes |" in chosen
+    assert "Executing 5 of 20: 31 successes, all 20: 28; so the table's ACT executes 3 of its 10 actions" in chosen
+    assert "At no pretraining's wall-clock (10.0 min for 800 steps, against 20.0): 400 steps." in chosen
+    # Diffusion: no success anywhere; the lowest MSE (fewest flags here) is kept, with the note
+    assert "**Chosen: Diffusion, horizon 16, U-Net 64-128-256, lr 1e-4**" in chosen
+    assert "No Diffusion row succeeded on any episode" in chosen
+    assert "2400 steps |" not in chosen  # a row with steps of its own is not a candidate

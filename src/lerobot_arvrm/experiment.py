@@ -194,6 +194,22 @@ class ExperimentConfig:
         """Eval episodes of a cell under ``condition``."""
         return self.condition_episodes if condition != "train" and self.condition_episodes else self.eval_episodes
 
+    def _check_row_policies(self) -> None:
+        """A row's policy is a LeRobot policy type that can be built here: caught before data
+        collection, not when its lerobot-train starts."""
+        import importlib.util
+
+        from lerobot.configs.policies import PreTrainedConfig
+
+        known = set(PreTrainedConfig.get_known_choices())
+        for row in self.rows:
+            if row.policy not in known:
+                raise ExperimentError(f"row {row.name!r}: policy={row.policy!r} is not a LeRobot policy type ({', '.join(sorted(known))})")
+            if row.policy in PEER_EXTRAS and importlib.util.find_spec(PEER_EXTRAS[row.policy][0]) is None:
+                package, extra = PEER_EXTRAS[row.policy]
+                raise ExperimentError(f"row {row.name!r}: LeRobot's {row.policy} policy needs {package}, which is not installed: "
+                                      f"pip install 'lerobot_policy_arvrm[{extra}]'")  # fmt: skip
+
     def validate(self) -> None:
         """Refuse a config whose rows cannot make a table: named errors, before any work."""
         names = [r.name for r in self.rows]
@@ -216,6 +232,7 @@ class ExperimentConfig:
                     "budget, seed, output, human data), and its cells would say otherwise: set them in the config "
                     "(--steps, --batch_size, --demos, ...) instead"
                 )
+        self._check_row_policies()
         if negative := [r.name for r in self.rows if r.steps < 0]:
             raise ExperimentError(f"rows {negative}: steps must be 0 (the config's steps={self.steps}) or more")
         if self.baseline not in names:
@@ -271,6 +288,10 @@ class ExperimentConfig:
                 "training never saw"
             )
 
+
+#: LeRobot policy types a row may train that need a package beyond this project's own
+#: dependencies: {type: (the package, the extra of this project that installs it)}.
+PEER_EXTRAS = {"diffusion": ("diffusers", "peers")}
 
 #: The benchmarks of ``ExperimentConfig.benchmark``, as the table's title names them.
 BENCHMARKS = {"metaworld": "Meta-World", "libero": "LIBERO"}
@@ -678,29 +699,32 @@ def heldout_action_mse(checkpoint: Path, root: Path, repo_id: str, episodes: lis
 
     policy_cfg = PreTrainedConfig.from_pretrained(checkpoint)
     policy = get_policy_class(policy_cfg.type).from_pretrained(checkpoint).eval()
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
-    return action_mse_by_episode(policy, pre, heldout_dataset(policy, repo_id, root, episodes))
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    return action_mse_by_episode(policy, pre, post, heldout_dataset(policy, repo_id, root, episodes))
 
 
 def heldout_dataset(policy, repo_id: str, root: Path, episodes: list[int]):
     """The held-out ``episodes``, one item per frame, each with the observation history the policy
-    reads (its ``observation_delta_indices``: Diffusion Policy's ``n_obs_steps`` frames, LeRobot
-    padding before an episode's start as in training) and the frame's own action. ARVRM replays
-    episodes through ``select_action`` instead (``action_mse_by_episode``), so it loads single frames."""
+    reads in training (LeRobot's ``resolve_delta_timestamps`` of its config: Diffusion Policy's
+    ``n_obs_steps`` frames, padded before an episode's start) and the frame's own action (not the
+    chunk training reads). ARVRM replays episodes through ``select_action`` instead
+    (``action_mse_by_episode``), so it loads single frames."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    deltas = None if hasattr(policy, "predict_window") else policy.config.observation_delta_indices
-    if deltas is None:
+    if hasattr(policy, "predict_window"):
         return LeRobotDataset(repo_id, root=root, episodes=episodes)
-    meta = LeRobotDatasetMetadata(repo_id, root=root)
-    history = [i / meta.fps for i in deltas]
-    return LeRobotDataset(repo_id, root=root, episodes=episodes,
-                          delta_timestamps={key: history for key in meta.features if key.startswith("observation.")})  # fmt: skip
+    deltas = resolve_delta_timestamps(policy.config, LeRobotDatasetMetadata(repo_id, root=root)) or {}
+    history = {key: value for key, value in deltas.items() if key.startswith("observation.")}
+    return LeRobotDataset(repo_id, root=root, episodes=episodes, delta_timestamps=history or None)
 
 
-def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -> dict[int, float]:
+def action_mse_by_episode(policy, preprocessor, postprocessor, dataset, batch_size: int = 32) -> dict[int, float]:
     """Mean squared error of the policy's action for each frame of ``dataset`` (one frame per
-    item, in episode order), per episode.
+    item, in episode order), per episode, in units of the dataset's action standard deviation
+    (``meta.stats``): the policy's action is unnormalised by its ``postprocessor`` and compared with
+    the recorded one. That is the space of MEAN_STD normalisation (ARVRM's and ACT's), and it puts
+    a policy that normalises otherwise (Diffusion Policy's MIN_MAX) on the same scale.
 
     ARVRM replays each episode through ``select_action`` from ``reset()``: each frame is decoded
     and encoded once, and its action comes from the history window a rollout would have. With
@@ -709,14 +733,18 @@ def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -
     frame ``history_length`` times); with "ar"/"mean" it is the action those heads act with. Other LeRobot
     policies act from the dataset's item (the frame, with the observation history they read:
     ``heldout_dataset``): their chunk's first action (``predict_action_chunk``), the frame's own.
+    A sampling policy (Diffusion's noise) draws from a generator seeded here, so a cell's MSE is
+    the same in every run and does not depend on what the process ran before.
     """
     import torch
 
     replay = hasattr(policy, "predict_window")
+    std = torch.as_tensor(dataset.meta.stats["action"]["std"], dtype=torch.float32)
     sums: dict[int, list[float]] = {}
     loader = torch.utils.data.DataLoader(dataset, batch_size=1 if replay else batch_size, shuffle=False)
     episode = None
-    with torch.no_grad():
+    with torch.no_grad(), torch.random.fork_rng():
+        torch.manual_seed(0)
         for raw in loader:
             batch = preprocessor(raw)
             if replay:
@@ -726,7 +754,7 @@ def action_mse_by_episode(policy, preprocessor, dataset, batch_size: int = 32) -
                 pred = policy.select_action(batch)
             else:
                 pred = policy.predict_action_chunk(batch)[:, 0]
-            errors = ((pred - batch["action"]) ** 2).mean(-1)
+            errors = (((postprocessor(pred) - raw["action"]) / std) ** 2).mean(-1)
             for ep, err in zip(raw["episode_index"].tolist(), errors.tolist(), strict=True):
                 sums.setdefault(int(ep), []).append(err)
     return {ep: sum(v) / len(v) for ep, v in sums.items()}

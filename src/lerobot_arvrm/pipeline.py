@@ -100,8 +100,9 @@ class TrainingMismatchError(RuntimeError):
     """A training directory that holds a training of another recipe, or of an unknown one."""
 
 
-# Packages whose code shapes a checkpoint besides this one (whose own code is hashed: code_digest).
-TRAINING_PACKAGES = ("lerobot", "torch", "torchvision", "transformers", "numpy", "safetensors")
+# Packages whose code shapes a checkpoint besides this one (whose own code is hashed: code_digest);
+# diffusers: Diffusion Policy's noise and learning-rate schedulers (the peers extra; "?" without it).
+TRAINING_PACKAGES = ("lerobot", "torch", "torchvision", "transformers", "numpy", "safetensors", "diffusers")
 RECIPE_FORMAT = 1
 
 
