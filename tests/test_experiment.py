@@ -915,7 +915,8 @@ def test_heldout_mse_of_a_diffusion_policy_reads_its_observation_history(tmp_pat
     """LeRobot's Diffusion Policy reads n_obs_steps frames; a held-out dataset of single frames
     failed its shape check. Each frame's item holds the previous frame and the frame (the first
     padded), from video as the robot data is; the MSE is repeatable (Diffusion samples noise) and
-    in units of the actions' std, although Diffusion normalises actions by their range."""
+    in units of the actions' std, although Diffusion normalises actions by their range; a constant
+    action dimension (a Meta-World gripper command) is left out, where it gave NaN."""
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
@@ -931,7 +932,7 @@ def test_heldout_mse_of_a_diffusion_policy_reads_its_observation_history(tmp_pat
         for t in range(6):
             ds.add_frame({"observation.image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
                           "observation.state": np.full(4, 10 * ep + t, np.float32),
-                          "action": rng.normal(size=4).astype(np.float32), "task": "task a"})  # fmt: skip
+                          "action": np.append(rng.normal(size=3), 1.0).astype(np.float32), "task": "task a"})  # fmt: skip
         ds.save_episode()
     ds.finalize()
     meta = LeRobotDatasetMetadata("local/diffusion", root=tmp_path / "ds")
@@ -966,7 +967,8 @@ def test_heldout_mse_of_a_diffusion_policy_reads_its_observation_history(tmp_pat
 
     stats = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in meta.stats["action"].items()}
     actions = torch.stack([held[i]["action"] for i in range(len(held))])
-    error = (((stats["min"] + stats["max"]) / 2 - actions) / stats["std"]).pow(2).mean(-1)
+    assert stats["std"][3] == 0
+    error = (((stats["min"] + stats["max"]) / 2 - actions)[:, :3] / stats["std"][:3]).pow(2).mean(-1)
     assert action_mse_by_episode(Middle(), preprocessor, postprocessor, held) == pytest.approx(
         {1: float(error[:6].mean()), 2: float(error[6:].mean())}, rel=1e-5)
 
@@ -1070,3 +1072,13 @@ def test_the_peer_choice_applies_its_rule_to_the_screens_cells(tmp_path, monkeyp
     assert "**Chosen: Diffusion, horizon 16, U-Net 64-128-256, lr 1e-4**" in chosen
     assert "No Diffusion row succeeded on any episode" in chosen
     assert "2400 steps |" not in chosen  # a row with steps of its own is not a candidate
+
+
+def test_a_nan_heldout_mse_is_a_named_error_and_no_cell(tmp_path):
+    def eval_nan(cfg, row, seed, task, trained, condition):
+        return {"successes": [True] * cfg.eval_episodes, "heldout_mse": [0.1, float("nan")]}
+
+    cfg = _cfg(tmp_path)
+    with pytest.raises(ExperimentError, match=r"cell no pretraining/seed0/a-v3: held-out action MSE \[0.1, nan\] is not finite"):
+        run_cells(cfg, fake_train, eval_nan)
+    assert not list((tmp_path / "res").rglob("*.json"))

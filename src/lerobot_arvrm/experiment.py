@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import statistics
@@ -556,6 +557,10 @@ def run_cells(cfg: ExperimentConfig, train_fn: TrainFn, eval_fn: EvalFn) -> list
                 if len(result["successes"]) != cfg.episodes(condition):
                     raise ExperimentError(f"cell {row.name}/seed{seed}/{task} under {condition}: {len(result['successes'])} "
                                           f"episodes, expected {cfg.episodes(condition)}")  # fmt: skip
+                if not all(math.isfinite(m) for m in result.get("heldout_mse", [])):
+                    raise ExperimentError(f"cell {row.name}/seed{seed}/{task}: held-out action MSE {result['heldout_mse']} is not "
+                                          f"finite; nothing was written. The checkpoint {trained.path} or the robot data's "
+                                          "meta/stats.json gives it: check them, then run again")  # fmt: skip
                 minutes = {"training": trained.training_minutes, "evaluation": (time.monotonic() - started) / 60}
                 cell = {"row": row.name, "seed": seed, "task": task, "condition": condition, "settings": cell_settings(cfg, row),
                         "made_by": made_by(), "made_on": made_on(cfg.device), "checkpoint": trained.digest, "heldout_episodes": [],
@@ -724,7 +729,9 @@ def action_mse_by_episode(policy, preprocessor, postprocessor, dataset, batch_si
     item, in episode order), per episode, in units of the dataset's action standard deviation
     (``meta.stats``): the policy's action is unnormalised by its ``postprocessor`` and compared with
     the recorded one. That is the space of MEAN_STD normalisation (ARVRM's and ACT's), and it puts
-    a policy that normalises otherwise (Diffusion Policy's MIN_MAX) on the same scale.
+    a policy that normalises otherwise (Diffusion Policy's MIN_MAX) on the same scale. An action
+    dimension the dataset never varies (std 0: a Meta-World task whose gripper command is constant)
+    has no such unit and is left out of the mean; MEAN_STD unnormalises it to its constant anyway.
 
     ARVRM replays each episode through ``select_action`` from ``reset()``: each frame is decoded
     and encoded once, and its action comes from the history window a rollout would have. With
@@ -740,6 +747,9 @@ def action_mse_by_episode(policy, preprocessor, postprocessor, dataset, batch_si
 
     replay = hasattr(policy, "predict_window")
     std = torch.as_tensor(dataset.meta.stats["action"]["std"], dtype=torch.float32)
+    varying = std > 0
+    if not varying.any():
+        raise ExperimentError(f"{dataset.root}: every action dimension is constant (meta/stats.json std 0): no action error to score")
     sums: dict[int, list[float]] = {}
     loader = torch.utils.data.DataLoader(dataset, batch_size=1 if replay else batch_size, shuffle=False)
     episode = None
@@ -754,7 +764,7 @@ def action_mse_by_episode(policy, preprocessor, postprocessor, dataset, batch_si
                 pred = policy.select_action(batch)
             else:
                 pred = policy.predict_action_chunk(batch)[:, 0]
-            errors = (((postprocessor(pred) - raw["action"]) / std) ** 2).mean(-1)
+            errors = (((postprocessor(pred) - raw["action"])[:, varying] / std[varying]) ** 2).mean(-1)
             for ep, err in zip(raw["episode_index"].tolist(), errors.tolist(), strict=True):
                 sums.setdefault(int(ep), []).append(err)
     return {ep: sum(v) / len(v) for ep, v in sums.items()}
