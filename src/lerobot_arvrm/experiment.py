@@ -34,8 +34,8 @@ Nothing is reused unless it is what this run would make:
 Data: ``arvrm-collect-metaworld`` collects ``demos + heldout`` expert episodes per task; the first
 ``demos`` episodes of each task (collection order) are the training split
 (``--dataset.episodes``), the last ``heldout`` are never trained on and give the offline metric:
-the action MSE (normalised action space) of the trained policy on every frame of the held-out
-episodes. The human data and stage-1 checkpoint are the demo's (``lerobot_arvrm.demo``).
+the action MSE of the trained policy on every frame of the held-out episodes, in units of the
+actions' standard deviation (``action_mse_by_episode``). The human data and stage-1 checkpoint are the demo's (``lerobot_arvrm.demo``).
 
 Outputs (beside the cells): ``table.md`` / ``table.json`` (per row: mean success with a 95%
 bootstrap interval, per cell Wilson intervals, the paired difference to ``baseline`` with its
@@ -90,7 +90,7 @@ class Row:
     """Training steps of this row (stage 2 for the AR-VRM rows); 0: the config's ``steps``. A peer
     compared at arvrm's wall-clock, or measured at several budgets, trains its own."""
 
-    def training_steps(self, cfg: "ExperimentConfig") -> int:
+    def training_steps(self, cfg: ExperimentConfig) -> int:
         return self.steps or cfg.steps
 
 
@@ -698,7 +698,8 @@ def train_row(cfg: ExperimentConfig, row: Row, seed: int) -> Trained:
 
 
 def heldout_action_mse(checkpoint: Path, root: Path, repo_id: str, episodes: list[int]) -> dict[int, float]:
-    """{episode: mean action MSE over its frames}, normalised actions, for the held-out ``episodes``."""
+    """{episode: mean action MSE over its frames}, in units of the actions' std (``action_mse_by_episode``),
+    for the held-out ``episodes``."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
