@@ -47,7 +47,6 @@ import torch  # noqa: E402
 from provenance import cpu_name  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
-ARVRM_CONFIG = Path(__file__).parents[1] / "src" / "lerobot_arvrm" / "configs" / "policy" / "arvrm_small_cpu.json"
 
 DEFAULT_VARIANTS = [
     "arvrm small CPU (reference)=arvrm:",
@@ -85,10 +84,10 @@ def parse_variant(spec: str) -> tuple[str, str, dict]:
 def build(policy_type: str, fields: dict, meta):
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
 
-    import lerobot_arvrm  # noqa: F401  # registers the arvrm policy type
+    from lerobot_arvrm.pipeline import SMALL_CPU_CONFIG  # importing the package registers the arvrm policy type
 
     if policy_type == "arvrm":
-        base = json.loads(ARVRM_CONFIG.read_text())["policy"]
+        base = json.loads(SMALL_CPU_CONFIG.read_text())["policy"]
         base.pop("type")
         fields = {**base, "human_branch": "none", **fields}
     else:
@@ -101,11 +100,10 @@ def build(policy_type: str, fields: dict, meta):
     return policy, preprocessor
 
 
-def batches_for(policy, preprocessor, args) -> list[dict]:
+def batches_for(policy, preprocessor, meta, args) -> list[dict]:
     from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    meta = LeRobotDatasetMetadata(args.robot_repo_id, root=args.robot_root)
     dataset = LeRobotDataset(args.robot_repo_id, root=args.robot_root,
                              delta_timestamps=resolve_delta_timestamps(policy.config, meta))  # fmt: skip
     loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=True,
@@ -136,7 +134,7 @@ class Variant:
         self.policy, preprocessor = build(self.policy_type, self.fields, meta)
         self.policy.train()
         self.optimizer = self.policy.config.get_optimizer_preset().build(self.policy.get_optim_params())
-        self.batches = batches_for(self.policy, preprocessor, args)
+        self.batches = batches_for(self.policy, preprocessor, meta, args)
         self.observation = observation_for(self.policy, preprocessor, args)
         self.step_seconds: list[float] = []
         self.act_seconds: list[float] = []

@@ -333,9 +333,7 @@ def backend_rows(args, cfg, store, human_episode, robot_lang, robot_cls, robot_e
     reference = index("exact")
     reference._texts = ExactTexts(reference.text_embeddings, reference.text_unit_offsets.diff() > 0, scan="fp32")
     candidates = [("exact, fp32 scan (reference)", reference)]
-    machine = index("exact")
-    machine._texts = ExactTexts(machine.text_embeddings, machine.text_unit_offsets.diff() > 0, scan=default_scan())
-    candidates.append((f"exact, {default_scan()} scan (this machine's)", machine))
+    candidates.append((f"exact, {default_scan()} scan (this machine's)", index("exact")))  # ExactTexts' default scan
     for nprobe in args.nprobes:
         approx = index("faiss", nprobe=nprobe, nlist=args.nlist)
         candidates.append((f"faiss IVF-Flat, nlist {approx._texts.nlist}, nprobe {nprobe}", approx))

@@ -700,10 +700,7 @@ def test_the_human_branch_screen_configs_parse_and_their_rows_are_valid_policy_f
         assert config.human_branch in ("none", "ar"), row.name
 
 
-PEER_EXECUTING_PART = ("ACT, chunk 20 executing 5, 256 wide, lr 1e-4", "ACT, chunk 20, 256 wide, lr 1e-4")
-
-
-def test_the_peer_screen_config_parses_and_its_rows_are_valid_configs_of_their_policies():
+def test_the_peer_screen_config_parses_and_its_rows_are_valid_configs_of_their_policies(monkeypatch):
     """The peer screen (issue 21, deliverable 2): every row's flags parse as its policy's LeRobot
     config (a typo, or a Diffusion horizon its U-Net cannot halve, would surface hours in), on
     seeds and eval seeds that no table uses."""
@@ -731,7 +728,10 @@ def test_the_peer_screen_config_parses_and_its_rows_are_valid_configs_of_their_p
             assert config.drop_n_last_frames == config.horizon - config.n_action_steps - config.n_obs_steps + 1, row.name
     assert policies == {"arvrm", "act", "diffusion"}
     # peer_choice's n_action_steps comparison: two rows that differ only in what they execute
-    one, other = ({f.split("=")[0]: f for f in r.flags} for r in screen.rows if r.name in PEER_EXECUTING_PART)
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "benchmarks"))
+    from peer_choice import EXECUTING_PART
+
+    one, other = ({f.split("=")[0]: f for f in r.flags} for r in screen.rows if r.name in EXECUTING_PART)
     assert {k for k in one if one[k] != other[k]} == {"--policy.n_action_steps"}
 
 
@@ -1040,7 +1040,6 @@ def test_the_peer_choice_applies_its_rule_to_the_screens_cells(tmp_path, monkeyp
     monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "benchmarks"))
     import peer_choice
 
-    assert peer_choice.EXECUTING_PART == PEER_EXECUTING_PART
     args = [f"--config_path={config_path('peer_screen')}", f"--results={tmp_path / 'res'}", f"--out={tmp_path / 'out'}"]
     cfg = draccus.parse(ExperimentConfig, args=args)
     # successes per task (4 tasks x 10 episodes), held-out MSE, training minutes
