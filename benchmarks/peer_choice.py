@@ -9,8 +9,9 @@ and writes ``CHOSEN.md`` beside them, by the rule written before any cell of the
 3. ACT's ``n_action_steps``: the row executing a quarter of chunk 20 (``EXECUTING_PART``) against
    its twin executing all 20 (same training settings). With ``SUCCESS_BAND`` or more successes
    more, the table's ACT executes ceil(chunk / 4) actions of its chosen chunk; otherwise all.
-4. Steps at arvrm's wall-clock: round(steps x T_arvrm / T_peer) to the nearest 10, T being the
-   training minutes the screen's cells record for the reference row and the chosen row.
+4. Steps at arvrm's wall-clock: those ``benchmarks/bench_peer_wallclock.py`` measures for the
+   chosen row against the reference row, all trained in turns in one run (the screen's cells were
+   trained at different loads, so their minutes do not give the ratio); ``CHOSEN.md`` gives the command.
 5. A family with no success in any of its rows keeps its lowest-MSE row, and ``CHOSEN.md`` says so.
 
     .venv/bin/python benchmarks/peer_choice.py --config_path=src/lerobot_arvrm/configs/experiment/peer_screen.json
@@ -52,7 +53,7 @@ def measured(cfg: ExperimentConfig, seeds: list[int]) -> dict[str, dict]:
 def choose(cfg: ExperimentConfig, results: dict[str, dict]) -> list[str]:
     lines = [f"# The peer screen's choice\n\nBy `benchmarks/peer_choice.py` (its docstring is the rule), from the cells of "
              f"{cfg.results}.\n"]  # fmt: skip
-    reference = results[cfg.baseline]
+    chosen_rows = []
     for policy, family in FAMILIES.items():
         rows = [r for r in cfg.rows if r.policy == policy and not r.steps and r.name != EXECUTING_PART[0]]
         if not rows:
@@ -60,7 +61,7 @@ def choose(cfg: ExperimentConfig, results: dict[str, dict]) -> list[str]:
         best = max(results[r.name]["successes"] for r in rows)
         candidates = [r for r in rows if results[r.name]["successes"] >= best - SUCCESS_BAND]
         chosen = min(candidates, key=lambda r: results[r.name]["mse"])  # min keeps the first of equals
-        lines += [f"## {family}", "", "| row | successes | held-out MSE | training, min | candidate |", "|---|---:|---:|---:|---|"]
+        lines += [f"## {family}", "", "| row | successes | held-out MSE | training, min (as the cell records) | candidate |", "|---|---:|---:|---:|---|"]
         lines += [f"| {r.name} | {results[r.name]['successes']}/{results[r.name]['episodes']} | {results[r.name]['mse']:.4f} | "
                   f"{results[r.name]['training_minutes']:.1f} | {'yes' if r in candidates else 'no'} |" for r in rows]  # fmt: skip
         lines += ["", f"**Chosen: {chosen.name}** (flags `{' '.join(chosen.flags)}`)."]
@@ -75,10 +76,11 @@ def choose(cfg: ExperimentConfig, results: dict[str, dict]) -> list[str]:
                          f"executes {executes} of its {chunk} actions per chunk.")  # fmt: skip
             if part["checkpoints"] != whole["checkpoints"]:
                 lines.append("The two were trained into different weights, so that comparison also holds training noise.")
-        t_peer = results[chosen.name]["training_minutes"]
-        same_minutes = int(round(cfg.steps * reference["training_minutes"] / t_peer, -1))
-        lines += [f"At {cfg.baseline}'s wall-clock ({reference['training_minutes']:.1f} min for {cfg.steps} steps, against "
-                  f"{t_peer:.1f}): {same_minutes} steps.", ""]  # fmt: skip
+        chosen_rows.append(chosen.name)
+        lines.append("")
+    rows = " ".join(f'"{name}"' for name in [cfg.baseline, *chosen_rows])
+    lines += [f"At {cfg.baseline}'s wall-clock: the steps `benchmarks/bench_peer_wallclock.py --config_path=<this config> "
+              f"--rows {rows}` measures (rule 4).", ""]  # fmt: skip
     return lines
 
 

@@ -1031,7 +1031,7 @@ def test_a_row_whose_policy_cannot_be_built_here_is_refused_before_any_work(tmp_
 def test_the_peer_choice_applies_its_rule_to_the_screens_cells(tmp_path, monkeypatch):
     """benchmarks/peer_choice.py on cells made up for the screen's rows: within 3 successes of the
     family's best, the lowest held-out MSE wins; executing a quarter of the chunk only with 3 or
-    more successes more; a family without a success says so; the steps at arvrm's wall-clock."""
+    more successes more; a family without a success says so; the wall-clock measurement of the chosen rows."""
     import draccus
 
     from lerobot_arvrm import experiment
@@ -1066,11 +1066,42 @@ def test_the_peer_choice_applies_its_rule_to_the_screens_cells(tmp_path, monkeyp
     assert "| ACT, chunk 20, 256 wide, lr 1e-4 | 28/40 | 0.1000 | 14.0 | no |" in chosen
     assert "| ACT, chunk 20, 512 wide, lr 1e-4 | 29/40 | 0.1800 | 27.0 | yes |" in chosen
     assert "Executing 5 of 20: 31 successes, all 20: 28; so the table's ACT executes 3 of its 10 actions" in chosen
-    assert "At no pretraining's wall-clock (10.0 min for 800 steps, against 20.0): 400 steps." in chosen
+    assert ('At no pretraining\'s wall-clock: the steps `benchmarks/bench_peer_wallclock.py --config_path=<this config> --rows '
+            '"no pretraining" "ACT, chunk 10, 256 wide, lr 1e-4" "Diffusion, horizon 16, U-Net 64-128-256, lr 1e-4"`') in chosen
     # Diffusion: no success anywhere; the lowest MSE (fewest flags here) is kept, with the note
     assert "**Chosen: Diffusion, horizon 16, U-Net 64-128-256, lr 1e-4**" in chosen
     assert "No Diffusion row succeeded on any episode" in chosen
     assert "2400 steps |" not in chosen  # a row with steps of its own is not a candidate
+
+
+def test_the_wallclock_benchmark_recovers_planted_startup_and_step_costs(tmp_path, monkeypatch):
+    """benchmarks/bench_peer_wallclock.py on trainings whose minutes follow a planted start-up plus
+    cost per step (with a slower first round, as a loaded machine gives): the medians' line
+    recovers both, and a peer gets the steps that take the reference's 800-step minutes."""
+    from lerobot_arvrm.config_files import config_path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "benchmarks"))
+    import bench_peer_wallclock
+
+    planted = {"no pretraining": (1.0, 0.01), "ACT, chunk 20, 256 wide, lr 1e-4": (0.5, 0.015)}  # minutes: a, per step
+    calls = []
+
+    def timed_train(cfg, row, seed):
+        (cfg.out / "train").mkdir(parents=True, exist_ok=True)
+        startup, per_step = planted[row.name]
+        slower = 1.5 if len(calls) < 2 * len(planted) else 1.0  # the first round of both budgets; medians of three drop it
+        calls.append((row.name, row.steps, seed))
+        return Trained(Path("/nowhere"), "w", slower * (startup + per_step * row.steps))
+
+    monkeypatch.setattr(bench_peer_wallclock, "train_row", timed_train)
+    bench_peer_wallclock.main([f"--config_path={config_path('peer_screen')}", "--rows", *planted, "--repeats=3",
+                               f"--results={tmp_path}"])  # fmt: skip
+    assert calls[:4] == [(name, n, 300) for n in (100, 300) for name in planted]  # rows in turn, budgets in turn
+    reference, act = json.loads((tmp_path / "peer_wallclock.json").read_text())["rows"]
+    assert reference["startup_minutes"] == pytest.approx(1.0) and reference["seconds_per_step"] == pytest.approx(0.6)
+    assert act["startup_minutes"] == pytest.approx(0.5) and act["seconds_per_step"] == pytest.approx(0.9)
+    assert act["steps_at_reference_wallclock"] == 570  # (1 + 8 - 0.5) / 0.015 = 566.7
+    assert "| 570 |" in (tmp_path / "peer_wallclock.md").read_text()
 
 
 def test_a_nan_heldout_mse_is_a_named_error_and_no_cell(tmp_path):
