@@ -27,6 +27,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
 import shutil
 import statistics
 import sys
@@ -102,7 +103,7 @@ def main(argv: list[str] | None = None) -> None:
     reference = rows[0]
     for r in rows[1:]:
         r["steps_at_reference_wallclock"] = steps_at(reference["minutes_at_steps"], r["startup_minutes"], r["seconds_per_step"] / 60)
-    meta = {"command": " ".join(["python", "benchmarks/bench_peer_wallclock.py", *(argv if argv is not None else sys.argv[1:])]),
+    meta = {"command": shlex.join(["python", "benchmarks/bench_peer_wallclock.py", *(argv if argv is not None else sys.argv[1:])]),
             "cpu": cpu_name(), "budgets": args.budgets, "repeats": args.repeats, "seed": args.seed, "steps": steps,
             "load_average_1min": {"min": min(loads), "max": max(loads)}}  # fmt: skip
     args.results.mkdir(parents=True, exist_ok=True)
