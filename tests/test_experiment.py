@@ -756,6 +756,43 @@ def test_the_confirmation_runs_the_chosen_row_on_seeds_and_eval_seeds_no_screen_
     assert confirm.eval_task_list() == confirm.task_list() == changes.task_list() and confirm.eval_episodes >= 25
 
 
+def test_the_thesis_table_runs_the_issues_rows_and_columns_on_seeds_no_other_table_used():
+    """The table of issue 21 (deliverable 5): the four arvrm rows (the AR row with the
+    confirmation's flags), each peer the screen chose (CHOSEN.md) at 800 steps and at the steps
+    bench_peer_wallclock measured, under all three conditions, at 5 seeds (3 for the unseen
+    columns), on training and eval seeds that no other experiment config uses."""
+    import draccus
+
+    from lerobot_arvrm.config_files import config_path
+
+    results = Path(__file__).parents[1] / "benchmarks/results"
+    parse = lambda path: draccus.parse(ExperimentConfig, args=[f"--config_path={path}"])  # noqa: E731
+    table = parse(config_path("thesis_table"))
+    table.validate()
+    others = [parse(p) for p in sorted(config_path("thesis_table").parent.glob("*.json")) if p.stem != "thesis_table"]
+    confirm, screen = (next(c for c in others if c.results.name == name) for name in ("confirm_human_branch", "peer_screen"))
+    by_name = {row.name: row for row in table.rows}
+    assert by_name["beta 0.1, map warm-up"].flags == next(r.flags for r in confirm.rows if r.name == "beta 0.1, map warm-up")
+    assert by_name["pretraining only"].flags == ["--policy.stage1_checkpoint={stage1}", "--policy.human_branch=none"]
+    assert by_name["video pretraining (GR-1-style)"].flags == ["--policy.stage1_checkpoint={stage1_frames}", "--policy.human_branch=none"]
+    chosen = (results / "peer_screen" / "CHOSEN.md").read_text()
+    wallclock = {r["row"]: r for r in json.loads((results / "peer_wallclock.json").read_text())["rows"]}
+    peers = [r for r in screen.rows if f"**Chosen: {r.name}**" in chosen]
+    assert {r.policy for r in peers} == {"act", "diffusion"}
+    for peer in peers:
+        steps = wallclock[peer.name]["steps_at_reference_wallclock"]
+        at_steps, at_clock = by_name[peer.name], by_name[f"{peer.name}, {steps} steps (same wall-clock)"]
+        assert at_steps.policy == at_clock.policy == peer.policy and at_steps.flags == at_clock.flags == peer.flags
+        assert not at_steps.steps and at_clock.steps == steps
+    assert len(table.rows) == 4 + 2 * len(peers)
+    assert table.eval_conditions == ["train", "unseen_language", "unseen_scene"] and table.condition_episodes == 0
+    assert len(table.seeds) >= 5 and len(table.condition_seeds) >= 3 and table.eval_episodes >= 25
+    assert (table.baseline, table.compare_to) == ("no pretraining", ["video pretraining (GR-1-style)"])
+    assert not set(table.seeds) & {s for c in others for s in c.seeds}
+    assert table.eval_seed >= max(c.eval_seed + c.eval_episodes for c in others)
+    assert (table.tasks, table.steps, table.batch_size, table.demos) == (screen.tasks, screen.steps, screen.batch_size, screen.demos)
+
+
 def test_a_later_setting_is_recorded_where_set_so_older_cells_stay_valid(tmp_path):
     """benchmark, human_tasks, device and async_envs came after cells were committed: at their
     first values a cell does not record them (a committed table stays this config's), set
