@@ -83,16 +83,18 @@ def main(argv: list[str] | None = None) -> None:
 
     minutes: dict[str, dict[int, list[float]]] = {name: {n: [] for n in args.budgets} for name in args.rows}
     loads = []
-    for repeat in range(args.repeats):
-        for budget in args.budgets:
-            for name in args.rows:
-                row = dataclasses.replace(by_name[name], steps=budget)
-                trained = train_row(cfg, row, args.seed)
-                minutes[name][budget].append(trained.training_minutes)
-                loads.append(os.getloadavg()[0])
-                print(f"[{repeat + 1}/{args.repeats}] {name} at {budget} steps: {trained.training_minutes:.2f} min", flush=True)
-                shutil.rmtree(scratch / "train")  # the next repeat trains again, not reuses
-    shutil.rmtree(scratch)
+    try:
+        for repeat in range(args.repeats):
+            for budget in args.budgets:
+                for name in args.rows:
+                    row = dataclasses.replace(by_name[name], steps=budget)
+                    trained = train_row(cfg, row, args.seed)
+                    minutes[name][budget].append(trained.training_minutes)
+                    loads.append(os.getloadavg()[0])
+                    print(f"[{repeat + 1}/{args.repeats}] {name} at {budget} steps: {trained.training_minutes:.2f} min", flush=True)
+                    shutil.rmtree(scratch / "train")  # the next repeat trains again, not reuses
+    finally:
+        shutil.rmtree(scratch)  # gigabytes of copied data and checkpoints, also after a failed training
 
     rows = []
     for name in args.rows:
