@@ -96,15 +96,16 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         shutil.rmtree(scratch)  # gigabytes of copied data and checkpoints, also after a failed training
 
+    fits = {name: fit({n: statistics.median(ts) for n, ts in minutes[name].items()}) for name in args.rows}
+    startup, per_step = fits[args.rows[0]]
+    reference_minutes = startup + per_step * steps
     rows = []
-    for name in args.rows:
-        medians = {n: statistics.median(ts) for n, ts in minutes[name].items()}
-        startup, per_step = fit(medians)
+    for name, (startup, per_step) in fits.items():
         rows.append({"row": name, "minutes": minutes[name], "startup_minutes": startup, "seconds_per_step": 60 * per_step,
                      "minutes_at_steps": startup + per_step * steps})  # fmt: skip
+        if name != args.rows[0]:
+            rows[-1]["steps_at_reference_wallclock"] = steps_at(reference_minutes, startup, per_step)
     reference = rows[0]
-    for r in rows[1:]:
-        r["steps_at_reference_wallclock"] = steps_at(reference["minutes_at_steps"], r["startup_minutes"], r["seconds_per_step"] / 60)
     meta = {"command": shlex.join(["python", "benchmarks/bench_peer_wallclock.py", *(argv if argv is not None else sys.argv[1:])]),
             "cpu": cpu_name(), "budgets": args.budgets, "repeats": args.repeats, "seed": args.seed, "steps": steps,
             "load_average_1min": {"min": min(loads), "max": max(loads)}}  # fmt: skip

@@ -78,9 +78,9 @@ def choose(cfg: ExperimentConfig, results: dict[str, dict]) -> list[str]:
                 lines.append("The two were trained into different weights, so that comparison also holds training noise.")
         chosen_rows.append(chosen.name)
         lines.append("")
-    rows = " ".join(f'"{name}"' for name in [cfg.baseline, *chosen_rows])
+    quoted = " ".join(f'"{name}"' for name in [cfg.baseline, *chosen_rows])
     lines += [f"At {cfg.baseline}'s wall-clock: the steps `benchmarks/bench_peer_wallclock.py --config_path=<this config> "
-              f"--rows {rows}` measures (rule 4).", ""]  # fmt: skip
+              f"--rows {quoted}` measures (rule 4).", ""]  # fmt: skip
     return lines
 
 
